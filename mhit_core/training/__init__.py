@@ -1,0 +1,1 @@
+"""mhit_core.training."""

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Installs what mhit needs into ./.venv (idempotent). Sourced by serve.sh and test.sh.
+# Usage: bash scripts/bootstrap.sh [--browser]
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="$root/.venv"
+stamp="$venv/.mhit-installed"
+if [ ! -x "$venv/bin/python" ]; then
+  python3 -m venv "$venv"
+fi
+# Reinstall when pyproject.toml changed since the last install.
+if [ ! -f "$stamp" ] || [ "$root/pyproject.toml" -nt "$stamp" ]; then
+  "$venv/bin/pip" install -q -U pip
+  # torch first, pinned: the CPU wheel on disk; an unpinned torch would pull a CUDA build.
+  "$venv/bin/pip" install -q "torch==2.13.0"
+  "$venv/bin/pip" install -q -e "$root[test]"
+  touch "$stamp"
+fi
+if [ "${1:-}" = "--browser" ] && [ ! -x /usr/bin/chromium ]; then
+  # Debian's Chromium drives the dashboard and viewer tests through Playwright.
+  if command -v apt-get >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends chromium >/dev/null
+  fi
+fi

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Runs the test suite (installs first: venv, pip, Debian's chromium for browser tests).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+bash "$root/scripts/bootstrap.sh" --browser
+cd "$root"
+export GIT_PYTHON_REFRESH=quiet
+"$root/.venv/bin/ruff" check .
+"$root/.venv/bin/ruff" format --check . >/dev/null
+"$root/.venv/bin/python" -m pytest -q -ra "$@"
