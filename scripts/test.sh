@@ -6,5 +6,5 @@ bash "$root/scripts/bootstrap.sh" --browser
 cd "$root"
 export GIT_PYTHON_REFRESH=quiet
 "$root/.venv/bin/ruff" check .
-"$root/.venv/bin/ruff" format --check . >/dev/null
+"$root/.venv/bin/ruff" format --check .
 "$root/.venv/bin/python" -m pytest -q -ra "$@"
