@@ -1,0 +1,76 @@
+"""The FastAPI application: API under /api, the dashboard (`web/`) at /, the reaper in the lifespan.
+
+`create_app(settings)` builds an app for one database; `uvicorn server.app:app` reads the settings from
+`MHIT_` environment variables. Start-up applies the Alembic migrations, gives running jobs a fresh lease
+(the API was down, not their workers) and starts the reaper.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from server import migrate, queue
+from server.db import connect
+from server.events import EventBus
+from server.reaper import reaper_loop
+from server.routers import events, experiments, jobs, meta, runs, worker
+from server.routers.common import Service
+from server.settings import Settings
+
+log = logging.getLogger("mhit.server")
+
+API_DESCRIPTION = """Training service for dynamic quadruped motions (SRB pretraining and MHIT).
+
+Mutating and `/api/worker` endpoints need `Authorization: Bearer <MHIT_TOKEN>` when the server has a token.
+Job states: queued -> running -> succeeded | failed | cancelled, and running -> cancelling -> cancelled.
+"""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        settings.data.mkdir(parents=True, exist_ok=True)
+        settings.runs_dir.mkdir(parents=True, exist_ok=True)
+        db = connect(settings.database_url)
+        migrate.upgrade(db)
+        with db.write() as s:
+            n = queue.extend_leases(s, settings.lease_s)
+        if n:
+            log.info("start-up: %d running job(s) get %.0f s to reconnect", n, settings.lease_s)
+        svc = Service(settings=settings, db=db, bus=EventBus())
+        app.state.service = svc
+        task = asyncio.create_task(reaper_loop(svc))
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+            svc.bus.close()
+            db.dispose()
+
+    app = FastAPI(title="mhit", version="0.1.0", description=API_DESCRIPTION, lifespan=lifespan)
+    for module in (meta, jobs, experiments, runs, events, worker):
+        app.include_router(module.router)
+    # The dashboard's third-party JavaScript from installed packages (written with the dashboard).
+    with contextlib.suppress(ImportError):
+        app.include_router(importlib.import_module("server.routers.vendor").router)
+    if settings.web_dir.is_dir():
+        app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")
+    return app
+
+
+def __getattr__(name: str):  # `uvicorn server.app:app` builds the app from the environment on demand
+    if name == "app":
+        return create_app()
+    raise AttributeError(name)

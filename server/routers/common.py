@@ -1,0 +1,173 @@
+"""Shared dependencies: the service state (settings, database, event bus), bearer auth, serialisers."""
+
+from __future__ import annotations
+
+import hmac
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy import select
+
+from server.db import Database
+from server.events import EventBus
+from server.models import Job, Run
+from server.queue import dependencies
+from server.schemas import JobOut
+from server.settings import Settings
+
+
+class ResponseCache:
+    """Small LRU of computed responses keyed by (run, version, query); versions bump on new metrics."""
+
+    def __init__(self, size: int = 256) -> None:
+        self._lock = threading.Lock()
+        self._items: OrderedDict[tuple, Any] = OrderedDict()
+        self._versions: dict[int, int] = {}
+        self._size = size
+
+    def version(self, run_id: int) -> int:
+        return self._versions.get(run_id, 0)
+
+    def bump(self, run_id: int) -> None:
+        with self._lock:
+            self._versions[run_id] = self._versions.get(run_id, 0) + 1
+
+    def get(self, key: tuple) -> Any:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+        return None
+
+    def put(self, key: tuple, value: Any) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+
+
+@dataclass
+class Service:
+    settings: Settings
+    db: Database
+    bus: EventBus
+    cache: ResponseCache = field(default_factory=ResponseCache)
+
+
+def get_service(request: Request) -> Service:
+    return request.app.state.service
+
+
+ServiceDep = Annotated[Service, Depends(get_service)]
+
+_bearer = HTTPBearer(auto_error=False, description="MHIT_TOKEN, required when the server has one")
+
+
+def require_token(
+    request: Request,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
+) -> None:
+    """Bearer auth for mutating and worker endpoints (a no-op when no token is configured)."""
+    token = request.app.state.service.settings.token
+    if not token:
+        return
+    given = credentials.credentials if credentials else ""
+    if not hmac.compare_digest(given.encode(), token.encode()):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail="missing or wrong bearer token",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+Authorized = [Depends(require_token)]
+
+
+def field_error(field_name: str, message: str, where: str = "body") -> RequestValidationError:
+    """A 422 in FastAPI's own shape naming one field (for checks that need the database)."""
+    return RequestValidationError(
+        [{"type": "value_error", "loc": (where, field_name), "msg": message, "input": None}]
+    )
+
+
+def viewer_url(settings: Settings, run_id: int | None) -> str | None:
+    """The viewer hook: `MHIT_VIEWER_URL` is a template with {run_id}; None while no viewer is configured."""
+    if not settings.viewer_url or run_id is None:
+        return None
+    return settings.viewer_url.format(run_id=run_id)
+
+
+def progress_of(job: Job) -> float:
+    if job.state == "succeeded":
+        return 1.0
+    if job.iteration is None or job.iterations <= 0:
+        return 0.0
+    return max(0.0, min(1.0, (job.iteration + 1) / job.iterations))
+
+
+def job_out(job: Job, deps: list[int], settings: Settings) -> JobOut:
+    run_id = job.run.id if job.run is not None else None
+    return JobOut(
+        id=job.id,
+        state=job.state,  # type: ignore[arg-type]
+        run_id=run_id,
+        experiment_id=job.experiment_id,
+        motion=job.motion,
+        method=job.method,
+        seed=job.seed,
+        iterations=job.iterations,
+        num_envs=job.num_envs,
+        priority=job.priority,
+        progress=progress_of(job),
+        iteration=job.iteration,
+        attempt=job.attempt,
+        max_attempts=job.max_attempts,
+        depends_on=deps,
+        message=job.message or "",
+        created_at=job.created_at,
+        started_at=job.started_at,
+        finished_at=job.finished_at,
+        viewer_url=viewer_url(settings, run_id),
+        from_run_id=job.from_run_id,
+        overrides=job.overrides or {},
+        worker_id=job.worker_id,
+        executor=job.executor,
+        executor_ref=job.executor_ref,
+        heartbeat_at=job.heartbeat_at,
+    )
+
+
+def jobs_out(session, jobs: list[Job], settings: Settings) -> list[JobOut]:
+    deps = dependencies(session, [j.id for j in jobs])
+    return [job_out(j, deps[j.id], settings) for j in jobs]
+
+
+def publish_jobs(svc: Service, job_ids: list[int]) -> None:
+    """After a commit: send each changed job's JSON as an SSE `job` event."""
+    ids = sorted(set(job_ids))
+    if not ids:
+        return
+    with svc.db.read() as s:
+        jobs = list(s.scalars(select(Job).where(Job.id.in_(ids)).order_by(Job.id)).unique())
+        for out in jobs_out(s, jobs, svc.settings):
+            svc.bus.publish("job", out.model_dump(mode="json"))
+
+
+def run_or_404(s, run_id: int) -> Run:
+    run = s.get(Run, run_id)
+    if run is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} not found")
+    return run
+
+
+def job_or_404(s, job_id: int) -> Job:
+    job = s.get(Job, job_id)
+    if job is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"job {job_id} not found")
+    return job

@@ -1,0 +1,124 @@
+"""Runs: config, artifacts (downloads), metrics (downsampled JSON and full-resolution CSV)."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, status
+from fastapi.responses import FileResponse, StreamingResponse
+from sqlalchemy import select
+
+from server.models import Artifact, Metric
+from server.queue import safe_artifact_path
+from server.routers.common import ServiceDep, run_or_404, viewer_url
+from server.schemas import ArtifactOut, MetricsOut, RunOut
+from server.summary import downsample_indices
+
+router = APIRouter(prefix="/api/runs", tags=["runs"])
+
+
+@router.get("/{run_id}")
+def get_run(run_id: int, svc: ServiceDep) -> RunOut:
+    with svc.db.read() as s:
+        run = run_or_404(s, run_id)
+        return RunOut(
+            id=run.id,
+            job_id=run.job_id,
+            motion=run.motion,
+            method=run.method,
+            seed=run.seed,
+            config=run.config or {},
+            from_run_id=run.from_run_id,
+            artifacts=[
+                ArtifactOut(name=a.name, kind=a.kind, size=a.size, updated_at=a.updated_at)
+                for a in run.artifacts
+            ],
+            state=run.job.state if run.job else None,  # type: ignore[arg-type]
+            experiment_id=run.job.experiment_id if run.job else None,
+            viewer_url=viewer_url(svc.settings, run.id),
+        )
+
+
+def _keys(s, run_id: int) -> list[str]:
+    return sorted(k for (k,) in s.execute(select(Metric.key).where(Metric.run_id == run_id).distinct()))
+
+
+@router.get("/{run_id}/metrics")
+def get_metrics(
+    run_id: int,
+    svc: ServiceDep,
+    keys: Annotated[
+        str | None, Query(description="comma-separated keys; default all", max_length=4000)
+    ] = None,
+    max_points: Annotated[int, Query(ge=2, le=100000)] = 500,
+) -> MetricsOut:
+    """Learning curves downsampled to at most `max_points` iterations (evenly spaced, first and last kept)."""
+    wanted = tuple(sorted({k.strip() for k in keys.split(",") if k.strip()})) if keys else None
+    cache_key = ("metrics", run_id, svc.cache.version(run_id), wanted, max_points)
+    cached = svc.cache.get(cache_key)
+    if cached is not None:
+        return cached
+    with svc.db.read() as s:
+        run_or_404(s, run_id)
+        all_keys = _keys(s, run_id)
+        chosen = [k for k in (wanted or all_keys) if k in all_keys]
+        iterations = sorted(
+            i for (i,) in s.execute(select(Metric.iteration).where(Metric.run_id == run_id).distinct())
+        )
+        idx = downsample_indices(len(iterations), max_points)
+        picked = [iterations[i] for i in idx]
+        pos = {it: n for n, it in enumerate(picked)}
+        series: dict[str, list[float | None]] = {k: [None] * len(picked) for k in chosen}
+        if chosen and picked:
+            q = select(Metric.key, Metric.iteration, Metric.value).where(
+                Metric.run_id == run_id, Metric.key.in_(chosen)
+            )
+            if len(picked) < len(iterations):
+                q = q.where(Metric.iteration.in_(picked))
+            for key, it, value in s.execute(q):
+                n = pos.get(it)
+                if n is not None:
+                    series[key][n] = value
+        out = MetricsOut(iterations=picked, series=series, keys=all_keys, total_iterations=len(iterations))
+    svc.cache.put(cache_key, out)
+    return out
+
+
+@router.get("/{run_id}/metrics.csv", response_class=StreamingResponse)
+def get_metrics_csv(run_id: int, svc: ServiceDep) -> StreamingResponse:
+    """Every stored iteration and key: one row per iteration, one column per key."""
+    with svc.db.read() as s:
+        run_or_404(s, run_id)
+        keys = _keys(s, run_id)
+        rows: dict[int, dict[str, float | None]] = {}
+        q = select(Metric.iteration, Metric.key, Metric.value).where(Metric.run_id == run_id)
+        for it, key, value in s.execute(q.order_by(Metric.iteration)):
+            rows.setdefault(it, {})[key] = value
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["iteration", *keys])
+    for it in sorted(rows):
+        writer.writerow([it, *("" if rows[it].get(k) is None else repr(rows[it][k]) for k in keys)])
+    return StreamingResponse(
+        iter([buf.getvalue()]),
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="run-{run_id}-metrics.csv"'},
+    )
+
+
+@router.get("/{run_id}/artifacts/{name:path}", response_class=FileResponse)
+def get_artifact(run_id: int, name: str, svc: ServiceDep) -> FileResponse:
+    """Download one artifact by its path inside the run's folder (`checkpoints/latest.pt`)."""
+    with svc.db.read() as s:
+        run = run_or_404(s, run_id)
+        try:
+            path = safe_artifact_path(Path(run.run_dir), name)
+        except ValueError as exc:
+            raise HTTPException(status.HTTP_400_BAD_REQUEST, detail=str(exc)) from None
+        art = s.scalar(select(Artifact).where(Artifact.run_id == run_id, Artifact.name == name))
+    if art is None or not path.is_file():
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} has no artifact {name!r}")
+    return FileResponse(path, filename=path.name)

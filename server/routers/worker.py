@@ -1,0 +1,197 @@
+"""The worker protocol: claim, spec, heartbeat (-> cancel flag), metric batches, artifact upload, finish.
+
+Workers never open the database (SQLite's WAL does not work across hosts); they hold a job through a
+lease token that the claim returns and every later call repeats. A call with a stale token gets 409,
+which tells the worker its attempt was requeued or finished without it and it must stop.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, Header, HTTPException, Request, Response, status
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
+
+from server import queue
+from server.models import Artifact, Job
+from server.queue import LeaseLost
+from server.routers.common import Authorized, Service, ServiceDep, job_or_404, jobs_out, publish_jobs
+from server.schemas import (
+    ArtifactOut,
+    ClaimRequest,
+    FinishIn,
+    HeartbeatIn,
+    HeartbeatOut,
+    JobOut,
+    JobSpec,
+    MetricsBatch,
+    MetricsBatchOut,
+)
+
+router = APIRouter(prefix="/api/worker", tags=["worker"], dependencies=Authorized)
+
+FROM_ARTIFACT = "checkpoints/latest.pt"
+MAX_UPLOAD_BYTES = 2 * 1024**3
+
+
+def _lease_lost(exc: LeaseLost) -> HTTPException:
+    return HTTPException(status.HTTP_409_CONFLICT, detail=str(exc))
+
+
+def _spec(s, job: Job, svc: Service) -> JobSpec:
+    st = svc.settings
+    from_artifact = None
+    if job.from_run_id is not None:
+        art = s.scalar(
+            select(Artifact).where(Artifact.run_id == job.from_run_id, Artifact.name == FROM_ARTIFACT)
+        )
+        from_artifact = art.name if art is not None else None
+    return JobSpec(
+        job_id=job.id,
+        run_id=job.run.id,
+        attempt=job.attempt,
+        lease_token=job.lease_token or "",
+        motion=job.motion,
+        method=job.method,
+        seed=job.seed,
+        iterations=job.iterations,
+        num_envs=job.num_envs,
+        overrides=job.overrides or {},
+        resume=job.resume,
+        from_run_id=job.from_run_id,
+        from_artifact=from_artifact,
+        heartbeat_s=st.heartbeat_s,
+        lease_s=st.lease_s,
+        cancel_grace_s=st.cancel_grace_s,
+        checkpoint_upload_s=st.checkpoint_upload_s,
+    )
+
+
+@router.post("/claim", response_model=JobSpec, responses={204: {"description": "no runnable job"}})
+def claim(body: ClaimRequest, svc: ServiceDep) -> JobSpec | Response:
+    with svc.db.write() as s:
+        job = queue.claim(s, body.worker_id, body.executor, svc.settings.lease_s)
+        if job is None:
+            return Response(status_code=status.HTTP_204_NO_CONTENT)
+        spec = _spec(s, job, svc)
+    publish_jobs(svc, [spec.job_id])
+    return spec
+
+
+@router.get("/jobs/{job_id}/spec")
+def spec(job_id: int, svc: ServiceDep, x_lease_token: Annotated[str, Header()]) -> JobSpec:
+    """The spec of a held job again (a remote executor's job runner fetches it on its node)."""
+    with svc.db.read() as s:
+        try:
+            job = queue.held_job(s, job_id, x_lease_token)
+        except LeaseLost as exc:
+            raise _lease_lost(exc) from None
+        return _spec(s, job, svc)
+
+
+@router.post("/jobs/{job_id}/heartbeat")
+def heartbeat(job_id: int, body: HeartbeatIn, svc: ServiceDep) -> HeartbeatOut:
+    """Renew the lease; the reply's `cancel` tells the worker to SIGTERM the trainer."""
+    with svc.db.write() as s:
+        try:
+            job = queue.heartbeat(s, job_id, body.lease_token, svc.settings.lease_s, body.executor_ref)
+        except LeaseLost as exc:
+            raise _lease_lost(exc) from None
+        return HeartbeatOut(cancel=job.cancel_requested, lease_expires_at=job.lease_expires_at)
+
+
+@router.post("/jobs/{job_id}/metrics")
+def post_metrics(job_id: int, body: MetricsBatch, svc: ServiceDep) -> MetricsBatchOut:
+    """Store a batch of iterations (idempotent on run, iteration, key) in one transaction."""
+    rows = [(r.iteration, r.metrics) for r in body.items]
+    with svc.db.write() as s:
+        try:
+            job = queue.held_job(s, job_id, body.lease_token)
+        except LeaseLost as exc:
+            raise _lease_lost(exc) from None
+        run_id = job.run.id
+        stored = queue.store_metrics(s, run_id, rows)
+        if rows:
+            top = max(it for it, _ in rows)
+            job.iteration = max(job.iteration if job.iteration is not None else -1, top)
+        iteration = job.iteration
+    if rows:
+        svc.cache.bump(run_id)
+        for it, metrics in sorted(rows, key=lambda r: r[0]):
+            svc.bus.publish("metrics", {"run_id": run_id, "iteration": it, "metrics": metrics})
+        publish_jobs(svc, [job_id])
+    return MetricsBatchOut(stored=stored, iteration=iteration)
+
+
+@router.put(
+    "/jobs/{job_id}/artifacts/{name:path}",
+    openapi_extra={"requestBody": {"content": {"application/octet-stream": {"schema": {"type": "string"}}}}},
+)
+async def upload_artifact(
+    job_id: int, name: str, request: Request, svc: ServiceDep, x_lease_token: Annotated[str, Header()]
+) -> ArtifactOut:
+    """Store one file of the run's folder (raw body), replacing an older version atomically."""
+
+    def _run_dir() -> Path:
+        with svc.db.read() as s:
+            try:
+                return Path(queue.held_job(s, job_id, x_lease_token).run.run_dir)
+            except LeaseLost as exc:
+                raise _lease_lost(exc) from None
+
+    run_dir = await run_in_threadpool(_run_dir)
+    try:
+        path = queue.safe_artifact_path(run_dir, name)
+    except ValueError as exc:
+        raise HTTPException(status.HTTP_400_BAD_REQUEST, detail=str(exc)) from None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{id(request)}.part")
+    size = 0
+    try:
+        with open(tmp, "wb") as fh:
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > MAX_UPLOAD_BYTES:
+                    raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, detail="artifact too large")
+                fh.write(chunk)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return await run_in_threadpool(_register, svc, job_id, x_lease_token, name, path)
+
+
+def _register(svc: Service, job_id: int, lease_token: str, name: str, path: Path) -> ArtifactOut:
+    with svc.db.write() as s:
+        try:
+            job = queue.held_job(s, job_id, lease_token)
+        except LeaseLost as exc:
+            raise _lease_lost(exc) from None
+        art = queue.register_artifact(s, job.run, name, path)
+        if name == "config.json":
+            try:
+                config = json.loads(path.read_text())
+                if isinstance(config, dict):
+                    job.run.config = config
+            except (OSError, ValueError):
+                pass
+        return ArtifactOut(name=art.name, kind=art.kind, size=art.size, updated_at=art.updated_at)
+
+
+@router.post("/jobs/{job_id}/finish")
+def finish(job_id: int, body: FinishIn, svc: ServiceDep) -> JobOut:
+    """End this attempt. The API decides: succeeded, cancelled, requeued (attempt + 1) or failed."""
+    with svc.db.write() as s:
+        try:
+            job = queue.held_job(s, job_id, body.lease_token)
+        except LeaseLost as exc:
+            raise _lease_lost(exc) from None
+        changed = [
+            j.id for j in queue.finish(s, job, body.outcome, body.exit_code, body.message, body.retryable)
+        ]
+    publish_jobs(svc, changed)
+    with svc.db.read() as s:
+        return jobs_out(s, [job_or_404(s, job_id)], svc.settings)[0]

@@ -1,0 +1,95 @@
+"""Service settings: one pydantic-settings model, read from `MHIT_`-prefixed environment variables.
+
+`mhit serve` flags override the same fields, so a deployment can be configured either way (docker-compose
+uses the environment). Every timing that decides recovery (lease, heartbeat, grace) is here, not in code.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from functools import cached_property
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def default_threads_per_job() -> int:
+    """Torch threads per job: `MHIT_TORCH_THREADS` or 2 (small PPO nets gain little beyond that)."""
+    env = os.environ.get("MHIT_TORCH_THREADS")
+    if env and env.strip().isdigit() and int(env) > 0:
+        return int(env)
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def default_slots(threads_per_job: int | None = None) -> int:
+    """Local worker slots: as many jobs as the cores hold at `threads_per_job` each, never oversubscribed."""
+    threads = threads_per_job or default_threads_per_job()
+    return max(1, (os.cpu_count() or 1) // threads)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Configuration of the API process (and the defaults its local workers get)."""
+
+    model_config = SettingsConfigDict(env_prefix="MHIT_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    data: Path = Field(default=Path("data"), description="folder for the SQLite file, runs and artifacts")
+    db: str | None = Field(default=None, description="SQLAlchemy URL; default sqlite:///<data>/mhit.db")
+    token: str | None = Field(default=None, description="bearer token for mutating and worker endpoints")
+    workers: int | None = Field(default=None, description="local worker slots; None = cores // threads")
+    torch_threads: int | None = Field(default=None, description="torch threads per job")
+
+    lease_s: float = Field(default=30.0, gt=0, description="a running job's lease; renewed by heartbeats")
+    heartbeat_s: float = Field(default=3.0, gt=0, description="how often workers post heartbeats")
+    reaper_s: float = Field(default=2.0, gt=0, description="how often the reaper looks for expired leases")
+    max_attempts: int = Field(default=3, ge=1, description="attempts before a job is failed")
+    cancel_grace_s: float = Field(default=60.0, gt=0, description="SIGTERM -> SIGKILL grace period")
+    checkpoint_upload_s: float = Field(
+        default=10.0, gt=0, description="min seconds between checkpoint uploads"
+    )
+
+    web_dir: Path = Field(default=REPO_ROOT / "web", description="static dashboard folder served at /")
+    viewer_url: str | None = Field(
+        default=None, description="viewer hook: a template like http://host:8080/?run={run_id}"
+    )
+    return_key: str | None = Field(default=None, description="metric key of the episode return (auto)")
+
+    @cached_property
+    def database_url(self) -> str:
+        if self.db:
+            return self.db
+        return f"sqlite:///{(self.data / 'mhit.db').resolve()}"
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.data / "runs"
+
+    @property
+    def threads_per_job(self) -> int:
+        return self.torch_threads or default_threads_per_job()
+
+    @property
+    def slots(self) -> int:
+        return default_slots(self.threads_per_job) if self.workers is None else self.workers
+
+    def check_bind(self) -> None:
+        """Refuse to serve beyond loopback without a token: anyone on the network could run code otherwise."""
+        if not is_loopback(self.host) and not self.token:
+            raise ValueError(
+                f"refusing to bind {self.host!r} without a token: set MHIT_TOKEN (or --token) "
+                "or bind 127.0.0.1"
+            )
