@@ -1,0 +1,122 @@
+// Pieces more than one page uses: the job table with live rows and the cancel action.
+
+import { post } from "./api.js";
+import { ACTIVE_STATES, fmtDuration, fmtTime, h, jobDuration, progressBar, stateBadge, fill } from "./format.js";
+import { toast } from "./ui.js";
+
+export async function cancelJob(job, button) {
+  if (button) button.disabled = true;
+  try {
+    const updated = await post(`/api/jobs/${job.id}/cancel`);
+    toast(`Job ${job.id}: cancel requested`, "ok");
+    return updated;
+  } catch (err) {
+    toast(`Job ${job.id}: ${err.message}`, "error", 6000);
+    if (button) button.disabled = false;
+    return null;
+  }
+}
+
+export function cancelButton(job, onUpdated) {
+  if (!ACTIVE_STATES.has(job.state) || job.state === "cancelling") return null;
+  const btn = h(
+    "button.btn.btn-small.btn-danger",
+    {
+      type: "button",
+      title: "Cancel: the trainer finishes its iteration, checkpoints and stops",
+      dataset: { action: "cancel", jobId: String(job.id) },
+      onclick: async (ev) => {
+        ev.preventDefault();
+        ev.stopPropagation();
+        const updated = await cancelJob(job, btn);
+        if (updated && onUpdated) onUpdated(updated);
+      },
+    },
+    "Cancel",
+  );
+  return btn;
+}
+
+const COLUMNS = ["id", "state", "motion", "method", "seed", "progress", "attempt", "priority", "created", "duration", ""];
+
+/**
+ * A table of jobs whose rows can be replaced in place when an SSE `job` event arrives.
+ * Returns {el, update(job) -> bool (true if the row was shown), setJobs(jobs)}.
+ */
+export function jobTable({ empty = "No jobs yet.", showExperiment = false } = {}) {
+  const tbody = h("tbody");
+  const cols = showExperiment ? [...COLUMNS.slice(0, 5), "experiment", ...COLUMNS.slice(5)] : COLUMNS;
+  const table = h(
+    "table.table.jobs-table",
+    h("thead", h("tr", cols.map((c) => h("th", c)))),
+    tbody,
+  );
+  const emptyEl = h("div.empty", empty);
+  const el = h("div.table-wrap", table, emptyEl);
+  const rows = new Map();
+
+  function row(job) {
+    const tr = h(
+      `tr.job-row.clickable.row-${job.state}`,
+      {
+        dataset: { jobId: String(job.id), state: job.state },
+        onclick: (ev) => {
+          if (ev.target.closest("a,button")) return;
+          location.hash = `#/jobs/${job.id}`;
+        },
+      },
+      h("td.mono", h("a", { href: `#/jobs/${job.id}` }, `#${job.id}`)),
+      h("td", stateBadge(job.state), job.message && job.state === "failed" ? h("span.msg-icon", { title: job.message }, " ⓘ") : null),
+      h("td", job.motion),
+      h("td", h(`span.method.method-${job.method}`, job.method)),
+      h("td.num", job.seed),
+      showExperiment
+        ? h("td", job.experiment_id ? h("a", { href: `#/experiments/${job.experiment_id}` }, `#${job.experiment_id}`) : "–")
+        : null,
+      h("td.progress-cell", progressBar(job)),
+      h("td.num", `${job.attempt ?? 1}/${job.max_attempts ?? 1}`),
+      h("td.num", job.priority ?? 0),
+      h("td.muted", fmtTime(job.created_at)),
+      h("td.num.duration", { dataset: { started: job.started_at || "", finished: job.finished_at || "" } }, fmtDuration(jobDuration(job))),
+      h(
+        "td.actions",
+        cancelButton(job, (u) => update(u)),
+        job.run_id ? h("a.btn.btn-small.btn-ghost", { href: `#/runs/${job.run_id}`, title: "Open the run" }, "Run") : null,
+      ),
+    );
+    tr._job = job;
+    return tr;
+  }
+
+  function setJobs(jobs) {
+    rows.clear();
+    fill(tbody, jobs.map((j) => {
+      const tr = row(j);
+      rows.set(j.id, tr);
+      return tr;
+    }));
+    emptyEl.hidden = jobs.length > 0;
+    table.hidden = jobs.length === 0;
+  }
+
+  function update(job) {
+    const old = rows.get(job.id);
+    if (!old) return false;
+    const merged = { ...old._job, ...job };
+    const tr = row(merged);
+    old.replaceWith(tr);
+    rows.set(job.id, tr);
+    return true;
+  }
+
+  // Running jobs' wall times tick without a server round trip.
+  const timer = setInterval(() => {
+    for (const tr of rows.values()) {
+      if (tr._job.state !== "running" && tr._job.state !== "cancelling") continue;
+      const cell = tr.querySelector(".duration");
+      if (cell) cell.textContent = fmtDuration(jobDuration(tr._job));
+    }
+  }, 1000);
+
+  return { el, update, setJobs, rows, destroy: () => clearInterval(timer) };
+}

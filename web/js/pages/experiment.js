@@ -1,0 +1,292 @@
+// One experiment, compared as the paper's Fig. 4: converged-iteration bars, normalized-return bars with
+// max-min boxes over seeds, return curves as a mean line in a min-max band, and disturbance heatmaps.
+
+import { get, withQuery } from "../api.js";
+import { bandChart, barChart, colorOf, heatmap, purge } from "../charts.js";
+import { cancelJob, jobTable } from "../components.js";
+import { on } from "../events.js";
+import { ACTIVE_STATES, fmtNumber, fmtTime, h, throttle, fill } from "../format.js";
+import { MAX_WEIGHT } from "../smoothing.js";
+import { stateStrip } from "./experiments.js";
+
+const SMOOTH_KEY = "mhit.smoothing";
+
+/** Seeds of one method as bar rows: mean, min, max and the per-seed values of `field`. */
+function barRows(summary, field) {
+  return Object.entries(summary.methods || {}).map(([method, m]) => {
+    const agg = m[field] || {};
+    const seeds = (m.runs || []).map((r) => ({ seed: r.seed, value: r[field] }));
+    const vals = seeds.map((s) => s.value).filter((v) => v !== null && v !== undefined && Number.isFinite(v));
+    return {
+      method,
+      value: agg.mean ?? (vals.length ? vals.reduce((a, b) => a + b, 0) / vals.length : null),
+      min: agg.min ?? (vals.length ? Math.min(...vals) : null),
+      max: agg.max ?? (vals.length ? Math.max(...vals) : null),
+      seeds,
+    };
+  });
+}
+
+/**
+ * Disturbance grids from the summary (or from its runs' eval.json), as [{title, x, y, z}].
+ * Accepts {method: {force_norms, torque_norms, success}} or lists of such with a `method` field.
+ */
+export function heatmapsOf(summary) {
+  const out = [];
+  const push = (title, d) => {
+    if (!d || typeof d !== "object") return;
+    const y = d.force_norms || d.forces || d.force || d.y;
+    const x = d.torque_norms || d.torques || d.torque || d.x;
+    const z = d.success || d.success_rate || d.z || d.grid;
+    if (Array.isArray(x) && Array.isArray(y) && Array.isArray(z)) out.push({ title, x, y, z });
+  };
+  const top = summary.heatmaps || summary.disturbances;
+  if (Array.isArray(top)) top.forEach((d, i) => push(d.method || d.title || `grid ${i + 1}`, d));
+  else if (top && typeof top === "object") for (const [m, d] of Object.entries(top)) push(m, d);
+  if (!out.length) {
+    for (const [method, m] of Object.entries(summary.methods || {})) {
+      for (const r of m.runs || []) {
+        const d = r.eval && (r.eval.disturbances || r.eval.disturbance || r.eval.heatmap);
+        if (d) push(`${method} · seed ${r.seed}`, d);
+      }
+    }
+  }
+  return out;
+}
+
+export async function render(root, { experimentId }) {
+  const page = h("section.page");
+  root.append(page);
+  let exp;
+  try {
+    exp = await get(`/api/experiments/${experimentId}`);
+  } catch (err) {
+    page.append(h("div.error-box", err.status === 404 ? "No such experiment." : err.message));
+    return;
+  }
+
+  let smoothing = Number(localStorage.getItem(SMOOTH_KEY) ?? 0.6);
+  if (!Number.isFinite(smoothing)) smoothing = 0.6;
+  let summary = null;
+  let jobs = [];
+
+  const head = h("div");
+  const convergedEl = h("div.chart.chart-tall#converged-chart");
+  const normalizedEl = h("div.chart.chart-tall#normalized-chart");
+  const curvesEl = h("div.chart.chart-wide#curves-chart");
+  const summaryTable = h("div.card.flush");
+  const heatmapsHost = h("div");
+  const summaryNote = h("div.muted.note");
+  const table = jobTable({ empty: "This experiment has no jobs." });
+  const smoothValue = h("output", smoothing.toFixed(3));
+
+  page.append(
+    head,
+    h("h2.section", "Comparison over seeds ", h("span.muted.small", "(Fig. 4)")),
+    summaryNote,
+    h(
+      "div.fig-grid",
+      h("div.card.chart-card", h("div.chart-title", "Converged iteration"), h("div.chart-sub", "first iteration reaching 99% of the final mean return; dots are seeds"), convergedEl),
+      h("div.card.chart-card", h("div.chart-title", "Normalized return"), h("div.chart-sub", "bars: mean over seeds; boxes: max-min range"), normalizedEl),
+    ),
+    h(
+      "div.card.chart-card",
+      h(
+        "div.chart-head",
+        h("div", h("div.chart-title", "Learning curves"), h("div.chart-sub", "mean over seeds, band from min to max")),
+        h(
+          "label.slider",
+          h("span", "Smoothing"),
+          h("input#exp-smoothing", {
+            type: "range",
+            min: "0",
+            max: String(MAX_WEIGHT),
+            step: "0.001",
+            value: String(smoothing),
+            oninput: (ev) => {
+              smoothing = Number(ev.target.value);
+              smoothValue.textContent = smoothing.toFixed(3);
+              localStorage.setItem(SMOOTH_KEY, String(smoothing));
+              drawCurves();
+            },
+          }),
+          smoothValue,
+        ),
+      ),
+      curvesEl,
+    ),
+    summaryTable,
+    heatmapsHost,
+    h("h2.section", "Jobs"),
+    h("div.card.flush", table.el),
+  );
+
+  function renderHead() {
+    const states = {};
+    for (const j of jobs) states[j.state] = (states[j.state] || 0) + 1;
+    const active = jobs.filter((j) => ACTIVE_STATES.has(j.state) && j.state !== "cancelling");
+    fill(head, h(
+        "div.page-head",
+        h(
+          "div",
+          h("div.crumbs", h("a", { href: "#/experiments" }, "Experiments"), ` / #${exp.id}`),
+          h("h1", exp.name, " ", h("span.muted", `· ${exp.motion}`)),
+        ),
+        h(
+          "div.head-actions",
+          h("a.btn.btn-ghost", { href: `#/jobs?experiment_id=${exp.id}` }, "Jobs list"),
+          active.length
+            ? h(
+                "button.btn.btn-danger#cancel-all",
+                {
+                  type: "button",
+                  onclick: async (ev) => {
+                    if (!confirm(`Cancel ${active.length} active jobs of this experiment?`)) return;
+                    ev.target.disabled = true;
+                    for (const j of active) {
+                      const u = await cancelJob(j);
+                      if (u) onJob(u);
+                    }
+                  },
+                },
+                `Cancel ${active.length} active`,
+              )
+            : null,
+        ),
+      ),
+      h(
+        "div.card.meta",
+        h("div.meta-item", h("span.k", "Methods"), h("span.v", (exp.methods || []).map((m) => h(`span.method.method-${m}`, m)))),
+        h("div.meta-item", h("span.k", "Seeds"), h("span.v", exp.seeds)),
+        exp.iterations ? h("div.meta-item", h("span.k", "Iterations"), h("span.v", exp.iterations)) : null,
+        exp.srb_iterations ? h("div.meta-item", h("span.k", "SRB iterations"), h("span.v", exp.srb_iterations)) : null,
+        h("div.meta-item", h("span.k", "Created"), h("span.v", fmtTime(exp.created_at))),
+        h("div.meta-item.wide", h("span.k", `Jobs ${jobs.filter((j) => !ACTIVE_STATES.has(j.state)).length}/${jobs.length} done`), stateStrip(states, jobs.length)),
+      ),
+    );
+  }
+
+  function drawCurves() {
+    if (!summary) return;
+    const curves = summary.curves || {};
+    bandChart(curvesEl, curves, { smoothing }).catch((e) => (curvesEl.textContent = e.message));
+  }
+
+  function drawSummary() {
+    if (!summary) return;
+    const methods = Object.keys(summary.methods || {});
+    summaryNote.textContent = summary.return_key
+      ? `Return key: ${summary.return_key}${summary.final_window ? ` · final value: ${summary.final_window}` : ""}`
+      : "No return curves yet: bars and curves fill in as runs report metrics.";
+    barChart(convergedEl, barRows(summary, "converged_iteration"), { yTitle: "iteration", format: ".0f" }).catch((e) => (convergedEl.textContent = e.message));
+    barChart(normalizedEl, barRows(summary, "normalized_return"), { yTitle: "normalized return", box: true }).catch((e) => (normalizedEl.textContent = e.message));
+    drawCurves();
+
+    const rows = [];
+    methods.forEach((method, i) => {
+      const m = summary.methods[method];
+      const nr = m.normalized_return || {};
+      const range = nr.max !== null && nr.max !== undefined && nr.min !== null && nr.min !== undefined ? nr.max - nr.min : null;
+      rows.push(
+        h(
+          "tr.method-row",
+          h("td", h("span.swatch", { style: `background:${colorOf(method, i)}` }), h("strong", method)),
+          h("td.num", `${(m.runs || []).length}`),
+          h("td.num", fmtNumber(m.converged_iteration?.mean, 0)),
+          h("td.num", fmtNumber(m.final_return?.mean)),
+          h("td.num", fmtNumber(nr.mean)),
+          h("td.num", fmtNumber(range, 4)),
+          h(
+            "td",
+            (m.runs || []).map((r) =>
+              h(
+                "a.seed-chip",
+                { href: `#/runs/${r.run_id}`, title: `seed ${r.seed}: ${r.state}, ${r.iterations_done ?? 0} iterations` },
+                h(`span.dot.state-${r.state}`),
+                `s${r.seed}`,
+              ),
+            ),
+          ),
+        ),
+      );
+    });
+    fill(summaryTable, methods.length
+        ? h(
+            "table.table#summary-table",
+            h(
+              "thead",
+              h("tr", ["method", "runs", "converged it. (mean)", "final return (mean)", "normalized return (mean)", "max-min range", "seeds"].map((c) => h("th", c))),
+            ),
+            h("tbody", rows),
+          )
+        : h("div.empty", "No runs yet."),
+    );
+
+    const maps = heatmapsOf(summary);
+    if (!maps.length) {
+      fill(heatmapsHost, );
+      return;
+    }
+    const grid = h("div.heatmap-grid");
+    fill(heatmapsHost, h("h2.section", "Robustness to disturbances"), h("div.chart-sub", "success rate per force and torque norm (100 directions each)"), grid);
+    for (const m of maps) {
+      const el = h("div.chart.chart-tall");
+      grid.append(h("div.card.chart-card.heatmap-card", h("div.chart-title", m.title), el));
+      heatmap(el, { ...m, title: undefined }).catch((e) => (el.textContent = e.message));
+    }
+  }
+
+  async function loadSummary() {
+    try {
+      summary = await get(`/api/experiments/${exp.id}/summary`);
+      drawSummary();
+    } catch (err) {
+      summaryNote.textContent = `Summary: ${err.message}`;
+    }
+  }
+
+  async function loadJobs() {
+    try {
+      const page = await get(withQuery("/api/jobs", { experiment_id: exp.id, limit: 500 }));
+      jobs = page.items || [];
+      table.setJobs(jobs);
+      renderHead();
+    } catch (err) {
+      summaryNote.textContent = `Jobs: ${err.message}`;
+    }
+  }
+
+  const summarySoon = throttle(loadSummary, 3000);
+  function onJob(j) {
+    const i = jobs.findIndex((x) => x.id === j.id);
+    if (i < 0) return;
+    jobs[i] = { ...jobs[i], ...j };
+    table.update(jobs[i]);
+    renderHead();
+    summarySoon();
+  }
+  const offJob = on("job", (j) => {
+    if (j.experiment_id === exp.id) {
+      if (!jobs.some((x) => x.id === j.id)) loadJobs();
+      onJob(j);
+    }
+  });
+  const offMetrics = on("metrics", (ev) => {
+    if (jobs.some((j) => j.run_id === ev.run_id)) summarySoon();
+  });
+  const offReconnect = on("reconnect", () => {
+    loadJobs();
+    loadSummary();
+  });
+
+  renderHead();
+  await Promise.all([loadJobs(), loadSummary()]);
+
+  return () => {
+    offJob();
+    offMetrics();
+    offReconnect();
+    table.destroy();
+    for (const el of [convergedEl, normalizedEl, curvesEl]) purge(el);
+  };
+}

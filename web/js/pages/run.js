@@ -1,0 +1,385 @@
+// The run page: one job and its run, with live learning curves, smoothing, artifacts and the config.
+
+import { artifactUrl, get, withQuery } from "../api.js";
+import { lineChart, purge } from "../charts.js";
+import { cancelButton } from "../components.js";
+import { on } from "../events.js";
+import {
+  ACTIVE_STATES,
+  fmtBytes,
+  fmtDuration,
+  fmtNumber,
+  fmtTime,
+  h,
+  jobDuration,
+  progressBar,
+  fill,
+  stateBadge,
+  throttle,
+} from "../format.js";
+import { groupKeys, labelOf, returnKey, shortLabel } from "../metrics.js";
+import { MAX_WEIGHT } from "../smoothing.js";
+
+const SMOOTH_KEY = "mhit.smoothing";
+const MAX_POINTS = 500;
+const GROUP_COLORS = { Headline: "#d62728", "Reward terms": "#1f77b4" };
+
+/** Seconds left at the mean pace so far, or null before the first iteration. */
+function eta(job) {
+  const elapsed = jobDuration(job);
+  const done = Number(job.iteration) || 0;
+  if (!elapsed || done <= 0 || !job.iterations) return null;
+  return (elapsed / done) * Math.max(0, job.iterations - done);
+}
+
+export async function render(root, { jobId, runId }) {
+  const page = h("section.page");
+  root.append(page);
+  let job = null;
+  let run = null;
+  try {
+    if (runId && !jobId) {
+      run = await get(`/api/runs/${runId}`);
+      jobId = run.job_id;
+    }
+    if (jobId) job = await get(`/api/jobs/${jobId}`);
+    if (!run && job && job.run_id) run = await get(`/api/runs/${job.run_id}`);
+  } catch (err) {
+    page.append(h("div.error-box", err.status === 404 ? `No such ${runId ? "run" : "job"}.` : err.message));
+    return;
+  }
+
+  // ---- header ---------------------------------------------------------------------------------------
+  const head = h("div.run-head");
+  const meta = h("div.card.meta");
+  const stats = h("div.stats");
+  const curvesHost = h("div.curve-groups");
+  const artifactsHost = h("div.card.flush");
+  const configHost = h("div");
+  const waiting = h("div.card.empty.waiting", "Waiting for the job to start: its curves appear here live.");
+
+  let smoothing = Number(localStorage.getItem(SMOOTH_KEY) ?? 0.6);
+  if (!Number.isFinite(smoothing)) smoothing = 0.6;
+  const smoothValue = h("output#smoothing-value", smoothing.toFixed(3));
+  const smoothInput = h("input#smoothing", {
+    type: "range",
+    min: "0",
+    max: String(MAX_WEIGHT),
+    step: "0.001",
+    value: String(smoothing),
+    oninput: (ev) => {
+      smoothing = Number(ev.target.value);
+      smoothValue.textContent = smoothing.toFixed(3);
+      localStorage.setItem(SMOOTH_KEY, String(smoothing));
+      for (const c of charts.values()) c.dirty = true;
+      drawSoon();
+    },
+  });
+  let keyFilter = null;
+  const filterInput = h("input#key-filter", {
+    type: "search",
+    placeholder: "filter curves (regex)",
+    oninput: (ev) => {
+      try {
+        keyFilter = ev.target.value ? new RegExp(ev.target.value, "i") : null;
+        ev.target.classList.remove("invalid");
+      } catch {
+        ev.target.classList.add("invalid");
+        return;
+      }
+      layoutCharts();
+    },
+  });
+  const toolbar = h(
+    "div.card.toolbar",
+    h("label.slider", h("span", "Smoothing"), smoothInput, smoothValue),
+    h("label.filter.grow", filterInput),
+    h("span.muted.points-info"),
+  );
+
+  page.append(
+    head,
+    meta,
+    h("h2.section", "Learning curves"),
+    stats,
+    toolbar,
+    waiting,
+    curvesHost,
+    h("h2.section", "Artifacts"),
+    artifactsHost,
+    configHost,
+  );
+
+  function renderHead() {
+    const viewerUrl = job?.viewer_url || run?.viewer_url;
+    const title = job ? `${job.motion} · ${job.method} · seed ${job.seed}` : `${run.motion} · ${run.method} · seed ${run.seed}`;
+    fill(head, h(
+        "div.page-head",
+        h(
+          "div",
+          h("div.crumbs", h("a", { href: "#/jobs" }, "Jobs"), " / ", job ? `job #${job.id}` : "", run ? ` · run #${run.id}` : ""),
+          h("h1", title, " ", job ? stateBadge(job.state) : null),
+        ),
+        h(
+          "div.head-actions",
+          job ? cancelButton(job, (u) => setJob(u)) : null,
+          run ? h("a.btn.btn-ghost#csv-link", { href: `/api/runs/${run.id}/metrics.csv`, download: `run-${run.id}-metrics.csv` }, "⤓ CSV") : null,
+          viewerUrl
+            ? h("a.btn.btn-primary#viewer-link", { href: viewerUrl, target: "_blank", rel: "noopener" }, "Open in 3D viewer ↗")
+            : h("span.btn.btn-ghost.disabled", { title: "The viewer link appears once the API provides one for this run" }, "3D viewer"),
+          job
+            ? h(
+                "a.btn.btn-ghost",
+                { href: `#/new?${new URLSearchParams({ motion: job.motion, method: job.method, seed: job.seed, iterations: job.iterations, num_envs: job.num_envs, ...(job.from_run_id ? { from_run_id: job.from_run_id } : {}) })}`, title: "Submit a copy of this job" },
+                "Re-run",
+              )
+            : null,
+          run && (run.method === "srb" || job?.method === "srb")
+            ? h("a.btn.btn-ghost", { href: `#/new?${new URLSearchParams({ motion: run.motion, method: "mhit", from_run_id: run.id })}`, title: "Transfer this SRB policy to the full body" }, "Transfer with MHIT →")
+            : null,
+        ),
+      ),
+      job ? h("div.head-progress", progressBar(job)) : null,
+    );
+    const item = (k, v) => h("div.meta-item", h("span.k", k), h("span.v", v));
+    const depends = job?.depends_on?.length ? job.depends_on.map((d, i) => [i ? ", " : "", h("a", { href: `#/jobs/${d}` }, `#${d}`)]) : "–";
+    fill(meta, job ? item("State", job.state) : null,
+      job ? item("Iteration", `${job.iteration ?? 0} / ${job.iterations}`) : null,
+      job ? item("Environments", job.num_envs) : null,
+      job ? item("Attempt", `${job.attempt ?? 1} of ${job.max_attempts ?? 1}`) : null,
+      job ? item("Priority", job.priority ?? 0) : null,
+      job ? item("Created", fmtTime(job.created_at)) : null,
+      job ? item("Started", fmtTime(job.started_at)) : null,
+      job ? item("Finished", fmtTime(job.finished_at)) : null,
+      job ? item("Wall time", fmtDuration(jobDuration(job))) : null,
+      job && job.state === "running" && eta(job) !== null ? item("ETA", fmtDuration(eta(job))) : null,
+      job?.experiment_id ? item("Experiment", h("a", { href: `#/experiments/${job.experiment_id}` }, `#${job.experiment_id}`)) : null,
+      job ? item("Waits for", depends) : null,
+      run?.from_run_id ? item("Starts from", h("a", { href: `#/runs/${run.from_run_id}` }, `run #${run.from_run_id}`)) : null,
+      job?.message ? h("div.meta-item.wide", h("span.k", "Message"), h(`span.v.message.state-${job.state}`, job.message)) : null,
+    );
+  }
+
+  function setJob(next) {
+    const prevState = job?.state;
+    job = { ...job, ...next };
+    renderHead();
+    if (!run && job.run_id) loadRun();
+    else if (prevState !== job.state && !ACTIVE_STATES.has(job.state)) {
+      // Finished: fetch the final curves (and the artifacts the worker handed over).
+      loadMetrics();
+      loadRun();
+    }
+  }
+
+  // ---- metrics --------------------------------------------------------------------------------------
+  let iterations = [];
+  let series = {};
+  const charts = new Map(); // key -> {card, el, dirty, visible}
+  const observer = new IntersectionObserver(
+    (entries) => {
+      for (const e of entries) {
+        const c = charts.get(e.target.dataset.key);
+        if (c) c.visible = e.isIntersecting;
+      }
+      drawSoon();
+    },
+    { rootMargin: "200px" },
+  );
+
+  async function loadMetrics() {
+    if (!run) return;
+    try {
+      const m = await get(withQuery(`/api/runs/${run.id}/metrics`, { max_points: MAX_POINTS }));
+      iterations = [...(m.iterations || [])];
+      series = {};
+      for (const k of m.keys || Object.keys(m.series || {})) series[k] = [...((m.series || {})[k] || [])];
+      for (const c of charts.values()) c.dirty = true;
+      layoutCharts();
+    } catch (err) {
+      fill(curvesHost, h("div.error-box", `Metrics: ${err.message}`));
+    }
+  }
+
+  function appendPoint(iteration, metrics) {
+    const last = iterations.length ? iterations[iterations.length - 1] : -Infinity;
+    if (iteration <= last) {
+      // An iteration we already have (a resumed run re-reports it): overwrite in place.
+      const i = iterations.lastIndexOf(iteration);
+      if (i < 0) return false;
+      for (const [k, v] of Object.entries(metrics)) if (series[k]) series[k][i] = v;
+    } else {
+      iterations.push(iteration);
+      for (const k of Object.keys(series)) series[k].push(k in metrics ? metrics[k] : null);
+    }
+    let newKey = false;
+    for (const [k, v] of Object.entries(metrics)) {
+      if (!series[k]) {
+        series[k] = iterations.map((it) => (it === iteration ? v : null));
+        newKey = true;
+      }
+    }
+    for (const k of Object.keys(metrics)) if (charts.has(k)) charts.get(k).dirty = true;
+    if (newKey) layoutCharts();
+    return true;
+  }
+
+  function layoutCharts() {
+    const keys = Object.keys(series).filter((k) => !keyFilter || keyFilter.test(k));
+    waiting.hidden = Object.keys(series).length > 0;
+    if (!run) waiting.textContent = "Waiting for the job to start: its curves appear here live.";
+    else if (!Object.keys(series).length) waiting.textContent = "No metrics yet: the first iteration's curves appear here live.";
+    const groups = groupKeys(keys);
+    const wanted = new Set(keys);
+    for (const [k, c] of charts) {
+      if (!wanted.has(k)) {
+        observer.unobserve(c.card);
+        purge(c.el);
+        charts.delete(k);
+      }
+    }
+    const sections = groups.map((g) => {
+      const grid = h("div.chart-grid");
+      for (const k of g.keys) {
+        let c = charts.get(k);
+        if (!c) {
+          const el = h("div.chart");
+          const card = h("div.chart-card", { dataset: { key: k } }, h("div.chart-title", { title: k }, shortLabel(k, g.title)), el);
+          c = { card, el, dirty: true, visible: false, group: g.title, title: shortLabel(k, g.title) };
+          charts.set(k, c);
+          observer.observe(card);
+        }
+        c.group = g.title;
+        grid.append(c.card);
+      }
+      return h(`div.curve-group`, { dataset: { group: g.title } }, h("h3", g.title, h("span.muted", ` ${g.keys.length}`)), grid);
+    });
+    fill(curvesHost, ...sections);
+    renderStats();
+    drawSoon();
+  }
+
+  function renderStats() {
+    const keys = Object.keys(series);
+    const ret = returnKey(keys);
+    const lastOf = (k) => {
+      const s = series[k] || [];
+      for (let i = s.length - 1; i >= 0; i--) if (Number.isFinite(s[i])) return s[i];
+      return null;
+    };
+    const tile = (label, value, sub) => h("div.stat", h("div.stat-label", label), h("div.stat-value", value), sub ? h("div.stat-sub", sub) : null);
+    const tiles = [tile("Iteration", iterations.length ? fmtNumber(iterations[iterations.length - 1]) : "–", job ? `of ${job.iterations}` : null)];
+    if (ret) {
+      const vals = (series[ret] || []).filter(Number.isFinite);
+      tiles.push(tile(labelOf(ret), fmtNumber(lastOf(ret)), vals.length ? `best ${fmtNumber(Math.max(...vals))}` : null));
+    }
+    const sk = keys.find((k) => /^success_rate$/i.test(k)) || keys.find((k) => /success/i.test(k));
+    if (sk) tiles.push(tile("Success rate", lastOf(sk) === null ? "–" : `${(lastOf(sk) * 100).toFixed(0)}%`));
+    const lk = keys.find((k) => /^(lam|lambda)$/i.test(k));
+    if (lk) tiles.push(tile("λ", fmtNumber(lastOf(lk))));
+    const ek = keys.find((k) => /episode_length/i.test(k));
+    if (ek) tiles.push(tile("Episode length", fmtNumber(lastOf(ek))));
+    fill(stats, ...tiles);
+    toolbar.querySelector(".points-info").textContent = `${keys.length} series · ${iterations.length} points`;
+  }
+
+  const drawSoon = throttle(() => {
+    for (const [k, c] of charts) {
+      if (!c.dirty || !c.visible) continue;
+      c.dirty = false;
+      lineChart(c.el, {
+        x: iterations,
+        y: series[k] || [],
+        smoothing,
+        color: GROUP_COLORS[c.group] || "#ff7f0e",
+      }).catch((err) => {
+        c.el.textContent = err.message;
+      });
+    }
+  }, 500);
+
+  // ---- artifacts and config -------------------------------------------------------------------------
+  function renderArtifacts() {
+    if (!run) {
+      fill(artifactsHost, h("div.empty", "No run yet."));
+      return;
+    }
+    const arts = run.artifacts || [];
+    fill(artifactsHost, arts.length
+        ? h(
+            "table.table#artifacts",
+            h("thead", h("tr", h("th", "name"), h("th", "kind"), h("th.num", "size"), h("th", ""))),
+            h(
+              "tbody",
+              arts.map((a) =>
+                h(
+                  "tr",
+                  h("td.mono", a.name),
+                  h("td", h("span.kind", a.kind || "file")),
+                  h("td.num", fmtBytes(a.size)),
+                  h("td.actions", h("a.btn.btn-small.btn-ghost", { href: artifactUrl(run.id, a.name), download: a.name.split("/").pop() }, "Download")),
+                ),
+              ),
+            ),
+          )
+        : h("div.empty", "No artifacts yet: checkpoints and exports appear here when the worker hands them over."),
+    );
+    fill(configHost, run.config
+        ? h("details.card.config", h("summary", "Resolved config"), h("pre.mono", JSON.stringify(run.config, null, 2)))
+        : "",
+    );
+  }
+
+  async function loadRun() {
+    const id = run?.id || job?.run_id;
+    if (!id) return;
+    const first = !run;
+    try {
+      run = await get(`/api/runs/${id}`);
+    } catch {
+      return;
+    }
+    renderHead();
+    renderArtifacts();
+    if (first) loadMetrics();
+  }
+
+  // ---- live -----------------------------------------------------------------------------------------
+  const offJob = on("job", (j) => {
+    if (job && j.id === job.id) setJob(j);
+  });
+  const offMetrics = on("metrics", (ev) => {
+    if (!run || ev.run_id !== run.id) return;
+    if (appendPoint(ev.iteration, ev.metrics || {})) {
+      renderStats();
+      drawSoon();
+    }
+  });
+  let liveState = "connecting";
+  const offStatus = on("status", (s) => (liveState = s));
+  const offReconnect = on("reconnect", () => {
+    if (job) get(`/api/jobs/${job.id}`).then(setJob).catch(() => {});
+    loadMetrics();
+  });
+  // Without the event stream (a proxy that buffers it), fall back to polling while the job is active.
+  const poll = setInterval(() => {
+    if (liveState === "live" || !job || !ACTIVE_STATES.has(job.state)) return;
+    get(`/api/jobs/${job.id}`).then(setJob).catch(() => {});
+    loadMetrics();
+  }, 5000);
+
+  renderHead();
+  renderArtifacts();
+  layoutCharts();
+  await loadMetrics();
+
+  return () => {
+    offJob();
+    offMetrics();
+    offStatus();
+    offReconnect();
+    clearInterval(poll);
+    observer.disconnect();
+    for (const c of charts.values()) purge(c.el);
+  };
+}
