@@ -1,0 +1,161 @@
+"""Train a policy and write a run directory (config.json, metrics.jsonl, checkpoints/, status.json, eval.json).
+
+Examples:
+  mhit train --motion backflip --method srb --iterations 300 --seed 0 --envs 100 --out runs/bf0
+  mhit train --resume runs/bf0                      # continue after SIGTERM / a crash, same lambda sequence
+  mhit train --resume runs/bf0 --iterations 600     # ... and extend the run
+  mhit train --motion trot --out runs/t --set ppo.learning_rate=3e-4 --set policy.actor_hidden_dims=[128,128]
+
+On SIGTERM the current iteration finishes, a checkpoint is written, status.json says `cancelled`, and the exit
+code is 143.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from jobs.cli import UsageError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--motion", help="motion to learn (trot, backflip, sideflip, yawspin, wall_jump, ...)"
+    )
+    parser.add_argument("--method", help="srb (default), mhit, dt, it or vanilla")
+    parser.add_argument("--iterations", type=int, help="total PPO iterations of the run")
+    parser.add_argument("--seed", type=int, help="random seed (default 0)")
+    parser.add_argument("--envs", type=int, help="parallel environments (default 100, the paper's)")
+    parser.add_argument("--out", help="run directory to create")
+    parser.add_argument("--resume", metavar="DIR", help="continue the run in DIR from checkpoints/latest.pt")
+    parser.add_argument(
+        "--from", dest="init_from", metavar="CHECKPOINT", help="start from this checkpoint's policy"
+    )
+    parser.add_argument(
+        "--config", metavar="FILE", help="a JSON TrainConfig to start from (flags override it)"
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. ppo.learning_rate=3e-4 or env.<setting>=<value> (repeatable)",
+    )
+    parser.add_argument(
+        "--threads", type=int, help="torch threads (default: $MHIT_TORCH_THREADS or all cores)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    parser.add_argument("--no-eval", action="store_true", help="skip the final evaluation (eval.json)")
+
+
+def _positive(name: str, value: int | None) -> None:
+    if value is not None and value <= 0:
+        raise UsageError(f"{name} must be a positive integer, got {value}")
+
+
+def resolve_config(args: argparse.Namespace):
+    """The run's TrainConfig from flags (and, on --resume, the run's own config.json); UsageError on bad input."""
+    from mhit_core.names import METHODS, MOTIONS
+    from mhit_core.training.config import ConfigError, TrainConfig, apply_overrides
+
+    _positive("--iterations", args.iterations)
+    _positive("--envs", args.envs)
+    _positive("--threads", args.threads)
+    if args.seed is not None and args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.motion is not None and args.motion not in MOTIONS:
+        raise UsageError(f"unknown motion {args.motion!r} (choose from {', '.join(MOTIONS)})")
+    if args.method is not None and args.method not in METHODS:
+        raise UsageError(f"unknown method {args.method!r} (choose from {', '.join(METHODS)})")
+
+    try:
+        if args.resume:
+            run = Path(args.resume)
+            if args.out and Path(args.out).resolve() != run.resolve():
+                raise UsageError("--out and --resume name different directories; --resume DIR continues DIR")
+            if not (run / "config.json").is_file():
+                raise UsageError(f"--resume {run}: no config.json there (not a run directory)")
+            cfg = TrainConfig.load(run / "config.json")
+            for flag, field, value in (
+                ("--motion", "motion", args.motion),
+                ("--method", "method", args.method),
+                ("--seed", "seed", args.seed),
+                ("--envs", "num_envs", args.envs),
+            ):
+                if value is not None and value != getattr(cfg, field):
+                    raise UsageError(f"{flag} {value} differs from the run's {field} {getattr(cfg, field)!r}")
+            if args.overrides or args.init_from or args.config:
+                raise UsageError(
+                    "--set/--from/--config cannot change a run on --resume (only --iterations, --threads)"
+                )
+            changes: dict = {}
+        else:
+            if not args.out:
+                raise UsageError("--out DIR is required (or --resume DIR)")
+            if args.config:
+                try:
+                    cfg = TrainConfig.load(args.config)
+                except (OSError, json.JSONDecodeError) as exc:
+                    raise UsageError(f"--config {args.config}: {exc}") from None
+            else:
+                cfg = TrainConfig()
+                if args.motion is None:
+                    raise UsageError("--motion is required")
+            changes = {}
+            for field, value in (
+                ("motion", args.motion),
+                ("method", args.method),
+                ("seed", args.seed),
+                ("num_envs", args.envs),
+                ("init_checkpoint", args.init_from),
+            ):
+                if value is not None:
+                    changes[field] = value
+        if args.iterations is not None:
+            changes["iterations"] = args.iterations
+        if args.threads is not None:
+            changes["threads"] = args.threads
+        cfg = apply_overrides(cfg, changes)
+        cfg = apply_overrides(cfg, args.overrides)
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    if not args.resume and cfg.init_checkpoint and not Path(cfg.init_checkpoint).exists():
+        raise UsageError(f"--from {cfg.init_checkpoint}: no such checkpoint")
+    return cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl imports GitPython
+    from mhit_core.training.checkpoints import RunDir
+    from mhit_core.training.config import ConfigError
+    from mhit_core.training.methods import MethodNotImplemented, get_method
+
+    cfg = resolve_config(args)
+    try:
+        get_method(cfg.method)
+    except MethodNotImplemented as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.resume or args.out)
+    if not args.resume and RunDir(out).holds_run():
+        raise UsageError(
+            f"--out {out} already holds a run; continue it with --resume {out} or choose another"
+        )
+
+    from mhit_core.training.runner import Trainer, TrainingError
+
+    trainer = Trainer(
+        cfg, out, resume=bool(args.resume), progress=not args.no_progress, evaluate=not args.no_eval
+    )
+    try:
+        return trainer.run()
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    except TrainingError as exc:
+        import sys
+
+        sys.stderr.write(f"mhit train: error: {exc}\n")
+        return 1

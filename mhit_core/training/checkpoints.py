@@ -1,0 +1,172 @@
+"""Checkpoints and the run directory (docs/architecture.md, "Run directory").
+
+A checkpoint holds everything a resumed run needs to continue as if it had never stopped: actor and critic
+(their observation normalisers live inside their state dicts), the optimizer (with the adaptive learning rate),
+the index of the next iteration, lambda and the schedule position, and the RNG states. It also carries the
+resolved config, so `mhit eval CHECKPOINT` needs nothing else. rsl-rl-lib's own `iter` key is kept (the last
+*completed* iteration) so that `OnPolicyRunner.load` still reads our files; we never resume from it, which is
+how the library's "resume repeats the last index" quirk is avoided: we resume at `next_iteration`.
+
+Files are written to a temporary name and renamed, so a SIGKILL mid-write never leaves a torn `latest.pt`,
+`status.json` or `eval.json` behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FORMAT = "mhit-checkpoint/1"
+ZOO_FORMAT = "mhit-zoo/1"
+
+
+def rng_state() -> dict[str, Any]:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load one of our checkpoints (a run's `model_*.pt` / `latest.pt` or a zoo policy)."""
+    path = Path(path)
+    if path.is_dir():
+        for cand in (path / "checkpoints" / "latest.pt", path / "policy.pt", path / "latest.pt"):
+            if cand.is_file():
+                path = cand
+                break
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    if not isinstance(ckpt, dict) or "actor_state_dict" not in ckpt:
+        raise ValueError(f"{path} is not an mhit checkpoint (no actor_state_dict)")
+    return ckpt
+
+
+def export_policy(ckpt: dict[str, Any], dst: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """Write a small policy file for the zoo: weights and normalisers, no optimizer, no RNG."""
+    keep = {
+        "format": ZOO_FORMAT,
+        "actor_state_dict": ckpt["actor_state_dict"],
+        "critic_state_dict": ckpt["critic_state_dict"],
+        "config": ckpt["config"],
+        "iter": ckpt.get("iter", 0),
+        "next_iteration": ckpt.get("next_iteration", 0),
+        "lam": ckpt.get("lam"),
+        "obs_dims": ckpt.get("obs_dims"),
+        "num_actions": ckpt.get("num_actions"),
+        "infos": {**(ckpt.get("infos") or {}), **(extra or {})},
+    }
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_torch_save(keep, dst)
+    return dst
+
+
+class RunDir:
+    """Writer of the run-directory contract: config.json, metrics.jsonl, checkpoints/, status.json, eval.json."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.checkpoints = self.root / "checkpoints"
+        self.config = self.root / "config.json"
+        self.metrics = self.root / "metrics.jsonl"
+        self.status = self.root / "status.json"
+        self.eval = self.root / "eval.json"
+        self.latest = self.checkpoints / "latest.pt"
+
+    def holds_run(self) -> bool:
+        return self.metrics.exists() or self.checkpoints.exists() or self.config.exists()
+
+    def create(self) -> None:
+        self.checkpoints.mkdir(parents=True, exist_ok=True)
+
+    # -------------------------------------------------------------- status and eval
+    def write_status(self, state: str, iteration: int, iterations: int, message: str = "") -> None:
+        body = {"state": state, "iteration": iteration, "iterations": iterations, "message": message}
+        _atomic_write_text(self.status, json.dumps(body) + "\n")
+
+    def read_status(self) -> dict[str, Any] | None:
+        try:
+            return json.loads(self.status.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+
+    def write_eval(self, result: dict[str, Any]) -> None:
+        _atomic_write_text(self.eval, json.dumps(result, indent=2) + "\n")
+
+    # -------------------------------------------------------------- metrics
+    def append_metrics(self, iteration: int, metrics: dict[str, float], fh: Any = None) -> None:
+        line = json.dumps({"iteration": iteration, "time": time.time(), "metrics": metrics}) + "\n"
+        if fh is not None:
+            fh.write(line)
+            fh.flush()
+        else:
+            with self.metrics.open("a") as f:
+                f.write(line)
+
+    def read_metrics(self) -> list[dict[str, Any]]:
+        if not self.metrics.exists():
+            return []
+        out = []
+        for line in self.metrics.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                break  # a torn last line of a killed run
+        return out
+
+    def truncate_metrics(self, next_iteration: int) -> int:
+        """Keep only lines of iterations < next_iteration (and no torn line): what the checkpoint covers.
+
+        A run killed between two checkpoints has logged iterations the checkpoint does not hold; they will be
+        run again, so their old lines go, and metrics.jsonl never has a repeated or a missing iteration.
+        """
+        rows = [r for r in self.read_metrics() if r["iteration"] < next_iteration]
+        _atomic_write_text(self.metrics, "".join(json.dumps(r) + "\n" for r in rows))
+        return len(rows)
+
+    # -------------------------------------------------------------- checkpoints
+    def save_checkpoint(self, state: dict[str, Any], iteration: int) -> Path:
+        """`checkpoints/model_XXXXXX.pt` (XXXXXX = last completed iteration) and `checkpoints/latest.pt`."""
+        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        path = self.checkpoints / f"model_{iteration:06d}.pt"
+        _atomic_torch_save(state, path)
+        tmp = self.latest.with_name("latest.pt.tmp")
+        shutil.copyfile(path, tmp)
+        os.replace(tmp, self.latest)
+        return path

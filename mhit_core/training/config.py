@@ -1,0 +1,330 @@
+"""Typed training configuration (paper Sec. III-B-4 and IV-A), JSON round-trip and `key=value` overrides.
+
+Importable without torch: the API validates a job's overrides with `apply_overrides` before anything is
+trained. Every choice the paper leaves open is a field here with its default documented in docs/training.md;
+the resolved config is written to every run's `config.json` and to every checkpoint, so a run can always be
+reproduced from its directory alone.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mhit_core.names import METHODS, METHODS_FROM_SRB, MOTIONS
+
+
+class ConfigError(ValueError):
+    """A config value or override key is invalid; the message names the field and is one line."""
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyper-parameters. The paper fixes only the 8 learning epochs; the rest are rsl-rl-lib 5.5 defaults."""
+
+    num_learning_epochs: int = 8  # paper Sec. III-B-4
+    num_mini_batches: int = 4
+    clip_param: float = 0.2
+    gamma: float = 0.99
+    lam: float = 0.95
+    value_loss_coef: float = 1.0
+    entropy_coef: float = 0.01
+    learning_rate: float = 1.0e-3
+    max_grad_norm: float = 1.0
+    optimizer: str = "adam"
+    use_clipped_value_loss: bool = True
+    schedule: str = "adaptive"  # KL-adaptive learning rate
+    desired_kl: float = 0.01
+    normalize_advantage_per_mini_batch: bool = False
+
+
+@dataclass
+class PolicyConfig:
+    """Actor and critic MLPs (the paper says only "MLP")."""
+
+    actor_hidden_dims: list[int] = field(default_factory=lambda: [256, 128, 64])
+    critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 128, 64])
+    activation: str = "elu"
+    obs_normalization: bool = True
+    init_std: float = 1.0
+    std_type: str = "scalar"
+
+
+@dataclass
+class ScheduleConfig:
+    """The lambda continuation schedule of Sec. IV-A (paper-notes item 1).
+
+    `segments` lists `[upper, increment]`: while lambda < upper it grows by increment. The default gives
+    59 + 40 + 80 = 179 increments from 0.01 to 1.0, spread evenly over `continuation_iterations` (about 5
+    iterations per value); after that lambda stays at `lam_end`.
+    """
+
+    lam_start: float = 0.01
+    lam_end: float = 1.0
+    continuation_iterations: int = 900
+    segments: list[list[float]] = field(default_factory=lambda: [[0.6, 0.01], [0.8, 0.005], [1.0, 0.0025]])
+
+
+@dataclass
+class TrainConfig:
+    """Everything that determines a training run."""
+
+    motion: str = "backflip"
+    method: str = "srb"
+    seed: int = 0
+    iterations: int = 500
+    num_envs: int = 100  # paper Sec. III-B-4
+    rollout_s: float = 4.0  # seconds of simulated time per environment per iteration (paper: 4 s)
+    checkpoint_every: int = 50  # iterations between checkpoints (one is always written at the end)
+    eval_episodes: int = 100  # episodes of the final evaluation written to eval.json
+    threads: int | None = None  # torch threads; None: $MHIT_TORCH_THREADS or all cores
+    device: str = "cpu"
+    init_checkpoint: str | None = None  # `--from`: an SRB checkpoint to start from (mhit, dt, it)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    # Keyword overrides passed to `mhit_core.env.make_env` (action scales, reward or scene settings ...).
+    # The environment validates these names itself, when it is built.
+    env: dict[str, Any] = field(default_factory=dict)
+    # Written by the trainer, informational: values derived when the run starts (steps per rollout, control
+    # period, the environment's resolved settings, the rsl-rl-lib train config). Ignored as input.
+    resolved: dict[str, Any] = field(default_factory=dict)
+
+    # ------------------------------------------------------------------ validation
+    def validate(self) -> TrainConfig:
+        """Raise ConfigError naming the first bad field; return self so calls chain."""
+        if self.motion not in MOTIONS:
+            raise ConfigError(f"motion: unknown motion {self.motion!r} (choose from {', '.join(MOTIONS)})")
+        if self.method not in METHODS:
+            raise ConfigError(f"method: unknown method {self.method!r} (choose from {', '.join(METHODS)})")
+        for name in ("iterations", "num_envs", "checkpoint_every", "eval_episodes"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name}: must be a positive integer, got {getattr(self, name)}")
+        if self.seed < 0:
+            raise ConfigError(f"seed: must be >= 0, got {self.seed}")
+        if not (self.rollout_s > 0 and math.isfinite(self.rollout_s)):
+            raise ConfigError(f"rollout_s: must be a positive number of seconds, got {self.rollout_s}")
+        if self.threads is not None and self.threads <= 0:
+            raise ConfigError(f"threads: must be a positive integer, got {self.threads}")
+        if self.method in METHODS_FROM_SRB and not self.init_checkpoint:
+            raise ConfigError(
+                f"init_checkpoint: method {self.method!r} starts from an SRB checkpoint (--from)"
+            )
+        p = self.ppo
+        for name in ("num_learning_epochs", "num_mini_batches"):
+            if getattr(p, name) <= 0:
+                raise ConfigError(f"ppo.{name}: must be a positive integer, got {getattr(p, name)}")
+        for name in ("clip_param", "learning_rate", "max_grad_norm", "desired_kl"):
+            if not getattr(p, name) > 0:
+                raise ConfigError(f"ppo.{name}: must be positive, got {getattr(p, name)}")
+        for name in ("gamma", "lam"):
+            if not 0.0 < getattr(p, name) <= 1.0:
+                raise ConfigError(f"ppo.{name}: must be in (0, 1], got {getattr(p, name)}")
+        if p.entropy_coef < 0 or p.value_loss_coef < 0:
+            raise ConfigError("ppo.entropy_coef / ppo.value_loss_coef: must be >= 0")
+        if p.optimizer not in ("adam", "adamw", "sgd", "rmsprop"):
+            raise ConfigError(f"ppo.optimizer: unknown optimizer {p.optimizer!r} (adam, adamw, sgd, rmsprop)")
+        if p.schedule not in ("adaptive", "fixed"):
+            raise ConfigError(f"ppo.schedule: must be 'adaptive' or 'fixed', got {p.schedule!r}")
+        q = self.policy
+        for name in ("actor_hidden_dims", "critic_hidden_dims"):
+            dims = getattr(q, name)
+            if not dims or any(d <= 0 for d in dims):
+                raise ConfigError(f"policy.{name}: must be a non-empty list of positive sizes, got {dims}")
+        if q.activation not in (
+            "elu",
+            "selu",
+            "relu",
+            "lrelu",
+            "tanh",
+            "sigmoid",
+            "identity",
+            "gelu",
+            "silu",
+        ):
+            raise ConfigError(f"policy.activation: unknown activation {q.activation!r}")
+        if not q.init_std > 0:
+            raise ConfigError(f"policy.init_std: must be positive, got {q.init_std}")
+        if q.std_type not in ("scalar", "log"):
+            raise ConfigError(f"policy.std_type: must be 'scalar' or 'log', got {q.std_type!r}")
+        self.schedule_validate()
+        return self
+
+    def schedule_validate(self) -> None:
+        s = self.schedule
+        if not 0.0 < s.lam_start <= s.lam_end <= 1.0:
+            raise ConfigError(f"schedule: need 0 < lam_start <= lam_end <= 1, got {s.lam_start}, {s.lam_end}")
+        if s.continuation_iterations <= 0:
+            raise ConfigError("schedule.continuation_iterations: must be a positive integer")
+        last = 0.0
+        for seg in s.segments:
+            if len(seg) != 2 or not seg[1] > 0 or seg[0] <= last:
+                raise ConfigError(
+                    f"schedule.segments: each entry is [upper, increment] with increasing upper and "
+                    f"positive increment, got {seg}"
+                )
+            last = seg[0]
+        if s.segments and s.segments[-1][0] < s.lam_end - 1e-12:
+            raise ConfigError("schedule.segments: the last upper bound must reach lam_end")
+
+    # ------------------------------------------------------------------ JSON
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self, indent: int | None = 2) -> str:
+        return json.dumps(self.to_dict(), indent=indent, sort_keys=False)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Build from a dict; unknown keys are rejected by name (a typo must never be silently ignored)."""
+        return _from_dict(cls, data, prefix="")
+
+    @classmethod
+    def from_json(cls, text: str) -> TrainConfig:
+        return cls.from_dict(json.loads(text))
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        return cls.from_json(Path(path).read_text())
+
+    def save(self, path: str | Path) -> None:
+        tmp = Path(f"{path}.tmp")
+        tmp.write_text(self.to_json() + "\n")
+        tmp.replace(path)
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, hint: Any, key: str) -> Any:
+    """Check (and gently coerce: int -> float) a JSON value against a field's type hint."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], key)
+    if hint is Any:
+        return value
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{key}: expected true or false, got {value!r}")
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    if origin is list:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        return [_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected an object, got {value!r}")
+        return dict(value)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected an object, got {value!r}")
+        return _from_dict(hint, value, prefix=f"{key}.")
+    return value
+
+
+def _from_dict(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    hints = _hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = [k for k in data if k not in names]
+    if unknown:
+        raise ConfigError(f"{prefix}{unknown[0]}: unknown config key (known: {', '.join(names)})")
+    kwargs = {k: _coerce(v, hints[k], f"{prefix}{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def parse_value(text: str) -> Any:
+    """`--set` values are JSON when they parse as JSON (numbers, true/false, null, lists), else strings."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> TrainConfig:
+    """Return a copy of cfg with dotted `key=value` overrides applied and validated.
+
+    `ppo.learning_rate=3e-4`, `policy.actor_hidden_dims=[128,128]`, `env.grf_scale=40`. Keys below `env.`
+    are free-form keyword overrides for the environment (it validates them when it is built); every other
+    key must name a config field, or ConfigError names it.
+    """
+    items = overrides.items() if isinstance(overrides, dict) else [_split(o) for o in overrides]
+    data = copy.deepcopy(cfg.to_dict())
+    for key, raw in items:
+        value = parse_value(raw) if isinstance(raw, str) and not isinstance(overrides, dict) else raw
+        parts = key.split(".")
+        node: Any = data
+        cls: Any = TrainConfig
+        for depth, part in enumerate(parts[:-1]):
+            if cls is None:  # inside a free-form dict (env.*)
+                node = node.setdefault(part, {})
+                continue
+            if not isinstance(node, dict) or part not in node:
+                raise ConfigError(f"{'.'.join(parts[: depth + 1])}: unknown config key")
+            hint = _hints(cls)[part]
+            node = node[part]
+            cls = hint if dataclasses.is_dataclass(hint) else None
+            if cls is None and not isinstance(node, dict):
+                raise ConfigError(f"{'.'.join(parts[: depth + 1])}: is not a section (cannot set {key})")
+        leaf = parts[-1]
+        if cls is not None and leaf not in _hints(cls):
+            known = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise ConfigError(f"{key}: unknown config key (known here: {known})")
+        if cls is not None and dataclasses.is_dataclass(_hints(cls)[leaf]) and not isinstance(value, dict):
+            raise ConfigError(f"{key}: is a section; set one of its fields")
+        node[leaf] = value
+    return TrainConfig.from_dict(data).validate()
+
+
+def _split(item: str) -> tuple[str, str]:
+    if "=" not in item:
+        raise ConfigError(f"override {item!r}: expected key=value")
+    key, value = item.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError(f"override {item!r}: empty key")
+    return key, value.strip()
+
+
+def override_keys() -> list[str]:
+    """Every settable dotted key (for help texts and the API's form)."""
+    out: list[str] = []
+
+    def walk(cls: type, prefix: str) -> None:
+        for f in dataclasses.fields(cls):
+            hint = _hints(cls)[f.name]
+            if dataclasses.is_dataclass(hint):
+                walk(hint, f"{prefix}{f.name}.")
+            else:
+                out.append(f"{prefix}{f.name}" + (".*" if f.name == "env" else ""))
+
+    walk(TrainConfig, "")
+    return out

@@ -1,0 +1,78 @@
+"""Training methods as first-class names (paper Sec. V-B): what each one trains on and how it starts.
+
+Each method is a `MethodSpec`: the physics backend it trains on, whether it starts from an SRB checkpoint,
+how lambda evolves (none for the SRB, the Sec. IV-A schedule for MHIT, fixed at 1 for DT, IT and vanilla), and
+the rsl-rl-lib `class_name` hooks of its algorithm and models. The concurrent estimator of Sec. IV-C plugs in
+here as a PPO subclass (`algorithm_class`) plus an actor model subclass (`actor_class`); imitation (IT) as a
+different reward set selected by `env_overrides`. The runner never branches on a method's name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from mhit_core.names import METHODS
+
+
+class MethodNotImplemented(NotImplementedError):
+    """The method is named and planned but its training is not built yet (one-line message for the CLI)."""
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    name: str
+    backend: str  # "srb" | "fullbody": the `make_env` backend
+    from_srb: bool  # needs `--from` an SRB checkpoint
+    lam: str  # "none" | "schedule" | "one"
+    description: str
+    implemented: bool = True
+    algorithm_class: Any = "PPO"  # rsl-rl-lib class_name: short name, "pkg.mod:Class" or a class
+    actor_class: Any = "MLPModel"
+    critic_class: Any = "MLPModel"
+    env_overrides: dict[str, Any] = field(default_factory=dict)
+    load_critic: bool = True  # with --from: also load the critic (value function) of the checkpoint
+
+
+METHOD_SPECS: dict[str, MethodSpec] = {
+    "srb": MethodSpec("srb", "srb", False, "none", "PPO on the single-rigid-body model (Sec. III)"),
+    "mhit": MethodSpec(
+        "mhit",
+        "fullbody",
+        True,
+        "schedule",
+        "fine-tune the SRB policy along the lambda path, then at lambda = 1 (Sec. IV)",
+        implemented=False,
+    ),
+    "dt": MethodSpec(
+        "dt", "fullbody", True, "one", "fine-tune the SRB policy directly at lambda = 1", implemented=False
+    ),
+    "it": MethodSpec(
+        "it",
+        "fullbody",
+        True,
+        "one",
+        "DeepMimic imitation of a trajectory recorded from the SRB policy, from a random policy",
+        implemented=False,
+    ),
+    "vanilla": MethodSpec(
+        "vanilla",
+        "fullbody",
+        False,
+        "one",
+        "motion rewards at lambda = 1 from a random policy",
+        implemented=False,
+    ),
+}
+assert tuple(METHOD_SPECS) == METHODS
+
+
+def get_method(name: str) -> MethodSpec:
+    if name not in METHOD_SPECS:
+        raise KeyError(f"unknown method {name!r} (choose from {', '.join(METHOD_SPECS)})")
+    spec = METHOD_SPECS[name]
+    if not spec.implemented:
+        raise MethodNotImplemented(
+            f"method {name!r} is not implemented yet (needs the full-body transfer of issue 4); use --method srb"
+        )
+    return spec

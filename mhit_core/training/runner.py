@@ -1,0 +1,438 @@
+"""The training loop: a MotionEnv, rsl-rl-lib's PPO, and the run directory (paper Sec. III-B-4, IV-A).
+
+rsl-rl-lib's `OnPolicyRunner` builds the algorithm and models from its `class_name` config (so methods plug in
+their own PPO subclass or actor model without a fork), but its `learn()` is not used: its Logger prints to
+stdout, writes git diffs and only saves through `log_dir`, and its resume repeats the last index. One
+iteration here is the same explicit step order as `learn()` (rollout under inference mode, returns, update),
+followed by what a service needs between iterations:
+
+1. lambda (and through it the physics timestep) for the *next* iteration is applied to every environment,
+   keeping PPO's state, normalisers and optimizer (MHIT, Sec. IV-A);
+2. one `metrics.jsonl` line with exactly this iteration's statistics, and `status.json`;
+3. a checkpoint every `checkpoint_every` iterations, at the end, and on SIGTERM/SIGINT (then status
+   `cancelled` and exit code 143/130);
+4. at the end, the evaluation of the deterministic policy into `eval.json`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import io
+import math
+import os
+import signal
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from mhit_core.training.checkpoints import (
+    FORMAT,
+    RunDir,
+    load_checkpoint,
+    rng_state,
+    seed_everything,
+    set_rng_state,
+)
+from mhit_core.training.config import ConfigError, TrainConfig
+from mhit_core.training.methods import MethodSpec, get_method
+from mhit_core.training.schedule import LambdaSchedule, dt_for_lambda
+from mhit_core.training.vecenv import MotionVecEnv
+
+EXIT_CANCELLED = {signal.SIGTERM: 143, signal.SIGINT: 130}
+
+
+class TrainingError(RuntimeError):
+    """A run cannot start or continue (bad resume directory, incompatible checkpoint ...)."""
+
+
+def resolve_threads(threads: int | None) -> int:
+    """--threads, else $MHIT_TORCH_THREADS, else every core (a lone process); the worker passes each job its share."""
+    if threads is None:
+        env = os.environ.get("MHIT_TORCH_THREADS")
+        threads = int(env) if env else (os.cpu_count() or 1)
+    return max(1, int(threads))
+
+
+def build_env(
+    cfg: TrainConfig, spec: MethodSpec, num_envs: int | None = None, seed: int | None = None
+) -> Any:
+    """The MotionEnv of a run: its motion on its method's backend, with the run's env overrides."""
+    from mhit_core.env import make_env
+
+    kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
+    params = inspect.signature(make_env).parameters
+    takes_kwargs = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    if "seed" in params and "seed" not in kwargs:
+        kwargs["seed"] = cfg.seed if seed is None else seed
+    if not takes_kwargs:
+        unknown = [k for k in kwargs if k not in params]
+        if unknown:
+            raise TrainingError(f"env.{unknown[0]}: unknown environment setting")
+    try:
+        return make_env(
+            cfg.motion, backend=spec.backend, num_envs=num_envs or cfg.num_envs, device=cfg.device, **kwargs
+        )
+    except TypeError as exc:  # an unknown keyword: name it as a config error, not a traceback
+        if "argument" in str(exc):
+            raise ConfigError(f"env: {exc}") from None
+        raise
+
+
+def apply_lambda(env: Any, lam: float | None) -> None:
+    """Set lambda (and with it the physics timestep) in every environment, between iterations."""
+    if lam is None:
+        return
+    for name in ("set_lambda", "set_lam"):
+        fn = getattr(env, name, None) or getattr(getattr(env, "backend", None), name, None)
+        if callable(fn):
+            fn(lam)
+            return
+    raise TrainingError(f"the {type(env).__name__} has no set_lambda(); cannot train at lambda = {lam}")
+
+
+def rsl_train_cfg(cfg: TrainConfig, spec: MethodSpec, num_steps_per_env: int) -> dict[str, Any]:
+    """The rsl-rl-lib 5.5 train config of a run (actor needs `distribution_cfg`; obs sets actor/critic)."""
+    p, q = cfg.ppo, cfg.policy
+    return {
+        "num_steps_per_env": num_steps_per_env,
+        "save_interval": cfg.checkpoint_every,
+        "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+        "check_for_nan": True,
+        "actor": {
+            "class_name": spec.actor_class,
+            "hidden_dims": list(q.actor_hidden_dims),
+            "activation": q.activation,
+            "obs_normalization": q.obs_normalization,
+            "distribution_cfg": {
+                "class_name": "GaussianDistribution",
+                "init_std": q.init_std,
+                "std_type": q.std_type,
+            },
+        },
+        "critic": {
+            "class_name": spec.critic_class,
+            "hidden_dims": list(q.critic_hidden_dims),
+            "activation": q.activation,
+            "obs_normalization": q.obs_normalization,
+        },
+        "algorithm": {
+            "class_name": spec.algorithm_class,
+            "num_learning_epochs": p.num_learning_epochs,
+            "num_mini_batches": p.num_mini_batches,
+            "clip_param": p.clip_param,
+            "gamma": p.gamma,
+            "lam": p.lam,
+            "value_loss_coef": p.value_loss_coef,
+            "entropy_coef": p.entropy_coef,
+            "learning_rate": p.learning_rate,
+            "max_grad_norm": p.max_grad_norm,
+            "optimizer": p.optimizer,
+            "use_clipped_value_loss": p.use_clipped_value_loss,
+            "schedule": p.schedule,
+            "desired_kl": p.desired_kl,
+            "normalize_advantage_per_mini_batch": p.normalize_advantage_per_mini_batch,
+        },
+    }
+
+
+def _jsonable(cfg: dict[str, Any]) -> dict[str, Any]:
+    """A train config with class objects replaced by their names (for config.json)."""
+
+    def conv(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [conv(x) for x in v]
+        if isinstance(v, type):
+            return f"{v.__module__}:{v.__qualname__}"
+        return v
+
+    return conv(cfg)
+
+
+def env_settings(env: Any) -> dict[str, Any]:
+    """The environment's own resolved settings, if it exposes them as a dict or a dataclass."""
+    import dataclasses
+
+    for name in ("config_dict", "to_dict"):
+        fn = getattr(env, name, None)
+        if callable(fn):
+            with contextlib.suppress(Exception):
+                return fn()
+    c = getattr(env, "cfg", None)
+    if dataclasses.is_dataclass(c):
+        with contextlib.suppress(Exception):
+            return dataclasses.asdict(c)
+    return {}
+
+
+class Trainer:
+    """One run: `Trainer(cfg, out).run()` -> exit code (0, 143 cancelled by SIGTERM, 130 by SIGINT)."""
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        out: str | Path,
+        *,
+        resume: bool = False,
+        progress: bool = True,
+        evaluate: bool = True,
+    ) -> None:
+        self.cfg = cfg
+        self.run_dir = RunDir(out)
+        self.resume = resume
+        self.progress = progress
+        self.evaluate_at_end = evaluate
+        self.spec = get_method(cfg.method)
+        self.schedule = LambdaSchedule(cfg.schedule)
+        self._signal: int | None = None
+        self.start_iteration = 0
+        self.lam: float | None = None
+
+    # ------------------------------------------------------------------ set-up
+    def _setup(self) -> None:
+        cfg = self.cfg
+        torch.set_num_threads(resolve_threads(cfg.threads))
+        seed_everything(cfg.seed)
+        self.env = build_env(cfg, self.spec)
+        self.venv = MotionVecEnv(self.env, cfg={"motion": cfg.motion, "method": cfg.method})
+        self.num_steps = max(1, round(cfg.rollout_s / self.venv.control_dt))
+        self.train_cfg = rsl_train_cfg(cfg, self.spec, self.num_steps)
+        from rsl_rl.runners import OnPolicyRunner
+
+        # rsl-rl prints the models on construction; keep stdout for what the user asked for.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.runner = OnPolicyRunner(self.venv, self.train_cfg, log_dir=None, device=cfg.device)
+        self.alg = self.runner.alg
+        obs = self.venv.get_observations()
+        self.obs_dims = {k: int(obs[k].shape[-1]) for k in obs.keys()}  # noqa: SIM118 - a TensorDict iterates its batch
+        cfg.resolved = {
+            "num_steps_per_env": self.num_steps,
+            "control_dt": self.venv.control_dt,
+            "max_episode_length": self.venv.max_episode_length,
+            "samples_per_iteration": self.num_steps * self.venv.num_envs,
+            "obs_dims": self.obs_dims,
+            "num_actions": self.venv.num_actions,
+            "threads": torch.get_num_threads(),
+            "backend": self.spec.backend,
+            "env": env_settings(self.env),
+            "rsl_rl": _jsonable(self.train_cfg),
+        }
+
+    def _init_from(self, path: str) -> None:
+        """`--from`: start from another run's policy (weights and normalisers; fresh optimizer, iteration 0)."""
+        ckpt = load_checkpoint(path, map_location=self.cfg.device)
+        try:
+            self.alg.get_policy().load_state_dict(ckpt["actor_state_dict"])
+            if self.spec.load_critic and "critic_state_dict" in ckpt:
+                self.alg.critic.load_state_dict(ckpt["critic_state_dict"])
+        except RuntimeError as exc:
+            raise TrainingError(f"--from {path}: its networks do not fit this run ({exc})") from None
+
+    def _restore(self) -> None:
+        """`--resume`: state of the last checkpoint; metrics lines past it are dropped (they will be rerun)."""
+        if not self.run_dir.latest.is_file():
+            self.start_iteration = 0
+            self.run_dir.truncate_metrics(0)
+            return
+        ckpt = load_checkpoint(self.run_dir.latest, map_location=self.cfg.device)
+        self.alg.load(ckpt, None, strict=True)
+        self.start_iteration = int(ckpt["next_iteration"])
+        if "rng" in ckpt:
+            set_rng_state(ckpt["rng"])
+        env_state = ckpt.get("env_state")
+        if env_state is not None and callable(getattr(self.env, "load_state_dict", None)):
+            self.env.load_state_dict(env_state)
+        self.run_dir.truncate_metrics(self.start_iteration)
+
+    def checkpoint_state(self, next_iteration: int) -> dict[str, Any]:
+        state = self.alg.save()
+        env_state = None
+        if callable(getattr(self.env, "state_dict", None)):
+            with contextlib.suppress(Exception):
+                env_state = self.env.state_dict()
+        state.update(
+            {
+                "format": FORMAT,
+                "iter": next_iteration - 1,  # rsl-rl-lib's meaning: the last completed iteration
+                "next_iteration": next_iteration,
+                "learning_rate": self.alg.learning_rate,
+                "lam": self.lam,
+                "schedule_index": self.schedule.index(next_iteration)
+                if self.spec.lam == "schedule"
+                else None,
+                "config": self.cfg.to_dict(),
+                "obs_dims": self.obs_dims,
+                "num_actions": self.venv.num_actions,
+                "rng": rng_state(),
+                "env_state": env_state,
+                "infos": {"motion": self.cfg.motion, "method": self.cfg.method, "time": time.time()},
+            }
+        )
+        return state
+
+    def _save(self, next_iteration: int) -> Path:
+        return self.run_dir.save_checkpoint(self.checkpoint_state(next_iteration), next_iteration - 1)
+
+    # ------------------------------------------------------------------ signals
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        self._signal = signum
+
+    @contextlib.contextmanager
+    def _signals(self):
+        old = {s: signal.signal(s, self._on_signal) for s in EXIT_CANCELLED}
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    # ------------------------------------------------------------------ one iteration
+    def set_lambda_for(self, iteration: int) -> None:
+        if self.spec.lam == "none":
+            lam = None
+        elif self.spec.lam == "schedule":
+            lam = self.schedule.lam(iteration)
+        else:
+            lam = self.cfg.schedule.lam_end
+        if lam != self.lam:
+            apply_lambda(self.env, lam)
+            self.lam = lam
+            self.dt = dt_for_lambda(lam, self.cfg.env.get("timestep"))
+
+    def iteration(self, it: int) -> dict[str, float]:
+        alg, venv = self.alg, self.venv
+        self.set_lambda_for(it)
+        t0 = time.perf_counter()
+        obs = venv.get_observations()
+        with torch.inference_mode():
+            for _ in range(self.num_steps):
+                actions = alg.act(obs)
+                obs, rewards, dones, extras = venv.step(actions)
+                alg.process_env_step(obs, rewards, dones, extras)
+            alg.compute_returns(obs)
+        t1 = time.perf_counter()
+        losses = alg.update()
+        t2 = time.perf_counter()
+        return self._metrics(losses, t1 - t0, t2 - t1)
+
+    def _metrics(self, losses: dict[str, float], collect_s: float, learn_s: float) -> dict[str, float]:
+        st = self.venv.pop_stats()
+        m: dict[str, float] = {}
+        if st.returns:
+            m["return"] = sum(st.returns) / len(st.returns)
+            m["episode_length"] = sum(st.lengths) / len(st.lengths)
+        if st.successes:
+            m["success_rate"] = sum(st.successes) / len(st.successes)
+        m["episodes"] = float(len(st.returns))
+        for name, total in sorted(st.term_sums.items()):
+            m[f"reward/{name}"] = total / max(st.steps, 1)
+        m["nonfinite_resets"] = float(st.nonfinite)
+        if self.lam is not None:
+            m["lam"] = float(self.lam)
+        if getattr(self, "dt", None) is not None:
+            m["dt"] = float(self.dt)
+        for k, v in losses.items():
+            if v is not None:
+                m[f"loss/{k}"] = float(v)
+        m["policy/learning_rate"] = float(self.alg.learning_rate)
+        with contextlib.suppress(Exception):
+            m["policy/action_std"] = float(self.alg.get_policy().output_std.detach().mean())
+        samples = self.num_steps * self.venv.num_envs
+        m["perf/samples_per_s"] = samples / max(collect_s + learn_s, 1e-9)
+        m["perf/collect_s"] = collect_s
+        m["perf/learn_s"] = learn_s
+        return {k: v for k, v in m.items() if math.isfinite(v)}
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> int:
+        rd, cfg = self.run_dir, self.cfg
+        rd.create()
+        it = 0
+        with self._signals():
+            try:
+                rd.write_status("running", 0, cfg.iterations, "starting")
+                self._setup()
+                if self.resume:
+                    self._restore()
+                elif cfg.init_checkpoint:
+                    self._init_from(cfg.init_checkpoint)
+                cfg.save(rd.config)
+                it = self.start_iteration
+                code = self._loop()
+                if code:
+                    return code
+                it = cfg.iterations
+                if self.evaluate_at_end:
+                    rd.write_status("running", it, cfg.iterations, "evaluating")
+                    from mhit_core.evaluation.evaluate import evaluate_policy
+
+                    result = evaluate_policy(
+                        self.alg.get_policy(), cfg, episodes=cfg.eval_episodes, seed=cfg.seed + 1_000_003
+                    )
+                    result["iteration"] = it
+                    rd.write_eval(result)
+                rd.write_status("succeeded", it, cfg.iterations, "done")
+                return 0
+            except BaseException as exc:
+                status = rd.read_status() or {}
+                done = int(status.get("iteration", it))
+                msg = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
+                rd.write_status("failed", done, cfg.iterations, msg)
+                if not isinstance(exc, TrainingError | KeyboardInterrupt):
+                    traceback.print_exc(file=sys.stderr)
+                raise
+
+    def _loop(self) -> int:
+        rd, cfg = self.run_dir, self.cfg
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(
+                total=cfg.iterations,
+                initial=self.start_iteration,
+                file=sys.stderr,
+                unit="it",
+                dynamic_ncols=True,
+                mininterval=0.5,
+                desc=f"{cfg.method} {cfg.motion}",
+            )
+        self.alg.train_mode()
+        last_saved = self.start_iteration
+        try:
+            with rd.metrics.open("a") as fh:
+                for it in range(self.start_iteration, cfg.iterations):
+                    metrics = self.iteration(it)
+                    rd.append_metrics(it, metrics, fh)
+                    done = it + 1
+                    if done % cfg.checkpoint_every == 0 or done == cfg.iterations or self._signal is not None:
+                        self._save(done)
+                        last_saved = done
+                    if self._signal is not None:
+                        rd.write_status(
+                            "cancelled", done, cfg.iterations, f"stopped by signal {self._signal}"
+                        )
+                        return EXIT_CANCELLED.get(self._signal, 143)
+                    rd.write_status("running", done, cfg.iterations, "")
+                    if bar is not None:
+                        post = {}
+                        if "return" in metrics:
+                            post["return"] = f"{metrics['return']:.2f}"
+                        if "success_rate" in metrics:
+                            post["success"] = f"{metrics['success_rate']:.2f}"
+                        if "lam" in metrics:
+                            post["lam"] = f"{metrics['lam']:.4f}"
+                        bar.set_postfix(post, refresh=False)
+                        bar.update(1)
+            if self.start_iteration >= cfg.iterations and last_saved < cfg.iterations:
+                self._save(cfg.iterations)
+        finally:
+            if bar is not None:
+                bar.close()
+        return 0

@@ -1,0 +1,193 @@
+"""rsl-rl-lib 5.5 VecEnv adapter over a `MotionEnv` (paper Sec. III-B-4: the policy's inputs and actions).
+
+rsl-rl-lib wants TensorDict observations with `batch_size=[num_envs]`, `extras["time_outs"]` for value
+bootstrapping on timeouts, and scalars in `extras["log"]`. The adapter also keeps exact per-iteration episode
+statistics (returns, lengths, success of every episode that ended, the mean of every reward term, non-finite
+resets) that the runner pops once per iteration, so `metrics.jsonl` holds what happened in that iteration and
+not a rolling window spanning several.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+_TERM_KEYS = ("reward_terms", "rewards", "terms", "reward")
+
+
+@dataclass
+class IterationStats:
+    """What the environment saw between two `pop_stats` calls."""
+
+    returns: list[float] = field(default_factory=list)
+    lengths: list[float] = field(default_factory=list)
+    successes: list[float] = field(default_factory=list)
+    term_sums: dict[str, Any] = field(default_factory=dict)  # name -> sum over steps of the mean over envs
+    steps: int = 0
+    nonfinite: int = 0
+    timeouts: int = 0
+    extra_sums: dict[str, float] = field(default_factory=dict)
+
+
+def _as_obs_dict(obs: Any) -> dict[str, torch.Tensor]:
+    if isinstance(obs, TensorDict):
+        return {k: obs[k] for k in obs.keys()}  # noqa: SIM118 - a TensorDict iterates its batch
+    if isinstance(obs, dict):
+        return dict(obs)
+    if isinstance(obs, torch.Tensor):
+        return {"policy": obs}
+    raise TypeError(
+        f"MotionEnv returned observations of type {type(obs).__name__}; expected a dict of tensors"
+    )
+
+
+def reward_terms_of(info: dict) -> dict[str, torch.Tensor]:
+    """The per-term rewards in a MotionEnv info dict (key names tolerated: reward_terms, rewards, terms)."""
+    for key in _TERM_KEYS:
+        terms = info.get(key)
+        if isinstance(terms, dict):
+            return terms
+    return {}
+
+
+class MotionVecEnv(VecEnv):
+    """A MotionEnv seen by rsl-rl-lib. Resets happen inside the MotionEnv; this class only adapts and counts."""
+
+    def __init__(self, env: Any, cfg: dict | None = None) -> None:
+        self.env = env
+        self.num_envs = int(env.num_envs)
+        self.device = torch.device(getattr(env, "device", "cpu"))
+        self.num_actions = int(getattr(env, "num_actions", 12))
+        self.control_dt = float(getattr(env, "control_dt", None) or env.backend.control_dt)
+        mel = getattr(env, "max_episode_length", None)
+        if mel is None:
+            mel = round(float(env.motion.duration) / self.control_dt)
+        self.max_episode_length = int(mel)
+        self.cfg = cfg or {}
+        self._own_len = not isinstance(getattr(env, "episode_length_buf", None), torch.Tensor)
+        if self._own_len:
+            self._len_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self._ret = torch.zeros(self.num_envs, device=self.device)
+        self._elen = torch.zeros(self.num_envs, device=self.device)
+        self.stats = IterationStats()
+        self.recent_returns: deque[float] = deque(maxlen=100)
+        self.recent_success: deque[float] = deque(maxlen=100)
+        self.last_info: dict = {}
+        self._obs = self._first_observations()
+
+    # ------------------------------------------------------------------ VecEnv interface
+    @property
+    def episode_length_buf(self) -> torch.Tensor:  # type: ignore[override]
+        return self._len_buf if self._own_len else self.env.episode_length_buf
+
+    @episode_length_buf.setter
+    def episode_length_buf(self, value: torch.Tensor) -> None:
+        if self._own_len:
+            self._len_buf = value
+        else:
+            self.env.episode_length_buf[:] = value
+
+    @property
+    def unwrapped(self) -> Any:
+        return self.env
+
+    @property
+    def step_dt(self) -> float:
+        return self.control_dt
+
+    def get_observations(self) -> TensorDict:
+        return self._obs
+
+    def reset(self) -> TensorDict:
+        """Reset every environment (used by evaluation, not by training)."""
+        out = self.env.reset()
+        obs = out[0] if isinstance(out, tuple) else out
+        if obs is None:
+            obs = self._query_observations()
+        self._obs = self._wrap(obs)
+        self._ret.zero_()
+        self._elen.zero_()
+        if self._own_len:
+            self._len_buf.zero_()
+        return self._obs
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        obs, reward, done, info = self.env.step(actions)
+        reward = reward.to(self.device).float().reshape(self.num_envs)
+        done = done.to(self.device).bool().reshape(self.num_envs)
+        time_outs = info.get("time_outs")
+        time_outs = (
+            torch.zeros_like(done) if time_outs is None else time_outs.to(self.device).bool().reshape(-1)
+        )
+        self._obs = self._wrap(obs)
+        self.last_info = info
+        self._count(reward, done, time_outs, info)
+        extras = {"time_outs": time_outs, "log": self._step_log(info)}
+        return self._obs, reward, done.long(), extras
+
+    # ------------------------------------------------------------------ statistics
+    def pop_stats(self) -> IterationStats:
+        out, self.stats = self.stats, IterationStats()
+        out.term_sums = {k: float(v) for k, v in out.term_sums.items()}
+        return out
+
+    def _count(self, reward: torch.Tensor, done: torch.Tensor, time_outs: torch.Tensor, info: dict) -> None:
+        s = self.stats
+        self._ret += reward
+        self._elen += 1
+        if self._own_len:
+            self._len_buf += 1
+        s.steps += 1
+        for name, value in reward_terms_of(info).items():
+            s.term_sums[name] = s.term_sums.get(name, 0.0) + value.detach().float().mean()
+        nonfinite = info.get("nonfinite")
+        if isinstance(nonfinite, torch.Tensor):
+            s.nonfinite += int(nonfinite.sum())
+        s.timeouts += int(time_outs.sum())
+        if bool(done.any()):
+            ids = done.nonzero(as_tuple=False).flatten()
+            rets = self._ret[ids].tolist()
+            s.returns += rets
+            s.lengths += self._elen[ids].tolist()
+            self.recent_returns.extend(rets)
+            success = info.get("success")
+            if isinstance(success, torch.Tensor):
+                succ = success.reshape(-1)[ids].float().tolist()
+                s.successes += succ
+                self.recent_success.extend(succ)
+            self._ret[ids] = 0.0
+            self._elen[ids] = 0.0
+            if self._own_len:
+                self._len_buf[ids] = 0
+
+    def _step_log(self, info: dict) -> dict[str, torch.Tensor]:
+        log = {f"reward/{k}": v.float().mean() for k, v in reward_terms_of(info).items()}
+        return log
+
+    # ------------------------------------------------------------------ helpers
+    def _wrap(self, obs: Any) -> TensorDict:
+        groups = _as_obs_dict(obs)
+        if "critic" not in groups:
+            groups["critic"] = groups["policy"]
+        return TensorDict(
+            {k: v.to(self.device).float() for k, v in groups.items()}, batch_size=[self.num_envs]
+        )
+
+    def _query_observations(self) -> Any:
+        for name in ("get_observations", "observations", "observe", "compute_observations"):
+            fn = getattr(self.env, name, None)
+            if callable(fn):
+                return fn()
+        raise AttributeError("MotionEnv exposes no observation method (get_observations / observations)")
+
+    def _first_observations(self) -> TensorDict:
+        for name in ("get_observations", "observations", "observe", "compute_observations"):
+            fn = getattr(self.env, name, None)
+            if callable(fn):
+                return self._wrap(fn())
+        return self.reset()
