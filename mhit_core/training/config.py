@@ -281,6 +281,8 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> 
     for key, raw in items:
         value = parse_value(raw) if isinstance(raw, str) and not isinstance(overrides, dict) else raw
         parts = key.split(".")
+        if parts[0] == "resolved":
+            raise ConfigError(f"{key}: written by the trainer, cannot be set")
         node: Any = data
         cls: Any = TrainConfig
         for depth, part in enumerate(parts[:-1]):

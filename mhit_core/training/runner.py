@@ -346,6 +346,7 @@ class Trainer:
         samples = self.num_steps * self.venv.num_envs
         m["perf/samples_per_s"] = samples / max(collect_s + learn_s, 1e-9)
         m["perf/collect_s"] = collect_s
+        m["perf/env_s"] = st.env_s
         m["perf/learn_s"] = learn_s
         return {k: v for k, v in m.items() if math.isfinite(v)}
 

@@ -9,6 +9,7 @@ not a rolling window spanning several.
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -31,7 +32,7 @@ class IterationStats:
     steps: int = 0
     nonfinite: int = 0
     timeouts: int = 0
-    extra_sums: dict[str, float] = field(default_factory=dict)
+    env_s: float = 0.0  # wall time inside MotionEnv.step (the rest of a rollout is the policy and storage)
 
 
 def _as_obs_dict(obs: Any) -> dict[str, torch.Tensor]:
@@ -117,7 +118,9 @@ class MotionVecEnv(VecEnv):
         return self._obs
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        t0 = time.perf_counter()
         obs, reward, done, info = self.env.step(actions)
+        self.stats.env_s += time.perf_counter() - t0
         reward = reward.to(self.device).float().reshape(self.num_envs)
         done = done.to(self.device).bool().reshape(self.num_envs)
         time_outs = info.get("time_outs")
