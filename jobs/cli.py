@@ -76,4 +76,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # `python -m jobs.cli` runs this file as __main__; commands raise jobs.cli.UsageError, so dispatch through
+    # the imported module or their usage errors would escape as tracebacks instead of exit code 2.
+    from jobs.cli import main as _main
+
+    raise SystemExit(_main())
