@@ -92,20 +92,49 @@ def world_geoms_xml(cfg: SceneConfig) -> str:
     return "\n".join(lines)
 
 
-def scene_xml(cfg: SceneConfig | None = None) -> str:
-    """The full MJCF text of the robot in the configured scene."""
+def contact_sensors_xml(cfg: SceneConfig) -> str:
+    """Position-stage contact sensors: per foot (found, normal of the deepest contact, pointing foot -> surface),
+    then per environment geom the number of robot contacts with it (feet included).
+
+    Fixed-size sensordata is how a `mujoco.batch.Batch` exposes contacts (MjData.contact is not bindable), and a
+    position-stage sensor is current after `Batch.step(stage=mjSTAGE_VEL)` at no extra cost.
+    """
+    lines = ["  <sensor>"]
+    for leg, geom in zip(go1.LEGS, go1.FOOT_GEOMS, strict=True):
+        lines.append(
+            f'    <contact name="{leg}_foot_contact" geom1="{geom}" num="1" data="found normal" reduce="mindist"/>'
+        )
+    for name in environment_geom_names(cfg):
+        lines.append(
+            f'    <contact name="robot_{name}_contacts" subtree1="{go1.TRUNK_BODY}" geom2="{name}" data="found"/>'
+        )
+    lines.append("  </sensor>")
+    return "\n".join(lines) + "\n"
+
+
+def environment_geom_names(cfg: SceneConfig) -> tuple[str, ...]:
+    return {"flat": (FLOOR_GEOM,), "wall": (FLOOR_GEOM, WALL_GEOM)}.get(
+        cfg.kind, (FLOOR_GEOM, WALL_GEOM, PLATFORM_GEOM)
+    )
+
+
+def scene_xml(cfg: SceneConfig | None = None, sensors: bool = True) -> str:
+    """The full MJCF text of the robot in the configured scene, by default with the contact sensors."""
     cfg = cfg or SceneConfig()
     xml = go1.MJCF_PATH.read_text()
     xml = xml.replace('<option timestep="0.002"', f'<option timestep="{cfg.timestep:.12g}"', 1)
     if cfg.self_collision:
         xml = xml.replace('contype="1" conaffinity="0"', 'contype="1" conaffinity="1"', 1)
     light = '    <light name="sun" pos="0 0 3" dir="0 0 -1" directional="true"/>'
-    return xml.replace("<worldbody>\n", f"<worldbody>\n{light}\n{world_geoms_xml(cfg)}\n", 1)
+    xml = xml.replace("<worldbody>\n", f"<worldbody>\n{light}\n{world_geoms_xml(cfg)}\n", 1)
+    if sensors:
+        xml = xml.replace("  <keyframe>", contact_sensors_xml(cfg) + "  <keyframe>", 1)
+    return xml
 
 
-def build_model(cfg: SceneConfig | None = None) -> mujoco.MjModel:
+def build_model(cfg: SceneConfig | None = None, sensors: bool = True) -> mujoco.MjModel:
     """Compile the scene. The model's inertial parameters are the MJCF's own (lambda = 1)."""
-    return mujoco.MjModel.from_xml_string(scene_xml(cfg))
+    return mujoco.MjModel.from_xml_string(scene_xml(cfg, sensors))
 
 
 def environment_geom_ids(model: mujoco.MjModel) -> list[int]:

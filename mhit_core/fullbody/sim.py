@@ -1,0 +1,323 @@
+"""The batched full-body MuJoCo backend (paper Sec. IV): N Go1 copies at one lambda, stepped on a thread pool.
+
+One control period, in the order it runs:
+  1. read the contact sensors; project each stance GRF onto the friction cone of the surface its foot touches
+     (floor, wall or platform normal; the floor normal for a foot touching nothing) and the GRF bound, with
+     `control.project_friction_cone`, the function the SRB backend uses;
+  2. for each of n(lambda) physics substeps: analytic leg kinematics from qpos -> tau = -J^T f (stance, in
+     contact), J^T [Kp (r_hat - r) - Kd s] (swing; and stance-not-in-contact per `ControlConfig`), plus the legs'
+     own gravity/Coriolis torques if `gravity_compensation`, clip to the motor limits, write ctrl, `Batch.step(stage=mjSTAGE_VEL)` (the contact sensors are then current for the next
+     substep at no extra cost in a persistent batch);
+  3. non-finite guard: a copy with a non-finite or runaway state, or one MuJoCo reset itself (its time went
+     back), is reset to its last initial state, flagged in `BodyState.nonfinite` and counted; never raises.
+
+lambda and dt change between steps for all copies at once (`set_lambda`), without rebuilding anything: Eq. 2 is
+written into the batch's per-simulation model fields and `set_const` follows, with the states kept.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+from mujoco import batch as mjbatch
+
+from mhit_core import homotopy
+from mhit_core.control import (
+    ControlConfig,
+    clip_torques,
+    cross,
+    leg_kinematics,
+    leg_torques,
+    project_friction_cone,
+    quat_to_rot,
+)
+from mhit_core.robot import go1
+from mhit_core.robot.scenes import SceneConfig, build_model, environment_geom_names
+from mhit_core.state import BodyInit, BodyState, LegCommand
+from mhit_core.timestep import TimestepConfig, substeps
+
+_FLOOR_NORMAL = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class FullBodyConfig:
+    """Everything that defines a full-body environment batch (JSON-serialisable; docs/physics.md).
+
+    threads: MuJoCo worker threads; 0 means all cores of this machine (os.cpu_count()).
+    adaptive_dt: use the dt(lambda) rule of `timestep`; False keeps the nominal step at every lambda.
+    max_qvel: a copy whose joint or base speed exceeds this (rad/s or m/s) counts as blown up.
+    """
+
+    num_envs: int = 64
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    lam: float = 1.0
+    timestep: TimestepConfig = field(default_factory=TimestepConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    homotopy: homotopy.HomotopyConfig = field(default_factory=homotopy.HomotopyConfig)
+    adaptive_dt: bool = True
+    threads: int = 0
+    max_qvel: float = 1.0e3
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        homotopy.check_lam(self.lam)
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got {self.threads}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> FullBodyConfig:
+        d = dict(d)
+        nested = {
+            "scene": SceneConfig,
+            "timestep": TimestepConfig,
+            "control": ControlConfig,
+            "homotopy": homotopy.HomotopyConfig,
+        }
+        for key, typ in nested.items():
+            if isinstance(d.get(key), dict):
+                d[key] = typ(**d[key])
+        return cls(**d)
+
+
+def rot_to_quat(rot: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations -> (n, 4) unit quaternions (w, x, y, z)."""
+    out = np.empty((rot.shape[0], 4))
+    for i in range(rot.shape[0]):  # reset path only, not the hot loop
+        mujoco.mju_mat2Quat(out[i], np.ascontiguousarray(rot[i]).reshape(-1))
+    return out
+
+
+class FullBodySim:
+    """`mhit_core.state.Backend` over `mujoco.batch.Batch` (persistent, one MjData per copy)."""
+
+    def __init__(self, cfg: FullBodyConfig | None = None) -> None:
+        self.cfg = cfg = cfg or FullBodyConfig()
+        self.num_envs = n = cfg.num_envs
+        self.device = torch.device(cfg.device)
+        self.control_dt = cfg.timestep.control_dt
+        self.threads = cfg.threads or os.cpu_count() or 1
+        self.model = build_model(cfg.scene)
+        self._full = homotopy.full_params(self.model)
+        self.batch = mjbatch.Batch(self.model, n, nthread=self.threads, persistent=True)
+        self._qpos = self.batch.bind("qpos")
+        self._qvel = self.batch.bind("qvel")
+        self._ctrl = self.batch.bind("ctrl")
+        self._time = self.batch.bind("time")
+        self._sens = self.batch.bind("sensordata")
+        self._bias = self.batch.bind("qfrc_bias")
+        # sensordata layout (scenes.contact_sensors_xml): 4 x (found, normal xyz), then one count per env geom
+        self._n_env_geoms = len(environment_geom_names(cfg.scene))
+        self._home_key = self.model.key(go1.HOME_KEY).id
+        self._stage_vel = int(mujoco.mjtStage.mjSTAGE_VEL)
+        self._tau = np.zeros((n, 12))
+        self._grf_applied = np.zeros((n, 4, 3))
+        self._nonfinite = np.zeros(n, dtype=bool)
+        self.nonfinite_total = 0
+        self.lam = cfg.lam
+        self.substeps = cfg.timestep.nominal_substeps
+        self.dt = cfg.timestep.nominal_dt
+        self._init = self._default_init(np.arange(n))
+        self.set_lambda(cfg.lam)
+        self._reset_np(np.arange(n), self._init)
+
+    # ----------------------------------------------------------------------------------------------- lambda
+    def set_lambda(self, lam: float) -> None:
+        """Change lambda (Eq. 2) and the physics step dt(lambda) for every copy; states are kept."""
+        lam = homotopy.check_lam(lam)
+        params = homotopy.params_at(self._full, lam, self.cfg.homotopy)
+        n_sub = (
+            substeps(lam, self.cfg.timestep) if self.cfg.adaptive_dt else self.cfg.timestep.nominal_substeps
+        )
+        self.batch.expand("opt.timestep")[:] = self.control_dt / n_sub
+        homotopy.apply_to_batch(self.batch, self.model, params)
+        self.batch.forward(stage=self._stage_vel)
+        self.lam, self.substeps, self.dt = lam, n_sub, self.control_dt / n_sub
+
+    # ------------------------------------------------------------------------------------------------ reset
+    def _default_init(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        k = len(ids)
+        pos = np.tile([0.0, 0.0, go1.HOME_HEIGHT], (k, 1))
+        return {
+            "pos": pos,
+            "rot": np.tile(np.eye(3), (k, 1, 1)),
+            "lin_vel": np.zeros((k, 3)),
+            "ang_vel": np.zeros((k, 3)),
+        }
+
+    def reset(self, ids: torch.Tensor, init: BodyInit) -> None:
+        """Put copies `ids` at the requested base pose and velocity with the legs at the home joint angles."""
+        idx = ids.detach().cpu().numpy().astype(np.int64).reshape(-1)
+        if idx.size == 0:
+            return
+        fields = {
+            k: getattr(init, k).detach().cpu().double().numpy() for k in ("pos", "rot", "lin_vel", "ang_vel")
+        }
+        for k, v in fields.items():
+            self._init[k][idx] = v
+        self._reset_np(idx, fields)
+
+    def _reset_np(self, idx: np.ndarray, init: dict[str, np.ndarray]) -> None:
+        self.batch.reset(idx, keyframe=self._home_key, stage=int(mujoco.mjtStage.mjSTAGE_NONE))
+        rot = init["rot"] if len(init["rot"]) == len(idx) else init["rot"][idx]
+        sel = (lambda a: a) if len(init["pos"]) == len(idx) else (lambda a: a[idx])
+        self._qpos[idx, 0:3] = sel(init["pos"])
+        self._qpos[idx, 3:7] = rot_to_quat(rot)
+        self._qpos[idx, 7:] = go1.HOME_JOINTS
+        self._qvel[idx, 0:3] = sel(init["lin_vel"])
+        self._qvel[idx, 3:6] = np.einsum(
+            "nji,nj->ni", rot, sel(init["ang_vel"])
+        )  # free joint: body-frame omega
+        self._qvel[idx, 6:] = 0.0
+        self._ctrl[idx] = 0.0
+        self._tau[idx] = 0.0
+        self._grf_applied[idx] = 0.0
+        self.batch.forward(idx, stage=self._stage_vel)
+
+    # ------------------------------------------------------------------------------------------------- step
+    def _contacts(self) -> tuple[np.ndarray, np.ndarray]:
+        s = self._sens[:, :16].reshape(-1, 4, 4)
+        found = s[..., 0] > 0.5
+        normal = np.where(
+            found[..., None], -s[..., 1:4], _FLOOR_NORMAL
+        )  # sensor normal points foot -> surface
+        return found, normal
+
+    def _project(self, grf: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        c = self.cfg.control
+        out = project_friction_cone(torch.from_numpy(grf), torch.from_numpy(normal), c.mu, c.grf_max)
+        return out.numpy()
+
+    def step(self, cmd: LegCommand) -> None:
+        """One control period of `substeps` physics steps with the Sec. IV-B conversion at every substep."""
+        c = self.cfg.control
+        n = self.num_envs
+        stance = cmd.stance.detach().cpu().numpy().astype(bool)
+        grf_cmd = np.nan_to_num(cmd.grf.detach().cpu().double().numpy(), nan=0.0, posinf=0.0, neginf=0.0)
+        target = cmd.foot_target.detach().cpu().double().numpy()
+        target = np.where(np.isfinite(target), target, np.nan)  # a non-finite target falls back to holding
+        qpos, qvel = self._qpos, self._qvel
+        t_start = self._time.copy()
+
+        found, normal = self._contacts()
+        grf = self._project(grf_cmd, normal)
+        used_normal = normal.copy()
+        hold_b, _ = leg_kinematics(
+            qpos[:, 7:].reshape(n, 4, 3)
+        )  # stance-not-in-contact hold point (base frame)
+        hold_zero = c.stance_no_contact == "zero"
+        bad_target = ~np.isfinite(target).all(-1)
+
+        use_hold = stance | bad_target
+        world = np.concatenate([np.nan_to_num(target), grf], axis=1)  # (N, 8, 3): targets, GRFs
+        for _ in range(self.substeps):
+            found, normal = self._contacts()
+            moved = found & stance & (np.abs(normal - used_normal).sum(-1) > 1e-6)
+            if moved.any():  # a stance foot met another surface (floor -> wall): its cone changes
+                grf[moved] = self._project(grf_cmd[moved], normal[moved])
+                used_normal[moved] = normal[moved]
+                world[:, 4:] = grf
+            # Everything in the base frame: J needs no rotation there, and the hold point is already base-frame.
+            rot = quat_to_rot(qpos[:, 3:7])
+            rel = world.copy()
+            rel[:, :4] -= qpos[:, None, 0:3]
+            rel = np.concatenate([rel, qvel[:, None, 0:3]], axis=1)
+            rel_b = rel @ rot  # row vectors: x^T R = (R^T x)^T
+            p_b, jac_b = leg_kinematics(qpos[:, 7:].reshape(n, 4, 3))
+            # foot velocity in world, expressed in the base frame: R^T v + omega_b x p_b + J_b qdot
+            vel_b = (
+                rel_b[:, 8:9]
+                + cross(qvel[:, None, 3:6], p_b)
+                + np.einsum("nlij,nlj->nli", jac_b, qvel[:, 6:].reshape(n, 4, 3))
+            )
+            in_contact = stance & found
+            tgt_b = np.where(use_hold[..., None], hold_b, rel_b[:, :4])
+            tau = leg_torques(jac_b, in_contact, rel_b[:, 4:8], tgt_b, p_b, vel_b, c.kp, c.kd)
+            if c.gravity_compensation:  # the legs' own gravity + Coriolis torques (MuJoCo's bias, leg rows)
+                tau += self._bias[:, 6:].reshape(n, 4, 3)
+            if hold_zero:
+                tau[stance & ~found] = 0.0
+            tau = np.nan_to_num(clip_torques(tau), nan=0.0, copy=False).reshape(n, 12)
+            self._ctrl[:] = tau
+            self.batch.step(stage=self._stage_vel)
+
+        self._tau[:] = tau
+        self._grf_applied[:] = np.where(in_contact[..., None], grf, 0.0)
+        self._guard(t_start)
+
+    def step_torque(self, tau: torch.Tensor | np.ndarray) -> None:
+        """One control period with fixed joint torques (N, 12) (clipped to the motor limits) and no conversion:
+        drop tests, the benchmark's raw-physics baseline, and scripted experiments. The guard still runs."""
+        tau_np = (
+            tau.detach().cpu().double().numpy() if isinstance(tau, torch.Tensor) else np.asarray(tau, float)
+        )
+        t_start = self._time.copy()
+        self._ctrl[:] = np.nan_to_num(clip_torques(np.broadcast_to(tau_np, (self.num_envs, 12))), nan=0.0)
+        self._tau[:] = self._ctrl
+        self.batch.step(nstep=self.substeps, stage=self._stage_vel)
+        self._grf_applied[:] = 0.0
+        self._guard(t_start)
+
+    def _guard(self, t_start: np.ndarray) -> None:
+        """Find copies whose state is non-finite, ran away, or was reset by MuJoCo itself; reset and count them."""
+        q, v = self._qpos, self._qvel
+        bad = ~np.isfinite(q).all(1) | ~np.isfinite(v).all(1)
+        bad |= np.abs(np.nan_to_num(v, nan=0.0)).max(1) > self.cfg.max_qvel
+        bad |= self._time < t_start + 0.5 * self.control_dt  # mj_checkPos/Vel/Acc reset the copy mid-period
+        self._nonfinite = bad
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            self.nonfinite_total += int(idx.size)
+            self._reset_np(idx, {k: val[idx] for k, val in self._init.items()})
+
+    # ------------------------------------------------------------------------------------------------ state
+    def state(self) -> BodyState:
+        n = self.num_envs
+        qpos, qvel = self._qpos, self._qvel
+        rot = quat_to_rot(qpos[:, 3:7])
+        p_b, _ = leg_kinematics(qpos[:, 7:].reshape(n, 4, 3))
+        feet = qpos[:, None, 0:3] + np.einsum("nij,nlj->nli", rot, p_b)
+        found, _ = self._contacts()
+        robot_env = self._sens[:, 16 : 16 + self._n_env_geoms].sum(1)
+        trunk_contact = robot_env > found.sum(1) + 0.5
+        proprio = np.concatenate([qpos[:, 7:], qvel[:, 6:], self._tau], axis=1)
+
+        def t(a: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return torch.as_tensor(np.ascontiguousarray(a)).to(device=self.device, dtype=dtype)
+
+        return BodyState(
+            pos=t(qpos[:, 0:3]),
+            rot=t(rot),
+            lin_vel=t(qvel[:, 0:3]),
+            ang_vel=t(np.einsum("nij,nj->ni", rot, qvel[:, 3:6])),
+            feet=t(feet),
+            contact=t(found, torch.bool),
+            grf=t(self._grf_applied),
+            trunk_contact=t(trunk_contact, torch.bool),
+            nonfinite=t(self._nonfinite, torch.bool),
+            proprio=t(proprio),
+        )
+
+    # ---------------------------------------------------------------------------------------------- helpers
+    def total_mass(self) -> float:
+        """Total robot mass of copy 0 as the batch simulates it (constant in lambda, Eq. 2)."""
+        return float(self.batch.get_model(0).body_subtreemass[self.model.body(go1.TRUNK_BODY).id])
+
+    def info(self) -> dict[str, float]:
+        """Per-step figures for the task's info dict."""
+        return {
+            "lam": self.lam,
+            "dt": self.dt,
+            "substeps": float(self.substeps),
+            "nonfinite": float(self._nonfinite.sum()),
+            "nonfinite_total": float(self.nonfinite_total),
+        }
