@@ -103,7 +103,11 @@ class ViewerApp:
         self._stop = threading.Event()
         self._model = scenes.build_model(self.scene_cfg)  # geometry only: world geoms and kinematics
         self.server.scene.set_up_direction("+z")
-        self.server.scene.add_light_hemisphere("/light", intensity=0.8)
+        # No HDRI: under the software WebGL of headless/remote machines it washes the scene out to white.
+        self.server.scene.configure_environment_map(hdri=None)
+        self.server.scene.add_light_ambient("/ambient", intensity=1.2)
+        cam = self.server.initial_camera
+        cam.position, cam.look_at = (0.5, -2.4, 1.0), (0.4, 0.0, 0.3)
         self.panel = Panel(self)
         self.load(lanes, sweep=sweep)
         self._thread = threading.Thread(target=self._loop, name="mhit-viewer", daemon=True)

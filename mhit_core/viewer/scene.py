@@ -92,7 +92,7 @@ class WorldDrawing:
                 name,
                 vertices=g.mesh.vertices.astype(np.float32),
                 faces=g.mesh.faces.astype(np.uint32),
-                color=(225, 228, 232) if is_plane else _rgb(g.rgba),
+                color=(170, 176, 184) if is_plane else _rgb(g.rgba),
                 position=g.pos,
                 wxyz=g.quat,
                 flat_shading=True,
@@ -178,12 +178,12 @@ class FullBodyDrawing:
         mujoco.mj_kinematics(self.model, self.data)
         for body, b in zip(go1.BODIES, self.body_ids, strict=True):
             f = self.frames[body]
-            f.position = self.data.xpos[b]
-            f.wxyz = self.data.xquat[b]
+            f.position = self.data.xpos[b].copy()  # copies: the handle keeps what it is given
+            f.wxyz = self.data.xquat[b].copy()
 
     def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
         f = self.frames[body]
-        return np.asarray(f.position, dtype=float), np.asarray(f.wxyz, dtype=float)
+        return np.array(f.position, dtype=float), np.array(f.wxyz, dtype=float)
 
     def set_contact(self, contact: np.ndarray) -> None:
         contact = np.asarray(contact, dtype=bool)

@@ -1,0 +1,226 @@
+"""The viser viewer against a real viser server, real MuJoCo lanes and real headless Chromium."""
+
+from __future__ import annotations
+
+import io
+import json
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from mhit_core.robot import go1
+from mhit_core.robot.scenes import SceneConfig
+from mhit_core.viewer.app import LaneSpec, ViewerApp, ViewerConfig
+from mhit_core.viewer.lanes import build_lanes
+from mhit_core.viewer.meshes import model_geom_meshes
+from mhit_core.viewer.sources import StandingLane
+
+# The console entry point, as a user runs it (`python -m jobs.cli` would load jobs.cli twice, as __main__ too).
+MHIT = [sys.executable, "-c", "import sys; from jobs.cli import main; sys.exit(main())"]
+
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
+
+
+def _motion_lanes(motion: str = "backflip"):
+    """SRB + full-body lanes of a motion with the zero policy, where the motion environment exists."""
+    try:
+        return build_lanes([], motion=motion)
+    except ImportError as exc:  # the motion library is not in this tree yet
+        pytest.skip(f"motion environment unavailable: {exc}")
+
+
+@pytest.fixture
+def app(tmp_path):
+    built = _motion_lanes_or_standing()
+    a = ViewerApp(
+        built.lanes,
+        built.scene,
+        port=0,
+        config=ViewerConfig(autoplay=False, record_dir=tmp_path),
+        sweep=built.sweep,
+    )
+    yield a
+    a.stop()
+
+
+def _motion_lanes_or_standing():
+    try:
+        return build_lanes([], motion="backflip")
+    except ImportError:
+        lane = StandingLane(SceneConfig(kind="wall"))
+        from mhit_core.viewer.lanes import BuiltLanes
+
+        return BuiltLanes([LaneSpec("stand", lane)], SceneConfig(kind="wall"), None, "test")
+
+
+def _names(app: ViewerApp) -> set[str]:
+    return set(app.server.scene._handle_from_node_name)
+
+
+def test_scene_holds_every_geom_srb_box_feet_and_com_line(app):
+    names = _names(app)
+    full = [lane for lane in app.lanes if lane.source.kind == "fullbody"]
+    assert full, "a full-body lane is drawn"
+    root = full[0].drawing.root
+    robot_geoms = model_geom_meshes(app._model, world=False)
+    assert len(robot_geoms) == sum(1 for g in range(app._model.ngeom) if app._model.geom_bodyid[g] != 0)
+    for g in robot_geoms:
+        assert f"{root}/fullbody/{g.body_name}/{g.name}" in names
+    for body in go1.BODIES:
+        assert f"{root}/fullbody/{body}/inertia" in names
+    for lane in app.lanes:
+        assert f"{lane.drawing.root}/com_line" in names
+        assert f"{lane.drawing.root}/grf" in names
+        assert f"{lane.drawing.root}/world/floor" in names
+    srb = [lane for lane in app.lanes if lane.source.kind == "srb"]
+    if not srb:
+        pytest.skip("SRB backend not available in this tree")
+    sroot = srb[0].drawing.root
+    assert f"{sroot}/srb/base/box" in names
+    for leg in go1.LEGS:
+        assert f"{sroot}/srb/feet/{leg}" in names
+    # The box has the composite's inertia: a uniform box of those dims and mass reproduces the principal moments.
+    from mhit_core.homotopy import nominal_composite
+
+    comp = nominal_composite()
+    a, b, c = srb[0].drawing.srb.dims
+    moments = comp.mass / 12 * np.array([b * b + c * c, a * a + c * c, a * a + b * b])
+    np.testing.assert_allclose(np.sort(moments), np.linalg.eigvalsh(comp.inertia), rtol=1e-6)
+
+
+def test_lambda_slider_moves_calf_mass_and_drawn_inertia(app):
+    lane = app.fullbody_lanes()[0]
+    model = lane.source.inertia_model()
+    calf = model.body("FR_calf").id
+    trunk = model.body("trunk").id
+    m_calf = float(model.body_mass[calf])
+    h_calf = lane.drawing.fullbody.inertia["FR_calf"]
+    h_trunk = lane.drawing.fullbody.inertia["trunk"]
+    calf_before, trunk_before = np.array(h_calf.scale), np.array(h_trunk.scale)
+
+    app.panel.lam.value = 0.2  # as a user dragging the slider: viser runs the update callback
+
+    model = lane.source.inertia_model()  # backends may hand out a fresh per-simulation model
+    assert model.body_mass[calf] == pytest.approx(0.2 * m_calf, rel=1e-9)
+    assert model.body_mass[trunk] > 5.204 + 1.0  # the trunk took the legs' mass
+    calf_after, trunk_after = np.array(h_calf.scale), np.array(h_trunk.scale)
+    np.testing.assert_allclose(calf_after, calf_before * 0.2 ** (1 / 3), rtol=1e-6)  # volume follows mass
+    assert np.prod(trunk_after) > np.prod(trunk_before) * 1.3
+    assert ("lambda", 0.2) in app.events
+    snap = app.current()
+    assert all(
+        s.lam == pytest.approx(0.2)
+        for s, ln in zip(snap, app.lanes, strict=True)
+        if ln.source.kind == "fullbody"
+    )
+
+
+def test_rollout_step_moves_body_poses(app):
+    lane = app.fullbody_lanes()[0]
+    before = {b: lane.drawing.fullbody.body_pose(b) for b in go1.BODIES}
+    app.push([150.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.1)
+    for _ in range(8):
+        assert app.step()
+    after = {b: lane.drawing.fullbody.body_pose(b) for b in go1.BODIES}
+    moved = [b for b in go1.BODIES if np.linalg.norm(after[b][0] - before[b][0]) > 1e-3]
+    assert set(moved) == set(go1.BODIES), f"bodies that did not move: {set(go1.BODIES) - set(moved)}"
+    assert after["trunk"][0][0] > before["trunk"][0][0] + 0.005  # pushed forward
+    # The CoM trail grew with the steps, and scrubbing back redraws the start.
+    assert lane.drawing.trail.num_points == 9
+    app.seek(0)
+    np.testing.assert_allclose(lane.drawing.fullbody.body_pose("trunk")[0], before["trunk"][0], atol=1e-9)
+
+
+def test_save_rollout_writes_npz_and_json(app, tmp_path):
+    for _ in range(5):
+        app.step()
+    npz, js = app.save_rollout(tmp_path / "r")
+    data = np.load(npz)
+    info = json.loads(js.read_text())
+    k = app.lanes.index(app.fullbody_lanes()[0])
+    assert data[f"lane{k}/qpos"].shape == (6, app._model.nq)
+    assert data[f"lane{k}/feet"].shape == (6, 4, 3)
+    assert info["lanes"][k]["steps"] == 6
+
+
+def test_cli_rejects_missing_run_with_one_line():
+    out = subprocess.run([*MHIT, "view", "/no/such/run"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert len(out.stderr.strip().splitlines()) == 1 and "/no/such/run" in out.stderr
+
+
+def test_cli_reads_the_real_port_back_when_busy():
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = busy.getsockname()[1]
+    try:
+        proc = subprocess.Popen(
+            [*MHIT, "view", "--port", str(port), "--duration", "20"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        line = ""
+        deadline = time.monotonic() + 60
+        while "mhit viewer:" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+        assert "mhit viewer: http://127.0.0.1:" in line
+        real = int(line.strip().rsplit(":", 1)[1])
+        assert real != port
+        html = urllib.request.urlopen(f"http://127.0.0.1:{real}/", timeout=10).read()
+        assert b"<html" in html.lower()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+        busy.close()
+
+
+@pytest.mark.browser
+def test_chromium_renders_canvas_and_button_reaches_server(app, tmp_path):
+    from PIL import Image
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(app.url, wait_until="load")
+            canvas = page.locator("canvas").first
+            canvas.wait_for(state="visible", timeout=30000)
+            deadline = time.monotonic() + 30
+            while not app.server.get_clients() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert app.server.get_clients(), "the page opened a websocket to the viewer"
+            page.wait_for_timeout(3000)  # scene messages and first frames
+            img = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(float)
+            assert img.shape[0] > 100 and img.shape[1] > 100
+            # A rendered scene has many colours (robot, floor, grid, shading), a blank canvas one.
+            colours = len(np.unique((img // 8).reshape(-1, 3), axis=0))
+            assert colours > 30, f"canvas looks blank ({colours} colours)"
+            page.screenshot(path=str(tmp_path / "viewer.png"))
+
+            step_before = app.playback.index
+            page.get_by_role("button", name="Step").first.click()
+            deadline = time.monotonic() + 20
+            while not any(e[0] == "step" for e in app.events) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            clicks = [e for e in app.events if e[0] == "step"]
+            assert clicks and isinstance(clicks[0][1], int), "the click reached the server with its client id"
+            assert app.playback.index == step_before + 1
+        finally:
+            browser.close()
