@@ -1,0 +1,157 @@
+"""Start the service: the API, the dashboard (at /) and local workers, on a SQLite file under --data.
+
+Examples:
+  mhit serve                                   # http://127.0.0.1:8000, data in ./data
+  mhit serve --host 0.0.0.0 --token SECRET     # beyond loopback a token is required
+  mhit serve --db postgresql+psycopg://u:p@db/mhit --workers 0
+
+Every flag has an `MHIT_` environment variable (MHIT_HOST, MHIT_PORT, MHIT_DB, MHIT_DATA, MHIT_WORKERS,
+MHIT_TOKEN, ...). Ctrl-C stops the local workers first: their trainers checkpoint and the jobs go back to
+the queue, to resume at the next start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from jobs.cli import UsageError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", help="bind address (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, help="port (default 8000)")
+    parser.add_argument("--db", help="SQLAlchemy URL (default sqlite:///<data>/mhit.db)")
+    parser.add_argument("--data", help="data folder: database, runs, artifacts (default ./data)")
+    parser.add_argument("--workers", type=int, help="local worker slots (default: cores // threads; 0: none)")
+    parser.add_argument("--threads", type=int, help="torch threads per job")
+    parser.add_argument("--token", help="bearer token for mutations and workers ($MHIT_TOKEN)")
+    parser.add_argument("--log-level", default=os.environ.get("MHIT_LOG_LEVEL", "info"))
+
+
+def _settings(args: argparse.Namespace):
+    from pydantic import ValidationError
+
+    from server.settings import Settings
+
+    given = {
+        "host": args.host,
+        "port": args.port,
+        "db": args.db,
+        "data": args.data,
+        "workers": args.workers,
+        "torch_threads": args.threads,
+        "token": args.token,
+    }
+    try:
+        settings = Settings(**{k: v for k, v in given.items() if v is not None})
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UsageError(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}") from None
+    if settings.workers is not None and settings.workers < 0:
+        raise UsageError(f"--workers must be >= 0, got {settings.workers}")
+    if settings.torch_threads is not None and settings.torch_threads <= 0:
+        raise UsageError(f"--threads must be positive, got {settings.torch_threads}")
+    if not 0 < settings.port < 65536:
+        raise UsageError(f"--port must be in 1..65535, got {settings.port}")
+    try:
+        settings.check_bind()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return settings
+
+
+def _pdeathsig_term() -> None:  # the local worker follows `mhit serve` down if it dies
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None).prctl(1, signal.SIGTERM)
+
+
+def _start_worker(settings, port: int) -> subprocess.Popen | None:
+    if settings.slots <= 0:
+        return None
+    env = dict(os.environ)
+    if settings.token:
+        env["MHIT_TOKEN"] = settings.token
+    cmd = [
+        sys.executable,
+        "-m",
+        "jobs.cli",
+        "worker",
+        "--api",
+        f"http://127.0.0.1:{port}",
+        "--slots",
+        str(settings.slots),
+        "--threads",
+        str(settings.threads_per_job),
+        "--work",
+        str((settings.data / "work").resolve()),
+        "--worker-id",
+        f"local:{os.getpid()}",
+    ]
+    return subprocess.Popen(cmd, env=env, preexec_fn=_pdeathsig_term)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.app import create_app
+
+    settings = _settings(args)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    app = create_app(settings)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level.lower())
+    worker: list[subprocess.Popen | None] = [None]
+
+    class Server(uvicorn.Server):
+        """Stops the local worker before the API, so its jobs are handed back while the API still listens."""
+
+        def handle_exit(self, sig: int, frame) -> None:
+            proc = worker[0]
+            if proc is None or proc.poll() is not None or self.should_exit:
+                return super().handle_exit(sig, frame)
+
+            def drain() -> None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=settings.cancel_grace_s + 30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                self.should_exit = True
+
+            threading.Thread(target=drain, daemon=True).start()
+
+    server = Server(config)
+
+    def _after_start() -> None:
+        # Start the worker once the API answers (it retries anyway; this keeps the logs clean).
+        import time
+
+        while not server.started and not server.should_exit:
+            time.sleep(0.05)
+        if server.should_exit:
+            return
+        worker[0] = _start_worker(settings, settings.port)
+        url = f"http://{settings.host}:{settings.port}/"
+        print(f"mhit serve: dashboard {url}  api {url}docs  data {Path(settings.data).resolve()}", flush=True)
+
+    threading.Thread(target=_after_start, daemon=True).start()
+    try:
+        server.run()
+    finally:
+        proc = worker[0]
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    return 0

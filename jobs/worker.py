@@ -1,0 +1,568 @@
+"""The worker: claims jobs from the API over HTTP and runs each in its own process (the executor's).
+
+One entrypoint for every executor (service-notes): the worker never opens the database. Per job it
+1. fetches the spec with the claim (a lease token fences every later call),
+2. prepares the run directory: on a resumed attempt the last checkpoint, config and metrics come from the
+   local folder or, on another machine, from the API; for mhit/dt/it the SRB run's checkpoint (`--from`),
+3. runs `mhit train ... --out RUN_DIR` (or `--resume RUN_DIR`) with torch threads = its share of the cores,
+4. tails `metrics.jsonl` and posts batches (idempotent on run, iteration, key), posts heartbeats whose reply
+   carries the cancel flag (-> SIGTERM, SIGKILL after the grace period), uploads the checkpoint as it changes,
+5. uploads the run's files and reports how the attempt ended; the API decides retry, failure or success.
+Every API call retries with exponential backoff, so an API restart only delays the reports.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from jobs.executors import Execution, Executor, LocalExecutor
+
+log = logging.getLogger("mhit.worker")
+
+TRAIN_EXIT_USAGE = 2  # a bad spec: retrying cannot help
+TRAIN_EXIT_CANCELLED = 143
+
+
+class LeaseLost(Exception):
+    """The API says this attempt is no longer ours (409): stop without reporting."""
+
+
+class ApiError(Exception):
+    """A 4xx other than 409: a bug or a refused request; not retried."""
+
+
+class ApiClient:
+    """HTTP to the API with bearer auth and retry with exponential backoff on connection errors and 5xx."""
+
+    def __init__(self, base_url: str, token: str | None = None, timeout: float = 30.0) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.base_url = base_url.rstrip("/")
+        self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def request(
+        self,
+        method: str,
+        path: str,
+        *,
+        give_up_after: float | None = None,
+        stop: threading.Event | None = None,
+        **kwargs: Any,
+    ) -> httpx.Response:
+        """Retry until it answers (or `give_up_after` seconds / `stop`); 409 -> LeaseLost, 4xx -> ApiError."""
+        start = time.monotonic()
+        delay = 0.2
+        while True:
+            try:
+                resp = self.http.request(method, path, **kwargs)
+                if resp.status_code < 500 and resp.status_code != 429:
+                    if resp.status_code == 409:
+                        raise LeaseLost(resp.text)
+                    if resp.status_code >= 400 and resp.status_code != 404:
+                        raise ApiError(f"{method} {path} -> {resp.status_code}: {resp.text[:500]}")
+                    return resp
+                reason = f"HTTP {resp.status_code}"
+            except (httpx.TransportError, httpx.TimeoutException) as exc:
+                reason = type(exc).__name__
+            waited = time.monotonic() - start
+            if give_up_after is not None and waited > give_up_after:
+                raise ConnectionError(f"{method} {path}: API unreachable for {waited:.0f} s ({reason})")
+            if stop is not None and stop.is_set():
+                raise ConnectionError(f"{method} {path}: stopping ({reason})")
+            log.debug("%s %s failed (%s); retrying in %.1f s", method, path, reason, delay)
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+    def post(self, path: str, **kw: Any) -> httpx.Response:
+        return self.request("POST", path, **kw)
+
+    def download(self, path: str, dest: Path, **kw: Any) -> bool:
+        """Fetch a file (False on 404), written atomically."""
+        resp = self.request("GET", path, **kw)
+        if resp.status_code == 404:
+            return False
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.download")
+        tmp.write_bytes(resp.content)
+        tmp.replace(dest)
+        return True
+
+
+def _tail_lines(path: Path, n: int = 8) -> str:
+    try:
+        lines = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    keep = [ln for ln in lines if ln.strip() and "\r" not in ln][-n:]
+    return "\n".join(keep)
+
+
+@dataclass
+class MetricsTail:
+    """Reads complete new lines of metrics.jsonl; the offset advances only once a batch is posted."""
+
+    path: Path
+    offset: int = 0
+    pending: list[dict[str, Any]] = field(default_factory=list)
+    _next_offset: int = 0
+
+    def read(self, max_lines: int = 1000) -> list[dict[str, Any]]:
+        if self.pending:
+            return self.pending
+        try:
+            size = self.path.stat().st_size
+        except FileNotFoundError:
+            return []
+        if size < self.offset:  # rewritten (a resume truncated it): read it again; posting is idempotent
+            self.offset = 0
+        if size == self.offset:
+            return []
+        with open(self.path, "rb") as fh:
+            fh.seek(self.offset)
+            data = fh.read()
+        end = data.rfind(b"\n")
+        if end < 0:
+            return []
+        rows: list[dict[str, Any]] = []
+        consumed = 0
+        for line in data[: end + 1].splitlines(keepends=True):
+            consumed += len(line)
+            try:
+                rec = json.loads(line)
+                rows.append(
+                    {
+                        "iteration": int(rec["iteration"]),
+                        "time": rec.get("time"),
+                        "metrics": {str(k): v for k, v in (rec.get("metrics") or {}).items()},
+                    }
+                )
+            except (ValueError, KeyError, TypeError):
+                continue  # a torn or foreign line: skip it
+            if len(rows) >= max_lines:
+                break
+        self.pending = rows
+        self._next_offset = self.offset + consumed
+        return rows
+
+    def commit(self) -> None:
+        self.offset = self._next_offset
+        self.pending = []
+
+
+def _clean_metric(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if f == f and f not in (float("inf"), float("-inf")) else None
+
+
+class JobRunner:
+    """One attempt of one job: prepare, run the trainer, report. Runs in a worker thread."""
+
+    def __init__(
+        self,
+        api: ApiClient,
+        spec: dict[str, Any],
+        *,
+        work_dir: Path,
+        executor: Executor,
+        threads: int,
+        python: str = sys.executable,
+        on_exit: Callable[[JobRunner], None] | None = None,
+    ) -> None:
+        self.api = api
+        self.spec = spec
+        self.job_id: int = spec["job_id"]
+        self.run_id: int = spec["run_id"]
+        self.token: str = spec["lease_token"]
+        self.work_dir = work_dir
+        self.run_dir = work_dir / f"run-{self.run_id:06d}"
+        self.executor = executor
+        self.threads = threads
+        self.python = python
+        self.on_exit = on_exit
+        self.interrupt = threading.Event()  # the worker is stopping: checkpoint and hand the job back
+        self.cancelled = False
+        self.lease_lost = False
+        self.execution: Execution | None = None
+        self.thread = threading.Thread(target=self._main, name=f"job-{self.job_id}", daemon=True)
+
+    # ------------------------------------------------------------------ API calls
+    def _path(self, what: str) -> str:
+        return f"/api/worker/jobs/{self.job_id}/{what}"
+
+    def _upload(self, name: str, path: Path) -> None:
+        with open(path, "rb") as fh:
+            data = fh.read()
+        self.api.request(
+            "PUT",
+            self._path(f"artifacts/{name}"),
+            content=data,
+            headers={"X-Lease-Token": self.token},
+            give_up_after=600,
+        )
+
+    def _post_metrics(self, tail: MetricsTail) -> int:
+        posted = 0
+        while rows := tail.read():
+            items = [
+                {
+                    "iteration": r["iteration"],
+                    "time": r["time"],
+                    "metrics": {k: _clean_metric(v) for k, v in r["metrics"].items()},
+                }
+                for r in rows
+            ]
+            self.api.post(self._path("metrics"), json={"lease_token": self.token, "items": items})
+            tail.commit()
+            posted += len(items)
+        return posted
+
+    # ------------------------------------------------------------------ preparation
+    def _prepare(self) -> list[str]:
+        """Build the trainer's argv; fetch what a resumed or transferred run needs."""
+        spec = self.spec
+        rd = self.run_dir
+        latest = rd / "checkpoints" / "latest.pt"
+        resume = False
+        if spec["resume"]:
+            if not latest.is_file():  # another machine ran the earlier attempt: fetch its files
+                base = f"/api/runs/{self.run_id}/artifacts"
+                for name in ("checkpoints/latest.pt", "config.json", "metrics.jsonl"):
+                    self.api.download(f"{base}/{name}", rd / name, give_up_after=600)
+            resume = latest.is_file() and (rd / "config.json").is_file()
+        if not resume and rd.exists():
+            # A fresh start (first attempt, or no checkpoint survived): leave no stale files for the trainer.
+            import shutil
+
+            shutil.rmtree(rd)
+        argv = [self.python, "-m", "jobs.cli", "train"]
+        if resume:
+            argv += ["--resume", str(rd), "--iterations", str(spec["iterations"])]
+        else:
+            argv += [
+                "--motion",
+                spec["motion"],
+                "--method",
+                spec["method"],
+                "--seed",
+                str(spec["seed"]),
+                "--iterations",
+                str(spec["iterations"]),
+                "--envs",
+                str(spec["num_envs"]),
+                "--out",
+                str(rd),
+            ]
+            if spec.get("from_run_id") is not None:
+                src = self.work_dir / "from" / f"run-{spec['from_run_id']:06d}" / "latest.pt"
+                if not src.is_file():
+                    name = spec.get("from_artifact") or "checkpoints/latest.pt"
+                    url = f"/api/runs/{spec['from_run_id']}/artifacts/{name}"
+                    if not self.api.download(url, src, give_up_after=600):
+                        raise FileNotFoundError(f"run {spec['from_run_id']} has no checkpoint to start from")
+                argv += ["--from", str(src)]
+            for key, value in (spec.get("overrides") or {}).items():
+                argv += ["--set", f"{key}={json.dumps(value)}"]
+        argv += ["--threads", str(self.threads), "--no-progress"]
+        return argv
+
+    def _env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        t = str(self.threads)
+        env.update(
+            MHIT_TORCH_THREADS=t,
+            OMP_NUM_THREADS=t,
+            MKL_NUM_THREADS=t,
+            OPENBLAS_NUM_THREADS=t,
+            GIT_PYTHON_REFRESH="quiet",
+            PYTHONUNBUFFERED="1",
+        )
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        return env
+
+    # ------------------------------------------------------------------ the attempt
+    def start(self) -> None:
+        self.thread.start()
+
+    def _main(self) -> None:
+        try:
+            self._run()
+        except LeaseLost:
+            self.lease_lost = True
+            log.warning("job %s: lease lost; stopped without reporting", self.job_id)
+            if self.execution is not None:
+                self.execution.kill()
+        except Exception as exc:  # never let one job take the worker down
+            log.exception("job %s: runner failed", self.job_id)
+            if self.execution is not None and self.execution.poll() is None:
+                self.execution.kill()
+            try:
+                self._finish("failed", None, f"worker error: {type(exc).__name__}: {exc}", retryable=True)
+            except Exception:
+                log.exception("job %s: could not report the failure", self.job_id)
+        finally:
+            if self.on_exit:
+                self.on_exit(self)
+
+    def _finish(self, outcome: str, exit_code: int | None, message: str, retryable: bool = True) -> None:
+        body = {
+            "lease_token": self.token,
+            "outcome": outcome,
+            "exit_code": exit_code,
+            "message": message[-4000:],
+            "retryable": retryable,
+        }
+        self.api.post(self._path("finish"), json=body, give_up_after=900)
+
+    def _run(self) -> None:
+        spec = self.spec
+        hb_s = float(spec["heartbeat_s"])
+        grace = float(spec["cancel_grace_s"])
+        upload_every = float(spec["checkpoint_upload_s"])
+        try:
+            argv = self._prepare()
+        except FileNotFoundError as exc:
+            self._finish("failed", None, str(exc), retryable=False)
+            return
+        self.run_dir.parent.mkdir(parents=True, exist_ok=True)
+        log_path = self.work_dir / "logs" / f"run-{self.run_id:06d}.attempt{spec['attempt']}.log"
+        self.execution = ex = self.executor.launch(
+            argv, cwd=self.work_dir, env=self._env(), log_path=log_path
+        )
+        log.info(
+            "job %s attempt %s: started %s (%s)", self.job_id, spec["attempt"], ex.ref, " ".join(argv[2:])
+        )
+        tail = MetricsTail(self.run_dir / "metrics.jsonl")
+        latest = self.run_dir / "checkpoints" / "latest.pt"
+        config_sent = False
+        ckpt_mtime = 0.0
+        ckpt_sent_at = 0.0
+        next_hb = 0.0
+        term_at: float | None = None
+        iteration: int | None = None
+        while True:
+            rc = ex.poll()
+            now = time.monotonic()
+            if not config_sent and (self.run_dir / "config.json").is_file():
+                self._upload("config.json", self.run_dir / "config.json")
+                config_sent = True
+            if tail.read():
+                rows = list(tail.pending)
+                self._post_metrics(tail)
+                iteration = max([iteration or -1, *(r["iteration"] for r in rows)])
+            if latest.is_file() and now - ckpt_sent_at >= upload_every:
+                mtime = latest.stat().st_mtime
+                if mtime != ckpt_mtime:
+                    self._upload("checkpoints/latest.pt", latest)
+                    ckpt_mtime, ckpt_sent_at = mtime, now
+            if rc is not None:
+                break
+            if now >= next_hb:
+                reply = self.api.post(
+                    self._path("heartbeat"),
+                    json={"lease_token": self.token, "iteration": iteration, "executor_ref": ex.ref},
+                ).json()
+                next_hb = now + hb_s
+                if reply.get("cancel") and not self.cancelled:
+                    log.info("job %s: cancel requested; SIGTERM to its process group", self.job_id)
+                    self.cancelled = True
+                    ex.terminate()
+                    term_at = now
+            if self.interrupt.is_set() and term_at is None:
+                ex.terminate()
+                term_at = now
+            if term_at is not None and now - term_at > grace:
+                log.warning("job %s: no exit %.0f s after SIGTERM; SIGKILL", self.job_id, grace)
+                ex.kill()
+                term_at = float("inf")
+            time.sleep(0.25)
+        self._post_metrics(tail)
+        self._upload_run_files()
+        status = self._status()
+        if rc == 0:
+            self._finish("succeeded", rc, status.get("message") or "succeeded")
+        elif self.cancelled:
+            has_ckpt = latest.is_file()
+            self._finish("cancelled", rc, "cancelled" + (" (checkpoint saved)" if has_ckpt else ""))
+        elif self.interrupt.is_set():
+            self._finish("interrupted", rc, "worker stopped; resumes from its checkpoint")
+        else:
+            detail = status.get("message") or _tail_lines(log_path)
+            self._finish(
+                "failed", rc, f"trainer exited with {rc}: {detail}", retryable=rc != TRAIN_EXIT_USAGE
+            )
+
+    def _status(self) -> dict[str, Any]:
+        try:
+            data = json.loads((self.run_dir / "status.json").read_text())
+            return data if isinstance(data, dict) else {}
+        except (OSError, ValueError):
+            return {}
+
+    def _upload_run_files(self) -> None:
+        """Hand the run's files to the API: everything but older numbered checkpoints and temporaries."""
+        if not self.run_dir.is_dir():
+            return
+        files = [p for p in self.run_dir.rglob("*") if p.is_file() and not p.name.startswith(".")]
+        numbered = sorted(p for p in files if p.parent.name == "checkpoints" and p.name.startswith("model_"))
+        skip = set(numbered[:-1])
+        for p in sorted(files):
+            if p in skip or p.suffix in (".tmp", ".part"):
+                continue
+            self._upload(p.relative_to(self.run_dir).as_posix(), p)
+
+
+class Worker:
+    """Claims jobs while it has free slots; each job runs in a JobRunner thread with its own process."""
+
+    def __init__(
+        self,
+        api: ApiClient,
+        *,
+        slots: int,
+        threads: int,
+        work_dir: Path,
+        executor: Executor | None = None,
+        worker_id: str | None = None,
+        poll_s: float = 1.0,
+    ) -> None:
+        self.api = api
+        self.slots = slots
+        self.threads = threads
+        self.work_dir = work_dir
+        self.executor = executor or LocalExecutor()
+        self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}"
+        self.poll_s = poll_s
+        self.stopping = threading.Event()
+        self.runners: dict[int, JobRunner] = {}
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+
+    def _done(self, runner: JobRunner) -> None:
+        with self._lock:
+            self.runners.pop(runner.job_id, None)
+        self._wake.set()
+
+    def claim(self) -> dict[str, Any] | None:
+        resp = self.api.post(
+            "/api/worker/claim",
+            json={"worker_id": self.worker_id, "executor": self.executor.name},
+            stop=self.stopping,
+        )
+        return resp.json() if resp.status_code == 200 else None
+
+    def stop(self, *_: Any) -> None:
+        self.stopping.set()
+        self._wake.set()
+
+    def run(self) -> int:
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        log.info(
+            "worker %s: %d slot(s) x %d thread(s), api %s",
+            self.worker_id,
+            self.slots,
+            self.threads,
+            self.api.base_url,
+        )
+        while not self.stopping.is_set():
+            with self._lock:
+                free = self.slots - len(self.runners)
+            spec = None
+            if free > 0:
+                try:
+                    spec = self.claim()
+                except ConnectionError:
+                    spec = None
+                except ApiError as exc:
+                    log.error("claim refused: %s", exc)
+                    self.stopping.wait(5.0)
+            if spec is not None:
+                runner = JobRunner(
+                    self.api,
+                    spec,
+                    work_dir=self.work_dir,
+                    executor=self.executor,
+                    threads=self.threads,
+                    on_exit=self._done,
+                )
+                with self._lock:
+                    self.runners[runner.job_id] = runner
+                runner.start()
+                continue  # try to fill the next slot at once
+            self._wake.wait(self.poll_s)
+            self._wake.clear()
+        return self._drain()
+
+    def _drain(self, timeout: float = 120.0) -> int:
+        """Stopping: each trainer checkpoints (SIGTERM) and its job goes back to the queue."""
+        with self._lock:
+            runners = list(self.runners.values())
+        for r in runners:
+            r.interrupt.set()
+        deadline = time.monotonic() + timeout
+        for r in runners:
+            r.thread.join(max(0.0, deadline - time.monotonic()))
+        return 0
+
+
+def run_worker(
+    api_url: str,
+    token: str | None,
+    slots: int,
+    threads: int,
+    work_dir: Path,
+    executor: Executor | None = None,
+    worker_id: str | None = None,
+) -> int:
+    api = ApiClient(api_url, token)
+    worker = Worker(
+        api, slots=slots, threads=threads, work_dir=work_dir, executor=executor, worker_id=worker_id
+    )
+    signal.signal(signal.SIGTERM, worker.stop)
+    signal.signal(signal.SIGINT, worker.stop)
+    try:
+        return worker.run()
+    finally:
+        api.close()
+
+
+def run_one_job(
+    api_url: str, token: str | None, job_id: int, lease_token: str, threads: int, work_dir: Path
+) -> int:
+    """`mhit worker --job ID --lease-token T`: the job runner of an already claimed job (remote executors)."""
+    api = ApiClient(api_url, token)
+    try:
+        resp = api.request(
+            "GET",
+            f"/api/worker/jobs/{job_id}/spec",
+            headers={"X-Lease-Token": lease_token},
+            give_up_after=600,
+        )
+        if resp.status_code != 200:
+            sys.stderr.write(f"mhit worker: job {job_id} not found\n")
+            return 1
+        runner = JobRunner(api, resp.json(), work_dir=work_dir, executor=LocalExecutor(), threads=threads)
+        signal.signal(signal.SIGTERM, lambda *_: runner.interrupt.set())
+        runner.start()
+        runner.thread.join()
+        return 0
+    finally:
+        api.close()

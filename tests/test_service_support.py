@@ -1,0 +1,156 @@
+"""Helpers for the service tests: a real API process (uvicorn via `mhit serve`), real worker processes.
+
+No tests here; the other tests/test_service_*.py modules import these helpers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def trainer_available() -> str | None:
+    """None when `mhit train` can run a trot job here; else the reason (the training issue is unfinished)."""
+    try:
+        import importlib.util
+
+        for mod in ("mhit_core.env", "mhit_core.training.runner"):
+            if importlib.util.find_spec(mod) is None:
+                return f"{mod} is not there yet"
+    except (ImportError, ValueError) as exc:
+        return str(exc)
+    return None
+
+
+def service_env(**settings: object) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update({f"MHIT_{k.upper()}": str(v) for k, v in settings.items()})
+    env["PYTHONPATH"] = str(ROOT)
+    env["GIT_PYTHON_REFRESH"] = "quiet"
+    return env
+
+
+class ApiProcess:
+    """`mhit serve --workers 0` on a free port with a SQLite file under `data`."""
+
+    def __init__(self, data: Path, port: int | None = None, token: str | None = None, **settings: object):
+        self.data = data
+        self.port = port or free_port()
+        self.token = token
+        self.settings = settings
+        self.proc: subprocess.Popen | None = None
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout: float = 60) -> ApiProcess:
+        cmd = [
+            sys.executable,
+            "-m",
+            "jobs.cli",
+            "serve",
+            "--port",
+            str(self.port),
+            "--data",
+            str(self.data),
+            "--workers",
+            "0",
+            "--log-level",
+            "warning",
+        ]
+        if self.token:
+            cmd += ["--token", self.token]
+        log = open(self.data.parent / f"api-{self.port}.log", "ab")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            cmd, env=service_env(**self.settings), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT
+        )
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"API exited with {self.proc.returncode}")
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
+                    return self
+            time.sleep(0.1)
+        raise TimeoutError("API did not start")
+
+    def client(self) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+    def stop(self, sig: int = signal.SIGTERM) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+class WorkerProcess:
+    """`mhit worker` against an API, in its own work folder."""
+
+    def __init__(self, api_url: str, work: Path, token: str | None = None, slots: int = 1, threads: int = 1):
+        self.cmd = [
+            sys.executable,
+            "-m",
+            "jobs.cli",
+            "worker",
+            "--api",
+            api_url,
+            "--work",
+            str(work),
+            "--slots",
+            str(slots),
+            "--threads",
+            str(threads),
+            "--log-level",
+            "INFO",
+        ]
+        if token:
+            self.cmd += ["--token", token]
+        self.work = work
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> WorkerProcess:
+        self.work.mkdir(parents=True, exist_ok=True)
+        log = open(self.work.parent / f"{self.work.name}.log", "ab")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            self.cmd, env=service_env(), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT
+        )
+        return self
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 60) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def wait_for(predicate, timeout: float, interval: float = 0.2, what: str = "condition"):
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = predicate()
+        if last:
+            return last
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what} (last: {last!r})")
