@@ -265,7 +265,7 @@ class HeartbeatOut(BaseModel):
 
 
 class MetricRow(BaseModel):
-    iteration: int = Field(ge=0)
+    iteration: int = Field(ge=0, le=10**9)
     time: float | None = None
     metrics: dict[str, float | None]
 

@@ -8,7 +8,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
-from fastapi import Depends, HTTPException, Request, status
+from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy import select
@@ -87,6 +87,11 @@ def require_token(
 
 
 Authorized = [Depends(require_token)]
+
+MAX_ID = 2**53  # ids fit SQLite's and PostgreSQL's 64-bit integers (and JavaScript's numbers)
+JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="job id")]
+RunId = Annotated[int, Path(ge=1, le=MAX_ID, description="run id")]
+ExperimentId = Annotated[int, Path(ge=1, le=MAX_ID, description="experiment id")]
 
 
 def field_error(field_name: str, message: str, where: str = "body") -> RequestValidationError:

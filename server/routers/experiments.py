@@ -11,7 +11,7 @@ from sqlalchemy import func, select
 from mhit_core.names import METHODS_FROM_SRB
 from server import queue
 from server.models import Experiment
-from server.routers.common import Authorized, ServiceDep, publish_jobs
+from server.routers.common import Authorized, ExperimentId, ServiceDep, publish_jobs
 from server.schemas import ExperimentCreate, ExperimentList, ExperimentOut, ExperimentSummary
 from server.summary import summarize
 
@@ -97,7 +97,7 @@ def create_experiment(body: ExperimentCreate, svc: ServiceDep) -> ExperimentOut:
 def list_experiments(
     svc: ServiceDep,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**53)] = 0,
 ) -> ExperimentList:
     with svc.db.read() as s:
         total = s.scalar(select(func.count(Experiment.id))) or 0
@@ -113,14 +113,14 @@ def _exp_or_404(s, exp_id: int) -> Experiment:
 
 
 @router.get("/{experiment_id}")
-def get_experiment(experiment_id: int, svc: ServiceDep) -> ExperimentOut:
+def get_experiment(experiment_id: ExperimentId, svc: ServiceDep) -> ExperimentOut:
     with svc.db.read() as s:
         return _out(_exp_or_404(s, experiment_id))
 
 
 @router.get("/{experiment_id}/summary")
 def experiment_summary(
-    experiment_id: int, svc: ServiceDep, max_points: Annotated[int, Query(ge=2, le=10000)] = 500
+    experiment_id: ExperimentId, svc: ServiceDep, max_points: Annotated[int, Query(ge=2, le=10000)] = 500
 ) -> ExperimentSummary:
     """Per method: each seed's converged iteration and normalized return (with mean/min/max over seeds), and
     the return curves as mean with a min-max band. Definitions in docs/service.md."""

@@ -12,6 +12,7 @@ from server import queue
 from server.models import Job, Run
 from server.routers.common import (
     Authorized,
+    JobId,
     ServiceDep,
     field_error,
     job_or_404,
@@ -60,9 +61,9 @@ def list_jobs(
     state: JobState | None = None,
     motion: MotionName | None = None,
     method: MethodName | None = None,
-    experiment_id: Annotated[int | None, Query(ge=1)] = None,
+    experiment_id: Annotated[int | None, Query(ge=1, le=2**53)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**53)] = 0,
 ) -> JobList:
     """Newest first."""
     filters = []
@@ -85,14 +86,14 @@ def list_jobs(
 
 
 @router.get("/{job_id}")
-def get_job(job_id: int, svc: ServiceDep) -> JobOut:
+def get_job(job_id: JobId, svc: ServiceDep) -> JobOut:
     with svc.db.read() as s:
         job = job_or_404(s, job_id)
         return job_out(job, queue.dependencies(s, [job.id])[job.id], svc.settings)
 
 
 @router.post("/{job_id}/cancel", dependencies=Authorized)
-def cancel_job(job_id: int, svc: ServiceDep) -> JobOut:
+def cancel_job(job_id: JobId, svc: ServiceDep) -> JobOut:
     """Queued: cancelled at once. Running: cancelling until the trainer checkpoints and exits (SIGTERM),
     or SIGKILL after the grace period. A finished job is left as it is (409)."""
     with svc.db.write() as s:

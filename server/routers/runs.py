@@ -13,7 +13,7 @@ from sqlalchemy import select
 
 from server.models import Artifact, Metric
 from server.queue import safe_artifact_path
-from server.routers.common import ServiceDep, run_or_404, viewer_url
+from server.routers.common import RunId, ServiceDep, run_or_404, viewer_url
 from server.schemas import ArtifactOut, MetricsOut, RunOut
 from server.summary import downsample_indices
 
@@ -21,7 +21,7 @@ router = APIRouter(prefix="/api/runs", tags=["runs"])
 
 
 @router.get("/{run_id}")
-def get_run(run_id: int, svc: ServiceDep) -> RunOut:
+def get_run(run_id: RunId, svc: ServiceDep) -> RunOut:
     with svc.db.read() as s:
         run = run_or_404(s, run_id)
         return RunOut(
@@ -42,13 +42,13 @@ def get_run(run_id: int, svc: ServiceDep) -> RunOut:
         )
 
 
-def _keys(s, run_id: int) -> list[str]:
+def _keys(s, run_id: RunId) -> list[str]:
     return sorted(k for (k,) in s.execute(select(Metric.key).where(Metric.run_id == run_id).distinct()))
 
 
 @router.get("/{run_id}/metrics")
 def get_metrics(
-    run_id: int,
+    run_id: RunId,
     svc: ServiceDep,
     keys: Annotated[
         str | None, Query(description="comma-separated keys; default all", max_length=4000)
@@ -88,7 +88,7 @@ def get_metrics(
 
 
 @router.get("/{run_id}/metrics.csv", response_class=StreamingResponse)
-def get_metrics_csv(run_id: int, svc: ServiceDep) -> StreamingResponse:
+def get_metrics_csv(run_id: RunId, svc: ServiceDep) -> StreamingResponse:
     """Every stored iteration and key: one row per iteration, one column per key."""
     with svc.db.read() as s:
         run_or_404(s, run_id)
@@ -110,7 +110,7 @@ def get_metrics_csv(run_id: int, svc: ServiceDep) -> StreamingResponse:
 
 
 @router.get("/{run_id}/artifacts/{name:path}", response_class=FileResponse)
-def get_artifact(run_id: int, name: str, svc: ServiceDep) -> FileResponse:
+def get_artifact(run_id: RunId, name: str, svc: ServiceDep) -> FileResponse:
     """Download one artifact by its path inside the run's folder (`checkpoints/latest.pt`)."""
     with svc.db.read() as s:
         run = run_or_404(s, run_id)

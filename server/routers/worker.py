@@ -19,7 +19,7 @@ from starlette.concurrency import run_in_threadpool
 from server import queue
 from server.models import Artifact, Job
 from server.queue import LeaseLost
-from server.routers.common import Authorized, Service, ServiceDep, job_or_404, jobs_out, publish_jobs
+from server.routers.common import Authorized, JobId, Service, ServiceDep, job_or_404, jobs_out, publish_jobs
 from server.schemas import (
     ArtifactOut,
     ClaimRequest,
@@ -83,7 +83,7 @@ def claim(body: ClaimRequest, svc: ServiceDep) -> JobSpec | Response:
 
 
 @router.get("/jobs/{job_id}/spec")
-def spec(job_id: int, svc: ServiceDep, x_lease_token: Annotated[str, Header()]) -> JobSpec:
+def spec(job_id: JobId, svc: ServiceDep, x_lease_token: Annotated[str, Header()]) -> JobSpec:
     """The spec of a held job again (a remote executor's job runner fetches it on its node)."""
     with svc.db.read() as s:
         try:
@@ -94,7 +94,7 @@ def spec(job_id: int, svc: ServiceDep, x_lease_token: Annotated[str, Header()]) 
 
 
 @router.post("/jobs/{job_id}/heartbeat")
-def heartbeat(job_id: int, body: HeartbeatIn, svc: ServiceDep) -> HeartbeatOut:
+def heartbeat(job_id: JobId, body: HeartbeatIn, svc: ServiceDep) -> HeartbeatOut:
     """Renew the lease; the reply's `cancel` tells the worker to SIGTERM the trainer."""
     with svc.db.write() as s:
         try:
@@ -105,7 +105,7 @@ def heartbeat(job_id: int, body: HeartbeatIn, svc: ServiceDep) -> HeartbeatOut:
 
 
 @router.post("/jobs/{job_id}/metrics")
-def post_metrics(job_id: int, body: MetricsBatch, svc: ServiceDep) -> MetricsBatchOut:
+def post_metrics(job_id: JobId, body: MetricsBatch, svc: ServiceDep) -> MetricsBatchOut:
     """Store a batch of iterations (idempotent on run, iteration, key) in one transaction."""
     rows = [(r.iteration, r.metrics) for r in body.items]
     with svc.db.write() as s:
@@ -132,7 +132,7 @@ def post_metrics(job_id: int, body: MetricsBatch, svc: ServiceDep) -> MetricsBat
     openapi_extra={"requestBody": {"content": {"application/octet-stream": {"schema": {"type": "string"}}}}},
 )
 async def upload_artifact(
-    job_id: int, name: str, request: Request, svc: ServiceDep, x_lease_token: Annotated[str, Header()]
+    job_id: JobId, name: str, request: Request, svc: ServiceDep, x_lease_token: Annotated[str, Header()]
 ) -> ArtifactOut:
     """Store one file of the run's folder (raw body), replacing an older version atomically."""
 
@@ -164,7 +164,7 @@ async def upload_artifact(
     return await run_in_threadpool(_register, svc, job_id, x_lease_token, name, path)
 
 
-def _register(svc: Service, job_id: int, lease_token: str, name: str, path: Path) -> ArtifactOut:
+def _register(svc: Service, job_id: JobId, lease_token: str, name: str, path: Path) -> ArtifactOut:
     with svc.db.write() as s:
         try:
             job = queue.held_job(s, job_id, lease_token)
@@ -182,7 +182,7 @@ def _register(svc: Service, job_id: int, lease_token: str, name: str, path: Path
 
 
 @router.post("/jobs/{job_id}/finish")
-def finish(job_id: int, body: FinishIn, svc: ServiceDep) -> JobOut:
+def finish(job_id: JobId, body: FinishIn, svc: ServiceDep) -> JobOut:
     """End this attempt. The API decides: succeeded, cancelled, requeued (attempt + 1) or failed."""
     with svc.db.write() as s:
         try:
