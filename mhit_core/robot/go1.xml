@@ -8,10 +8,10 @@
   <default>
     <default class="go1">
       <geom contype="1" conaffinity="0" condim="3" friction="0.6 0.005 0.0001" group="3"/>
-      <joint type="hinge" armature="0.01" frictionloss="0.2" damping="2"/>
+      <joint type="hinge" armature="0.01" frictionloss="0.2" damping="0.5"/>
       <motor ctrllimited="true" forcelimited="true"/>
       <default class="abduction">
-        <joint axis="1 0 0" range="-0.863 0.863" damping="1"/>
+        <joint axis="1 0 0" range="-0.863 0.863"/>
         <motor ctrlrange="-23.7 23.7" forcerange="-23.7 23.7"/>
       </default>
       <default class="hip">
