@@ -1,0 +1,19 @@
+# One image for the api, worker and viewer services of docker-compose.yml.
+FROM python:3.11-slim
+ENV PYTHONUNBUFFERED=1 GIT_PYTHON_REFRESH=quiet PIP_NO_CACHE_DIR=1
+RUN apt-get update && apt-get install -y --no-install-recommends git libgl1 libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+WORKDIR /app
+# torch first, pinned to the CPU wheel: an unpinned torch would pull a multi-GB CUDA build.
+RUN pip install "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu
+COPY pyproject.toml README.md ./
+COPY mhit_core ./mhit_core
+COPY server ./server
+COPY jobs ./jobs
+COPY bench ./bench
+COPY web ./web
+COPY zoo ./zoo
+RUN pip install ".[postgres]"
+ENV MHIT_WEB_DIR=/app/web
+EXPOSE 8000 8080
+CMD ["mhit", "serve", "--host", "0.0.0.0", "--workers", "0"]
