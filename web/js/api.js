@@ -37,7 +37,7 @@ export function fieldErrorsOf(body) {
     const loc = Array.isArray(err.loc) ? err.loc.filter((p) => p !== "body" && p !== "query") : [];
     const field = loc.length ? String(loc[0]) : "";
     const rest = loc.slice(1).join(".");
-    let msg = err.msg || "invalid value";
+    let msg = (err.msg || "invalid value").replace(/^Value error, /, "");
     if (rest) msg = `${rest}: ${msg}`;
     (out[field] ||= []).push(msg);
   }

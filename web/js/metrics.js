@@ -4,7 +4,17 @@
 // one `reward/<term>` per Table II term, losses...), so nothing here is a fixed list: the page shows every
 // key, headline curves first, then one section per key prefix.
 
-const RETURN_PATTERNS = [/^return$/i, /^mean_return$/i, /mean_reward$/i, /(^|\/)return$/i, /return/i];
+// The same order of preference as the server's experiment summary (server/summary.py RETURN_KEYS).
+const RETURN_PATTERNS = [
+  /^return$/,
+  /^mean_return$/,
+  /^episode_return$/,
+  /^train\/mean_reward$/,
+  /^Train\/mean_reward$/,
+  /^reward$/,
+  /mean_reward$/i,
+  /return/i,
+];
 
 /** The key that best stands for the mean episode return, or null. */
 export function returnKey(keys) {

@@ -134,7 +134,7 @@ export async function render(root, { jobId, runId }) {
                 "Re-run",
               )
             : null,
-          run && (run.method === "srb" || job?.method === "srb")
+          run && run.method === "srb" && job?.state === "succeeded"
             ? h("a.btn.btn-ghost", { href: `#/new?${new URLSearchParams({ motion: run.motion, method: "mhit", from_run_id: run.id })}`, title: "Transfer this SRB policy to the full body" }, "Transfer with MHIT →")
             : null,
         ),
@@ -156,7 +156,7 @@ export async function render(root, { jobId, runId }) {
       job?.experiment_id ? item("Experiment", h("a", { href: `#/experiments/${job.experiment_id}` }, `#${job.experiment_id}`)) : null,
       job ? item("Waits for", depends) : null,
       run?.from_run_id ? item("Starts from", h("a", { href: `#/runs/${run.from_run_id}` }, `run #${run.from_run_id}`)) : null,
-      job?.message ? h("div.meta-item.wide", h("span.k", "Message"), h(`span.v.message.state-${job.state}`, job.message)) : null,
+      job?.message && job.message !== job.state ? h("div.meta-item.wide", h("span.k", "Message"), h(`span.v.message.state-${job.state}`, job.message)) : null,
     );
   }
 

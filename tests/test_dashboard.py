@@ -1,0 +1,394 @@
+"""The dashboard in real headless Chromium against the real API, SQLite file, worker and `mhit train`.
+
+Debian's /usr/bin/chromium is driven by Playwright (no `playwright install`). The API runs under uvicorn on a
+loopback port with its own data folder; jobs are trained by the service's own local workers running the real
+trainer with tiny settings, so the browser sees real SSE events and real metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+REPO = Path(__file__).resolve().parent.parent
+SHOTS = Path(os.environ.get("MHIT_DASHBOARD_SHOTS", "")) if os.environ.get("MHIT_DASHBOARD_SHOTS") else None
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian chromium is not installed"),
+]
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Service:
+    url: str
+    token: str | None
+    data: Path
+    proc: subprocess.Popen
+
+    def client(self) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+
+def _has_serve() -> bool:
+    return (REPO / "jobs" / "commands" / "serve.py").exists()
+
+
+def _start(tmp: Path, token: str | None = None, workers: int = 2) -> Service:
+    """`mhit serve` on a free loopback port: API, dashboard and local workers, SQLite under `tmp`."""
+    port = _free_port()
+    env = {**os.environ, "MHIT_TORCH_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env.pop("MHIT_TOKEN", None)
+    if token:
+        env["MHIT_TOKEN"] = token
+    if _has_serve():
+        cmd = [sys.executable, "-m", "jobs.cli", "serve", "--port", str(port), "--data", str(tmp)]
+        cmd += ["--workers", str(workers)]
+    else:  # the API alone (no workers): enough for the tests that train nothing
+        env["MHIT_DATA"] = str(tmp)
+        cmd = [sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1", "--port", str(port)]
+    log = open(tmp / "service.log", "wb")  # noqa: SIM115 - closed with the process
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"service exited: {(tmp / 'service.log').read_text()[-3000:]}")
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                return Service(url, token, tmp, proc)
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    _stop(proc)
+    raise RuntimeError("service did not answer /healthz within 60 s")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is not None:
+        return
+    os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory) -> Iterator[Service]:
+    svc = _start(tmp_path_factory.mktemp("dash"))
+    yield svc
+    _stop(svc.proc)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    with playwright_sync.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser):
+    ctx = browser.new_context(viewport={"width": 1360, "height": 900})
+    pg = ctx.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.set_default_timeout(15_000)
+    yield pg
+    ctx.close()
+    assert not errors, f"JavaScript errors on the page: {errors}"
+
+
+def _shot(page, name: str) -> None:
+    if SHOTS:
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
+
+
+def _needs_trainer(service: Service) -> None:
+    if not _has_serve():
+        pytest.skip("`mhit serve` (API + local workers) is not in the tree yet")
+
+
+# ---------------------------------------------------------------------------------------------- form
+
+
+def _totals(service: Service) -> tuple[int, int]:
+    with service.client() as c:
+        return c.get("/api/jobs").json()["total"], c.get("/api/experiments").json()["total"]
+
+
+def test_bad_form_value_shows_the_api_message_at_its_field(service, page):
+    before = _totals(service)
+    page.goto(f"{service.url}/#/new")
+    page.fill("#job-form [name=iterations]", "-5")
+    page.fill("#job-form [name=num_envs]", "0")
+    page.click("#submit-job")
+    iterations_error = page.locator('#job-form .field-error[data-error-for="iterations"]')
+    playwright_sync.expect(iterations_error).to_contain_text("greater than or equal to 1")
+    playwright_sync.expect(page.locator('#job-form .field-error[data-error-for="num_envs"]')).to_contain_text(
+        "greater than or equal to 1"
+    )
+    # Only the bad fields are marked, and the message is the API's own (nothing was written).
+    assert page.locator("#job-form .field.invalid").count() == 2
+    assert page.locator('#job-form .field-error[data-error-for="seed"]').inner_text() == ""
+    assert _totals(service) == before
+
+    # An unknown override key is refused by the API and shown at the overrides field.
+    page.fill("#job-form [name=iterations]", "3")
+    page.fill("#job-form [name=num_envs]", "4")
+    page.fill("#job-form [name=overrides]", "no_such.setting = 3")
+    page.click("#submit-job")
+    playwright_sync.expect(
+        page.locator('#job-form .field-error[data-error-for="overrides"]')
+    ).to_contain_text("no_such")
+    assert page.locator('#job-form .field-error[data-error-for="iterations"]').inner_text() == ""
+    _shot(page, "form-errors")
+
+    # The sweep form: no method ticked -> the API's message under the methods.
+    page.click("#tab-sweep")
+    page.fill("#sweep-form [name=name]", "empty")
+    for box in page.locator("#sweep-form input[name=methods]").all():
+        box.uncheck()
+    page.click("#submit-sweep")
+    playwright_sync.expect(
+        page.locator('#sweep-form .field-error[data-error-for="methods"]')
+    ).not_to_be_empty()
+    assert _totals(service) == before
+
+
+# ----------------------------------------------------------------------------------------- smoothing
+
+
+def _tensorboard_ema(values: list[float], weight: float) -> list[float]:
+    """TensorBoard's debiased EMA, written independently of web/js/smoothing.js."""
+    out, last, n = [], 0.0, 0
+    for v in values:
+        if not math.isfinite(v):
+            out.append(v)
+            continue
+        last = last * weight + (1 - weight) * v
+        n += 1
+        out.append(last / (1 - weight**n))
+    return out
+
+
+def test_smoothing_is_tensorboards_debiased_ema(service, page):
+    page.goto(f"{service.url}/#/jobs")
+    values = [math.sin(0.3 * i) * 5 + 0.1 * i for i in range(60)]
+    for weight in (0.0, 0.6, 0.95, 0.999):
+        got = page.evaluate(
+            "([v, w]) => import('/js/smoothing.js').then((m) => m.debiasedEma(v, w))", [values, weight]
+        )
+        want = _tensorboard_ema(values, weight) if weight else values
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
+    # Debiasing: the smoothed curve starts on the data, and a constant stays constant.
+    const = page.evaluate("import('/js/smoothing.js').then((m) => m.debiasedEma([4, 4, 4, 4], 0.99))")
+    assert const == pytest.approx([4, 4, 4, 4])
+    # The slider is capped at 0.999 as in TensorBoard.
+    capped = page.evaluate("import('/js/smoothing.js').then((m) => m.debiasedEma([1, 2, 3], 5))")
+    assert capped == pytest.approx(_tensorboard_ema([1, 2, 3], 0.999))
+
+
+# ------------------------------------------------------------------------------------------ token
+
+
+def test_token_required_message_then_pasted_token_works(tmp_path, page):
+    svc = _start(tmp_path, token="s3cret-token", workers=0)
+    try:
+        page.goto(f"{svc.url}/#/new")
+        page.fill("#job-form [name=iterations]", "2")
+        page.click("#submit-job")
+        banner = page.locator("#banner")
+        playwright_sync.expect(banner).to_be_visible()
+        playwright_sync.expect(banner).to_contain_text("token")
+        playwright_sync.expect(page.locator("#token-panel")).to_be_visible()
+        page.fill("#token-input", "s3cret-token")
+        page.click("#token-form button[type=submit]")
+        playwright_sync.expect(banner).to_be_hidden()
+        assert page.evaluate("localStorage.getItem('mhit.token')") == "s3cret-token"
+        page.click("#submit-job")
+        page.wait_for_url("**/#/jobs/*")
+        with httpx.Client(base_url=svc.url, timeout=10) as c:
+            assert c.get("/api/jobs").json()["total"] == 1
+    finally:
+        _stop(svc.proc)
+
+
+# ------------------------------------------------------------------------------ live training (slow)
+
+
+def _return_points(page) -> int:
+    """Points drawn on the first headline chart (the return curve; its key depends on the trainer)."""
+    return page.evaluate(
+        "() => Number(document.querySelector('.curve-group[data-group=Headline] .chart')?.dataset.points || 0)"
+    )
+
+
+@pytest.mark.slow
+def test_submitted_job_reaches_succeeded_while_its_curve_gains_points(service, page):
+    _needs_trainer(service)
+    page.goto(f"{service.url}/#/new")
+    page.select_option("#job-form [name=motion]", "trot")
+    page.select_option("#job-form [name=method]", "srb")
+    page.fill("#job-form [name=iterations]", "12")
+    page.fill("#job-form [name=num_envs]", "8")
+    page.click("#submit-job")
+    page.wait_for_url("**/#/jobs/*")
+    job_id = int(page.url.rsplit("/", 1)[1])
+
+    seen: list[tuple[str, int]] = []  # (state badge, points on the return curve), sampled live
+    deadline = time.monotonic() + 150
+    state = ""
+    while time.monotonic() < deadline:
+        state = page.locator("h1 .badge").inner_text()
+        seen.append((state, _return_points(page)))
+        if state in ("succeeded", "failed", "cancelled"):
+            break
+        page.wait_for_timeout(250)
+    _shot(page, "run-page")
+    assert state == "succeeded", f"job {job_id} ended {state!r}; samples {seen[-5:]}"
+    running_points = [n for s, n in seen if s == "running"]
+    assert running_points, "the page never showed the job running"
+    # The curve grew while the job ran, without reloading the page (SSE).
+    assert len(set(running_points)) >= 2, f"no growth seen live: {seen}"
+    assert running_points == sorted(running_points)
+    # Finally every stored iteration is on the curve.
+    with service.client() as c:
+        job = c.get(f"/api/jobs/{job_id}").json()
+        metrics = c.get(f"/api/runs/{job['run_id']}/metrics").json()
+    page.wait_for_function(
+        "n => Number(document.querySelector('.curve-group[data-group=Headline] .chart').dataset.points) >= n",
+        arg=len(metrics["iterations"]),
+    )
+    assert len(metrics["iterations"]) == 12
+    playwright_sync.expect(page.locator(".head-progress .progress-label")).to_have_text("12 / 12")
+    playwright_sync.expect(page.locator("#csv-link")).to_have_attribute(
+        "href", f"/api/runs/{job['run_id']}/metrics.csv"
+    )
+
+
+@pytest.mark.slow
+def test_experiment_page_shows_bars_boxes_and_band(service, page):
+    _needs_trainer(service)
+    body = {
+        "name": "dashboard-2x2",
+        "motion": "trot",
+        "methods": ["srb", "vanilla"],
+        "seeds": 2,
+        "iterations": 4,
+        "srb_iterations": 4,
+        "num_envs": 8,
+    }
+    with service.client() as c:
+        exp = c.post("/api/experiments", json=body).json()
+    page.goto(f"{service.url}/#/experiments/{exp['id']}")
+    with service.client() as c:
+        deadline = time.monotonic() + 150
+        while time.monotonic() < deadline:
+            jobs = c.get("/api/jobs", params={"experiment_id": exp["id"], "limit": 50}).json()["items"]
+            if jobs and all(j["state"] in ("succeeded", "failed", "cancelled") for j in jobs):
+                break
+            time.sleep(1)
+    assert [j["state"] for j in jobs] == ["succeeded"] * len(jobs), jobs
+    # The page updates itself from the events; wait until every seed of both methods is in the bars.
+    page.wait_for_function(
+        """() => {
+          const el = document.querySelector('#normalized-chart');
+          const seeds = el && el.data && el.data.find((t) => t.name === 'seeds');
+          return seeds && seeds.y.filter((v) => v !== null).length === 4;
+        }""",
+        timeout=30_000,
+    )
+    conv = page.evaluate(
+        "() => document.querySelector('#converged-chart').data.find((t) => t.meta === 'bars').x"
+    )
+    assert conv == ["srb", "vanilla"]
+    boxes = page.evaluate(
+        """() => {
+          const t = document.querySelector('#normalized-chart').data.find((t) => t.meta === 'boxes');
+          return t.x.map((m, i) => [m, t.base[i], t.y[i]]);
+        }"""
+    )
+    assert [b[0] for b in boxes] == ["srb", "vanilla"]
+    assert all(b[2] >= 0 for b in boxes)  # max - min
+    band = page.evaluate(
+        """() => document.querySelector('#curves-chart').data
+             .filter((t) => t.meta === 'band').map((t) => ({name: t.name, n: t.x.length}))"""
+    )
+    assert [b["name"] for b in band] == ["srb band", "vanilla band"]
+    assert all(b["n"] >= 2 for b in band)
+    # Two seeds per method: the band's upper edge is the max over seeds, never below the mean line.
+    gaps = page.evaluate(
+        """() => {
+          const d = document.querySelector('#curves-chart').data;
+          const out = [];
+          for (const m of ['srb', 'vanilla']) {
+            const lo = d.find((t) => t.name === m + ' min'), hi = d.find((t) => t.name === m + ' band');
+            const mean = d.find((t) => t.name === m);
+            out.push(hi.y.map((v, i) => [lo.y[i], mean.y[i], v]));
+          }
+          return out;
+        }"""
+    )
+    for method in gaps:
+        for lo, mean, hi in method:
+            assert lo - 1e-9 <= mean <= hi + 1e-9
+    assert page.locator("#summary-table tr.method-row").count() == 2
+    _shot(page, "experiment-page")
+
+
+def test_pages_render_without_errors(service, page):
+    """Every route renders (empty lists included), and the plotly bundle comes from the installed package."""
+    for route, selector in [
+        ("#/jobs", "h1"),
+        ("#/experiments", "h1"),
+        ("#/new?kind=sweep", "#sweep-form"),
+        ("#/jobs/999999", ".error-box"),
+        ("#/experiments/999999", ".error-box"),
+        ("#/nowhere", ".empty"),
+    ]:
+        page.goto(f"{service.url}/{route}")
+        playwright_sync.expect(page.locator(selector).first).to_be_visible()
+    page.goto(f"{service.url}/#/jobs")
+    page.wait_for_function("() => !!window.Plotly")
+    r = httpx.get(f"{service.url}/vendor/plotly.min.js", timeout=10)
+    assert r.status_code == 200 and "plotly" in r.text[:400].lower()
+    import plotly
+
+    assert len(r.content) == (Path(plotly.__file__).parent / "package_data" / "plotly.min.js").stat().st_size
+    assert httpx.get(f"{service.url}/vendor/nothing.js", timeout=10).status_code == 404
