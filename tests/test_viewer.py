@@ -16,23 +16,13 @@ import pytest
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig
 from mhit_core.viewer.app import LaneSpec, ViewerApp, ViewerConfig
+from mhit_core.viewer.browser import CHROMIUM, CHROMIUM_ARGS
 from mhit_core.viewer.lanes import build_lanes
 from mhit_core.viewer.meshes import model_geom_meshes
 from mhit_core.viewer.sources import StandingLane
 
 # The console entry point, as a user runs it (`python -m jobs.cli` would load jobs.cli twice, as __main__ too).
 MHIT = [sys.executable, "-c", "import sys; from jobs.cli import main; sys.exit(main())"]
-
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-]
 
 
 def _motion_lanes(motion: str = "backflip"):
@@ -196,7 +186,7 @@ def test_chromium_renders_canvas_and_button_reaches_server(app, tmp_path):
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(app.url, wait_until="load")

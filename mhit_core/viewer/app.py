@@ -158,7 +158,7 @@ class ViewerApp:
             self.playback.record([lane.source.reset() for lane in self.lanes])
             self._draw()
 
-    def step(self) -> bool:
+    def step(self, draw: bool = True) -> bool:
         """Advance one control step: replay a recorded one, or simulate a new one at the live edge.
 
         Returns False when the episode had ended (the caller loops or pauses).
@@ -173,7 +173,8 @@ class ViewerApp:
                 if current is not None and any(s.done for s in current):
                     return False
                 self.playback.record([lane.source.step() for lane in self.lanes])
-            self._draw()
+            if draw:
+                self._draw()
             return True
 
     def seek(self, index: int) -> None:
@@ -265,14 +266,18 @@ class ViewerApp:
         return self.playback.current()
 
     def _loop(self) -> None:
-        next_t = time.perf_counter()
+        next_t = last_draw = time.perf_counter()
         while not self._stop.is_set():
             if not self.playback.playing or not self.lanes:
                 time.sleep(0.02)
                 next_t = time.perf_counter()
                 continue
             dt = min(lane.source.control_dt for lane in self.lanes) / max(self.playback.speed, 1e-3)
-            advanced = self.step()
+            now = time.perf_counter()
+            draw = now - last_draw >= 1.0 / self.config.max_draw_hz
+            advanced = self.step(draw=draw)
+            if draw:
+                last_draw = now
             if not advanced:
                 if self.config.loop:
                     time.sleep(0.5)

@@ -91,16 +91,16 @@ class Panel:
 
         @self.step_btn.on_click
         def _(event: viser.GuiEvent) -> None:
-            app.events.append(("step", event.client_id))
             app.play(False)
             app.step()
             self.sync()
+            app.events.append(("step", event.client_id))
 
         @self.reset_btn.on_click
         def _(event: viser.GuiEvent) -> None:
-            app.events.append(("reset", event.client_id))
             app.reset()
             self.sync()
+            app.events.append(("reset", event.client_id))
 
         @self.speed.on_update
         def _(_: viser.GuiEvent) -> None:

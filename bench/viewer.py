@@ -1,0 +1,138 @@
+"""Viewer updates per second: two robots (SRB + full body) with CoM lines and GRF arrows while the policies run.
+
+An *update* is what the play loop does each control step: step every lane's policy and physics, record the
+snapshots, and redraw every lane (body poses, feet, GRF arrows, CoM line over the last `trail_points` steps,
+labels, panel) inside one `server.atomic()` block. The baseline, measured in the same run, is the bare
+simulation: the same lanes' `step()` without recording or drawing. The ratio updates/s ÷ bare steps/s is the
+share of the step rate the viewer keeps; the bar is 30 updates/s. With `--browser` (default when Playwright and
+Chromium are present) a headless Chromium is connected, so viser really serialises and sends every message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+BAR = 30.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--motion", default="backflip", help="motion of the lanes (default backflip, zero policy)"
+    )
+    parser.add_argument(
+        "runs", nargs="*", metavar="RUN_OR_CHECKPOINT", help="runs whose policies drive the lanes"
+    )
+    parser.add_argument("--seconds", type=float, default=4.0, help="seconds per measurement (default 4)")
+    parser.add_argument(
+        "--browser", choices=("auto", "yes", "no"), default="auto", help="connect headless Chromium"
+    )
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _rate(fn, seconds: float) -> float:
+    for _ in range(3):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while True:
+        fn()
+        n += 1
+        if time.perf_counter() - t0 >= seconds:
+            break
+    return n / (time.perf_counter() - t0)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    from mhit_core.viewer.app import ViewerApp, ViewerConfig
+    from mhit_core.viewer.lanes import build_lanes, resolve_run
+
+    runs = [resolve_run(p) for p in args.runs]
+    try:
+        built = build_lanes(runs, motion=args.motion)
+    except ImportError:  # no motion environment in this tree: two standing full-body lanes
+        built = build_lanes(runs, motion=None)
+        built.lanes = built.lanes * 1
+        from mhit_core.viewer.app import LaneSpec
+        from mhit_core.viewer.sources import StandingLane
+
+        built.lanes.append(LaneSpec("stand 2", StandingLane(built.scene)))
+    lanes = built.lanes
+    app = ViewerApp(
+        lanes, built.scene, port=0, config=ViewerConfig(autoplay=False, loop=False), sweep=built.sweep
+    )
+    browser = None
+    try:
+        if args.browser != "no":
+            browser = _connect_browser(app, required=args.browser == "yes")
+
+        def bare() -> None:
+            for lane in lanes:
+                if lane.source.step().done:
+                    lane.source.reset()
+
+        def update() -> None:
+            if not app.step():
+                app.reset()
+
+        bare_rate = _rate(bare, args.seconds)
+        app.reset()
+        update_rate = _rate(update, args.seconds)
+        grf_on = sum(lane.drawing.grf.count for lane in app.lanes)
+        trail = max(lane.drawing.trail.num_points for lane in app.lanes)
+    finally:
+        if browser is not None:
+            browser[1].close()
+            browser[0].stop()
+        app.stop()
+    out = {
+        "machine": f"{os.cpu_count()} cores",
+        "lanes": [f"{lane.spec.title} ({lane.source.kind})" for lane in app.lanes],
+        "browser_connected": browser is not None,
+        "bare_steps_per_s": round(bare_rate, 1),
+        "updates_per_s": round(update_rate, 1),
+        "ratio_vs_bare": round(update_rate / bare_rate, 3),
+        "bar_updates_per_s": BAR,
+        "meets_bar": update_rate >= BAR,
+        "trail_points_at_end": trail,
+        "grf_arrows_at_end": grf_on,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"lanes: {', '.join(out['lanes'])}; browser connected: {out['browser_connected']}")
+        print(f"bare simulation   {bare_rate:8.1f} steps/s (baseline, same lanes, no drawing)")
+        print(f"viewer updates    {update_rate:8.1f} updates/s  = {update_rate / bare_rate:.2f} x baseline")
+        print(f"bar               {BAR:8.1f} updates/s  -> {'met' if update_rate >= BAR else 'NOT met'}")
+    return 0
+
+
+def _connect_browser(app, required: bool):
+    try:
+        from playwright.sync_api import sync_playwright
+
+        from mhit_core.viewer.browser import CHROMIUM, CHROMIUM_ARGS
+    except ImportError:
+        if required:
+            raise
+        return None
+    pw = sync_playwright().start()
+    try:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    except Exception:
+        pw.stop()
+        if required:
+            raise
+        return None
+    page = browser.new_page(viewport={"width": 960, "height": 640})
+    page.goto(app.url, wait_until="load")
+    deadline = time.monotonic() + 30
+    while not app.server.get_clients() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    page.wait_for_timeout(1000)
+    return pw, browser

@@ -1,0 +1,261 @@
+"""Lanes driven by a policy in a `MotionEnv`: the SRB and full-body backends of one motion (paper Fig. 2).
+
+Each lane owns a one-environment `MotionEnv` (through the training's VecEnv adapter, so observations are
+exactly what the policy saw in training) and reads the backend's `BodyState` after every step. The full-body
+lane also reads MuJoCo's generalised positions (to pose every body) and computes the whole-body CoM with the
+current lambda's masses. Pushes go through `xfrc_applied` on the trunk of the MuJoCo batch.
+
+The env resets itself when an episode ends; the lane then repeats the last pre-reset snapshot marked `done`
+with the motion's success, so the viewer shows the episode's real end and not the next start.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+
+from mhit_core.robot import go1
+from mhit_core.robot.scenes import SceneConfig
+from mhit_core.viewer.app import LaneSpec
+from mhit_core.viewer.playback import Snapshot
+
+Policy = Callable[[Any], torch.Tensor]
+
+
+class ZeroPolicy:
+    """The action layout's offsets: gravity-compensating stance GRFs and the nominal swing paths."""
+
+    def __init__(self, num_actions: int) -> None:
+        self.num_actions = num_actions
+
+    def __call__(self, obs: Any) -> torch.Tensor:
+        return torch.zeros(obs.batch_size[0], self.num_actions)
+
+
+def load_actor(path: str | Path) -> tuple[Policy, dict]:
+    """The deterministic actor of a run's checkpoint (or zoo policy) and the run's config dict."""
+    from rsl_rl.models import MLPModel
+    from tensordict import TensorDict
+
+    from mhit_core.training.checkpoints import load_checkpoint
+    from mhit_core.training.config import TrainConfig
+
+    ckpt = load_checkpoint(path)
+    cfg = TrainConfig.from_dict(dict(ckpt["config"]))
+    dims = ckpt.get("obs_dims") or cfg.resolved.get("obs_dims")
+    num_actions = int(ckpt.get("num_actions") or cfg.resolved.get("num_actions") or 12)
+    obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
+    q = cfg.policy
+    with contextlib.redirect_stdout(io.StringIO()):
+        actor = MLPModel(
+            obs,
+            {"actor": ["policy"]},
+            "actor",
+            num_actions,
+            hidden_dims=list(q.actor_hidden_dims),
+            activation=q.activation,
+            obs_normalization=q.obs_normalization,
+            distribution_cfg={
+                "class_name": "GaussianDistribution",
+                "init_std": q.init_std,
+                "std_type": q.std_type,
+            },
+        )
+    actor.load_state_dict(ckpt["actor_state_dict"])
+    actor.eval()
+    return actor, dict(ckpt["config"])
+
+
+def _make_env(motion: str, backend: str, num_envs: int, env_overrides: dict | None = None) -> Any:
+    from mhit_core.env import make_env
+
+    return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **(env_overrides or {}))
+
+
+def _set_lambda(env: Any, lam: float) -> None:
+    from mhit_core.training.runner import apply_lambda
+
+    apply_lambda(env, lam)
+
+
+def _phase(env: Any) -> float:
+    for name in ("phase", "phase_buf"):
+        v = getattr(env, name, None)
+        if isinstance(v, torch.Tensor) and v.numel():
+            return float(v.reshape(-1)[0])
+    return float("nan")
+
+
+class EnvLane:
+    """One environment of a motion on one backend, stepped by a policy."""
+
+    def __init__(
+        self,
+        motion: str,
+        backend: str,
+        policy: Policy | None,
+        lam: float = 1.0,
+        env_overrides: dict | None = None,
+    ) -> None:
+        from mhit_core.training.vecenv import MotionVecEnv
+
+        self.kind = "fullbody" if backend == "fullbody" else "srb"
+        self.env = _make_env(motion, backend, 1, env_overrides)
+        self.venv = MotionVecEnv(self.env)
+        self.backend = self.env.backend
+        self.control_dt = float(self.venv.control_dt)
+        self.policy = policy or ZeroPolicy(self.venv.num_actions)
+        self.lam = 0.0
+        self._ret = 0.0
+        self._t = 0.0
+        self._push_steps = 0
+        self._push_wrench = np.zeros(6)
+        self._last: Snapshot | None = None
+        if self.kind == "fullbody":
+            self._xfrc = self.backend.batch.bind("xfrc_applied")
+            self._qpos = self.backend.batch.bind("qpos")
+            self._trunk = self.backend.model.body(go1.TRUNK_BODY).id
+            self._com_data = mujoco.MjData(self.backend.model)
+            self._com_model = self.backend.model
+            self.set_lambda(lam)
+
+    # -------------------------------------------------------------------------------------------------------
+    def inertia_model(self) -> mujoco.MjModel | None:
+        return self._com_model if self.kind == "fullbody" else None
+
+    def set_lambda(self, lam: float) -> None:
+        if self.kind != "fullbody":
+            return
+        _set_lambda(self.env, lam)
+        self.lam = float(self.backend.lam)
+        self._com_model = self.backend.batch.get_model(0)  # the per-simulation masses at this lambda
+
+    def push(self, force: np.ndarray, torque: np.ndarray, steps: int) -> None:
+        if self.kind != "fullbody":
+            return
+        self._push_wrench = np.concatenate([force, torque])
+        self._push_steps = max(1, int(steps))
+
+    def reset(self) -> Snapshot:
+        self._obs = self.venv.reset()
+        self._ret, self._t, self._push_steps = 0.0, 0.0, 0
+        if self.kind == "fullbody":
+            self._xfrc[0, self._trunk] = 0.0
+        self._last = self._snapshot()
+        return self._last
+
+    def step(self) -> Snapshot:
+        if self.kind == "fullbody":
+            self._xfrc[0, self._trunk] = self._push_wrench if self._push_steps > 0 else 0.0
+            self._push_steps = max(0, self._push_steps - 1)
+        with torch.inference_mode():
+            action = self.policy(self._obs)
+            self._obs, reward, done, _ = self.venv.step(action)
+        self._ret += float(reward[0])
+        self._t += self.control_dt
+        if bool(done[0]):
+            info = self.venv.last_info or {}
+            s = info.get("success")
+            assert self._last is not None
+            last = Snapshot(**{**self._last.__dict__})
+            last.ret, last.done = self._ret, True
+            last.success = bool(s.reshape(-1)[0]) if isinstance(s, torch.Tensor) else None
+            self._last = last
+            return last
+        self._last = self._snapshot()
+        return self._last
+
+    def _snapshot(self) -> Snapshot:
+        st = self.backend.state()
+        pos = st.pos[0].double().numpy()
+        rot = st.rot[0].double().numpy()
+        qpos = None
+        if self.kind == "fullbody":
+            qpos = self._qpos[0].copy()
+            self._com_data.qpos[:] = qpos
+            mujoco.mj_kinematics(self._com_model, self._com_data)
+            mujoco.mj_comPos(self._com_model, self._com_data)
+            com = self._com_data.subtree_com[self._trunk].copy()
+        else:
+            com = pos + rot @ _composite_com()
+        return Snapshot(
+            t=self._t,
+            phase=_phase(self.env),
+            lam=self.lam,
+            ret=self._ret,
+            pos=pos,
+            rot=rot,
+            com=com,
+            feet=st.feet[0].double().numpy(),
+            contact=st.contact[0].numpy().astype(bool),
+            grf=st.grf[0].double().numpy(),
+            qpos=qpos,
+        )
+
+
+_COMP_COM: np.ndarray | None = None
+
+
+def _composite_com() -> np.ndarray:
+    global _COMP_COM
+    if _COMP_COM is None:
+        from mhit_core.homotopy import nominal_composite
+
+        _COMP_COM = nominal_composite().com
+    return _COMP_COM
+
+
+def make_sweep(motion: str, policy: Policy | None, num_envs: int = 8, env_overrides: dict | None = None):
+    """A λ sweep of `policy` on the full body: `num_envs` episodes per λ, mean return and success rate."""
+
+    def sweep(lams: np.ndarray, progress: Callable[[float], None]) -> tuple[np.ndarray, np.ndarray]:
+        from mhit_core.evaluation.evaluate import run_episodes
+        from mhit_core.training.vecenv import MotionVecEnv
+
+        env = _make_env(motion, "fullbody", num_envs, env_overrides)
+        venv = MotionVecEnv(env)
+        pol = policy or ZeroPolicy(venv.num_actions)
+        rets, succ = [], []
+        for i, lam in enumerate(lams):
+            _set_lambda(env, float(lam))
+            with torch.inference_mode():
+                per = run_episodes(pol, env, venv)
+            rets.append(float(per["return"].mean()))
+            succ.append(float(per["success"].mean()))
+            progress((i + 1) / len(lams))
+        return np.array(rets), np.array(succ)
+
+    return sweep
+
+
+def build_motion_lanes(runs: list, motion: str, scene: SceneConfig, show_srb: bool = True, lam: float = 1.0):
+    """Lanes for a motion: the SRB lane of the first policy, then one full-body lane per run (or the zero policy)."""
+    from mhit_core.viewer.lanes import BuiltLanes
+
+    policies: list[tuple[str, Policy | None, dict]] = []
+    for ref in runs:
+        actor, _ = load_actor(ref.checkpoint)
+        policies.append((ref.title, actor, ref.meta()))
+    if not policies:
+        policies.append(("zero policy", None, {"policy": "zero (action offsets)"}))
+    lanes: list[LaneSpec] = []
+    if show_srb:
+        title, pol, meta = policies[0]
+        lanes.append(LaneSpec(f"SRB · {title}", EnvLane(motion, "srb", pol), meta))
+    for title, pol, meta in policies:
+        lanes.append(LaneSpec(f"full body · {title}", EnvLane(motion, "fullbody", pol, lam=lam), meta))
+    # Draw the world the physics collides with: the full-body backend's own scene where it has one.
+    for spec in lanes:
+        cfg = getattr(getattr(spec.source.backend, "cfg", None), "scene", None)
+        if isinstance(cfg, SceneConfig):
+            scene = cfg
+            break
+    sweep = make_sweep(motion, policies[0][1])
+    return BuiltLanes(lanes, scene, sweep, f"mhit viewer · {motion}")
