@@ -54,6 +54,28 @@ export function heatmapsOf(summary) {
   return out;
 }
 
+/** Numeric top-level eval.json values of each run, as {keys, rows: [{method, stats: {key: {mean, min, max, n}}}]}. */
+export function evalTable(summary) {
+  const keys = new Set();
+  const rows = [];
+  for (const [method, m] of Object.entries(summary.methods || {})) {
+    const values = {};
+    for (const r of m.runs || []) {
+      for (const [k, v] of Object.entries(r.eval || {})) {
+        if (typeof v !== "number" || !Number.isFinite(v)) continue;
+        keys.add(k);
+        (values[k] ||= []).push(v);
+      }
+    }
+    const stats = {};
+    for (const [k, vs] of Object.entries(values)) {
+      stats[k] = { mean: vs.reduce((a, b) => a + b, 0) / vs.length, min: Math.min(...vs), max: Math.max(...vs), n: vs.length };
+    }
+    rows.push({ method, stats });
+  }
+  return { keys: [...keys].sort((a, b) => (a === "success_rate" ? -1 : b === "success_rate" ? 1 : a.localeCompare(b))), rows };
+}
+
 export async function render(root, { experimentId }) {
   const page = h("section.page");
   root.append(page);
@@ -76,6 +98,7 @@ export async function render(root, { experimentId }) {
   const curvesEl = h("div.chart.chart-wide#curves-chart");
   const summaryTable = h("div.card.flush");
   const heatmapsHost = h("div");
+  const evalHost = h("div");
   const summaryNote = h("div.muted.note");
   const table = jobTable({ empty: "This experiment has no jobs." });
   const smoothValue = h("output", smoothing.toFixed(3));
@@ -116,6 +139,7 @@ export async function render(root, { experimentId }) {
       curvesEl,
     ),
     summaryTable,
+    evalHost,
     heatmapsHost,
     h("h2.section", "Jobs"),
     h("div.card.flush", table.el),
@@ -220,6 +244,39 @@ export async function render(root, { experimentId }) {
             h("tbody", rows),
           )
         : h("div.empty", "No runs yet."),
+    );
+
+    const ev = evalTable(summary);
+    fill(
+      evalHost,
+      ev.keys.length
+        ? [
+            h("h2.section", "Final evaluation ", h("span.muted.small", "(eval.json: mean over seeds, min–max)")),
+            h(
+              "div.card.flush.table-wrap",
+              h(
+                "table.table#eval-table",
+                h("thead", h("tr", h("th", "method"), ev.keys.map((k) => h("th.num", k.replace(/_/g, " "))))),
+                h(
+                  "tbody",
+                  ev.rows.map((r, i) =>
+                    h(
+                      "tr",
+                      h("td", h("span.swatch", { style: `background:${colorOf(r.method, i)}` }), h("strong", r.method)),
+                      ev.keys.map((k) => {
+                        const st = r.stats[k];
+                        return h(
+                          "td.num",
+                          st ? [fmtNumber(st.mean), st.n > 1 ? h("span.muted.small", ` ${fmtNumber(st.min)}–${fmtNumber(st.max)}`) : null] : "–",
+                        );
+                      }),
+                    ),
+                  ),
+                ),
+              ),
+            ),
+          ]
+        : null,
     );
 
     const maps = heatmapsOf(summary);
