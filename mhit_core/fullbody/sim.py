@@ -199,41 +199,49 @@ class FullBodySim:
 
     def step(self, cmd: LegCommand) -> None:
         """One control period of `substeps` physics steps with the Sec. IV-B conversion at every substep."""
-        c = self.cfg.control
         n = self.num_envs
         stance = cmd.stance.detach().cpu().numpy().astype(bool)
         grf_cmd = np.nan_to_num(cmd.grf.detach().cpu().double().numpy(), nan=0.0, posinf=0.0, neginf=0.0)
         target = cmd.foot_target.detach().cpu().double().numpy()
-        target = np.where(np.isfinite(target), target, np.nan)  # a non-finite target falls back to holding
-        qpos, qvel = self._qpos, self._qvel
+        bad_target = ~np.isfinite(target).all(-1)  # a non-finite swing target falls back to holding the foot
         t_start = self._time.copy()
-
-        found, normal = self._contacts()
+        _, normal = self._contacts()
         grf = self._project(grf_cmd, normal)
-        used_normal = normal.copy()
-        hold_b, _ = leg_kinematics(
-            qpos[:, 7:].reshape(n, 4, 3)
-        )  # stance-not-in-contact hold point (base frame)
-        hold_zero = c.stance_no_contact == "zero"
-        bad_target = ~np.isfinite(target).all(-1)
+        # stance-not-in-contact (and bad-target) feet hold their base-frame position of the period's start
+        hold_b, _ = leg_kinematics(self._qpos[:, 7:].reshape(n, 4, 3))
+        with np.errstate(invalid="ignore", over="ignore"):  # a corrupted copy is caught by the guard below
+            self._substeps(stance, grf_cmd, grf, normal, np.nan_to_num(target), stance | bad_target, hold_b)
+        self._guard(t_start)
 
-        use_hold = stance | bad_target
-        world = np.concatenate([np.nan_to_num(target), grf], axis=1)  # (N, 8, 3): targets, GRFs
+    def _substeps(
+        self,
+        stance: np.ndarray,
+        grf_cmd: np.ndarray,
+        grf: np.ndarray,
+        used_normal: np.ndarray,
+        target: np.ndarray,
+        use_hold: np.ndarray,
+        hold_b: np.ndarray,
+    ) -> None:
+        c = self.cfg.control
+        n = self.num_envs
+        qpos, qvel = self._qpos, self._qvel
+        world = np.concatenate([target, grf, np.zeros((n, 1, 3))], axis=1)  # (N, 9, 3): targets, GRFs, v
         for _ in range(self.substeps):
             found, normal = self._contacts()
             moved = found & stance & (np.abs(normal - used_normal).sum(-1) > 1e-6)
             if moved.any():  # a stance foot met another surface (floor -> wall): its cone changes
                 grf[moved] = self._project(grf_cmd[moved], normal[moved])
                 used_normal[moved] = normal[moved]
-                world[:, 4:] = grf
+                world[:, 4:8] = grf
             # Everything in the base frame: J needs no rotation there, and the hold point is already base-frame.
             rot = quat_to_rot(qpos[:, 3:7])
             rel = world.copy()
             rel[:, :4] -= qpos[:, None, 0:3]
-            rel = np.concatenate([rel, qvel[:, None, 0:3]], axis=1)
+            rel[:, 8] = qvel[:, 0:3]
             rel_b = rel @ rot  # row vectors: x^T R = (R^T x)^T
             p_b, jac_b = leg_kinematics(qpos[:, 7:].reshape(n, 4, 3))
-            # foot velocity in world, expressed in the base frame: R^T v + omega_b x p_b + J_b qdot
+            # the foot's world velocity in base axes: R^T v + omega_b x p_b + J_b qdot
             vel_b = (
                 rel_b[:, 8:9]
                 + cross(qvel[:, None, 3:6], p_b)
@@ -244,15 +252,13 @@ class FullBodySim:
             tau = leg_torques(jac_b, in_contact, rel_b[:, 4:8], tgt_b, p_b, vel_b, c.kp, c.kd)
             if c.gravity_compensation:  # the legs' own gravity + Coriolis torques (MuJoCo's bias, leg rows)
                 tau += self._bias[:, 6:].reshape(n, 4, 3)
-            if hold_zero:
+            if c.stance_no_contact == "zero":
                 tau[stance & ~found] = 0.0
             tau = np.nan_to_num(clip_torques(tau), nan=0.0, copy=False).reshape(n, 12)
             self._ctrl[:] = tau
             self.batch.step(stage=self._stage_vel)
-
         self._tau[:] = tau
         self._grf_applied[:] = np.where(in_contact[..., None], grf, 0.0)
-        self._guard(t_start)
 
     def step_torque(self, tau: torch.Tensor | np.ndarray) -> None:
         """One control period with fixed joint torques (N, 12) (clipped to the motor limits) and no conversion:

@@ -1,0 +1,218 @@
+"""The batched full-body backend: standing (the J^T f sign), drops, swing PD, random actions, the NaN guard,
+lambda switching without a rebuild. Physics checked against what must happen, never against recorded numbers."""
+
+import numpy as np
+import pytest
+import torch
+
+from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
+from mhit_core.homotopy import nominal_composite
+from mhit_core.robot import go1
+from mhit_core.robot.scenes import SceneConfig
+from mhit_core.state import BodyInit, LegCommand
+
+torch.set_num_threads(1)
+
+
+def _init(n: int, z: float = go1.HOME_HEIGHT, ang_vel: torch.Tensor | None = None) -> BodyInit:
+    return BodyInit(
+        pos=torch.tensor([0.0, 0.0, z]).repeat(n, 1),
+        rot=torch.eye(3).repeat(n, 1, 1),
+        lin_vel=torch.zeros(n, 3),
+        ang_vel=torch.zeros(n, 3) if ang_vel is None else ang_vel,
+    )
+
+
+def _obs(s) -> torch.Tensor:
+    """The policy observation layout of docs/architecture.md from a BodyState (phase and command left out)."""
+    rt = s.rot.transpose(1, 2)
+    grav = rt @ torch.tensor([0.0, 0.0, -1.0])
+    v = (rt @ s.lin_vel[..., None])[..., 0]
+    w = (rt @ s.ang_vel[..., None])[..., 0]
+    feet = ((s.feet - s.pos[:, None]) @ s.rot).reshape(len(s.pos), 12)
+    return torch.cat([grav, v, w, feet, s.contact.float(), s.proprio], 1)
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.01])
+def test_standing_with_mg_over_4_per_foot(lam):
+    """paper-notes item 5: tau = -J^T f with f the ground's force on the foot. The wrong sign pulls the feet
+    off the ground (the robot drops ~0.26 m); zero or too little force folds the legs."""
+    n = 2
+    sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=1))
+    mg = nominal_composite().mass * 9.81
+    s = sim.state()
+    z0 = s.pos[:, 2].clone()
+    cmd = LegCommand(
+        torch.ones(n, 4, dtype=torch.bool), torch.tensor([0.0, 0.0, mg / 4]).repeat(n, 4, 1), s.feet
+    )
+    for _ in range(round(2.0 / sim.control_dt)):
+        sim.step(cmd)
+        s = sim.state()
+        assert (s.pos[:, 2] - z0).abs().max() < 0.02
+    assert s.contact.all() and not s.trunk_contact.any() and sim.nonfinite_total == 0
+    # still upright: open-loop equal forces drift slowly (the composite CoM is 2 mm off the feet centroid)
+    assert (s.rot[:, 2, 2] > 0.95).all()
+    torch.testing.assert_close(s.grf, cmd.grf.float())  # inside the cone and bound: applied unchanged
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.01])
+def test_drop_with_zero_torque_comes_to_rest(lam):
+    n = 3
+    sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=1, adaptive_dt=True))
+    assert sim.substeps == (10 if lam == 1.0 else 40)
+    sim.reset(
+        torch.arange(n), _init(n, 0.5, torch.tensor([[0.0, 0, 0], [1.0, -0.5, 0.3], [-1.0, 0.8, -0.6]]))
+    )
+    for _ in range(150):  # 3 s
+        sim.step_torque(torch.zeros(n, 12))
+        s = sim.state()
+        assert torch.isfinite(_obs(s)).all()
+    assert sim.nonfinite_total == 0
+    assert s.lin_vel.norm(dim=1).max() < 0.05 and s.ang_vel.norm(dim=1).max() < 0.2
+    assert (s.pos[:, 2] < 0.2).all()  # the legs folded: it lies on the floor
+    assert s.trunk_contact.any()  # zero torque: something other than the feet touches the floor
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.01])
+def test_swing_pd_reaches_a_target_5cm_away_within_0_2s(lam):
+    sim = FullBodySim(FullBodyConfig(num_envs=1, lam=lam, threads=1))
+    sim.batch.expand("opt.gravity")[:] = 0.0  # a foot in the air: the robot floats
+    sim.reset(torch.arange(1), _init(1, 1.0))
+    s = sim.state()
+    target = s.feet.clone()
+    target[0, 0] += torch.tensor([0.05, 0.0, 0.0])
+    stance = torch.tensor([[False, True, True, True]])  # the other three hold (stance, not in contact)
+    cmd = LegCommand(stance, torch.zeros(1, 4, 3), target)
+    errs = []
+    for _ in range(round(0.2 / sim.control_dt)):
+        sim.step(cmd)
+        errs.append((sim.state().feet[0, 0] - target[0, 0]).norm().item())
+    assert errs[0] < 0.05 and errs[-1] < 0.01, errs
+    # the held feet stayed where they were relative to the base
+    s2 = sim.state()
+    rel0 = (s.feet[0, 1:] - s.pos[0]) @ s.rot[0]
+    rel1 = (s2.feet[0, 1:] - s2.pos[0]) @ s2.rot[0]
+    assert (rel1 - rel0).norm(dim=-1).max() < 0.01
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.01])
+def test_random_actions_1000_steps_stay_finite(lam):
+    n = 4
+    sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=1))
+    g = torch.Generator().manual_seed(0)
+    seen_contact = seen_trunk = False
+    for i in range(1000):
+        s = sim.state()
+        obs = _obs(s)
+        assert torch.isfinite(obs).all(), i
+        seen_contact |= bool(s.contact.any())
+        seen_trunk |= bool(s.trunk_contact.any())
+        stance = torch.rand(n, 4, generator=g) < 0.5
+        grf = (torch.rand(n, 4, 3, generator=g) - 0.5) * torch.tensor([200.0, 200.0, 400.0])
+        target = s.feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.3
+        sim.step(LegCommand(stance, grf, target))
+        # applied GRFs respect the friction cone (floor normal here) and the bound
+        a = sim.state().grf
+        fn, ft = a[..., 2], a[..., :2].norm(dim=-1)
+        assert (fn >= -1e-6).all() and (ft <= sim.cfg.control.mu * fn + 1e-4).all()
+        assert (a.norm(dim=-1) <= sim.cfg.control.grf_max + 1e-3).all()
+        assert (
+            sim.state().proprio[:, 24:].abs() <= torch.tensor(go1.TORQUE_LIMITS, dtype=torch.float32) + 1e-4
+        ).all()
+        if i % 250 == 249:
+            sim.reset(torch.arange(n), _init(n))
+    assert seen_contact and seen_trunk
+
+
+def test_injected_nan_resets_that_copy_and_is_counted():
+    n = 3
+    sim = FullBodySim(FullBodyConfig(num_envs=n, threads=1))
+    init = _init(n)
+    init.pos[:, 0] = torch.tensor([0.0, 1.0, 2.0])
+    sim.reset(torch.arange(n), init)
+    mg = nominal_composite().mass * 9.81
+    s = sim.state()
+    cmd = LegCommand(
+        torch.ones(n, 4, dtype=torch.bool), torch.tensor([0.0, 0.0, mg / 4]).repeat(n, 4, 1), s.feet
+    )
+    for _ in range(5):
+        sim.step(cmd)
+    sim.batch.bind("qvel")[1, 7] = np.nan  # corrupt copy 1 between steps
+    sim.step(cmd)
+    s = sim.state()
+    assert s.nonfinite.tolist() == [False, True, False]
+    assert sim.nonfinite_total == 1 and sim.info()["nonfinite"] == 1
+    assert torch.isfinite(_obs(s)).all()
+    assert s.pos[1].tolist() == pytest.approx([1.0, 0.0, go1.HOME_HEIGHT], abs=1e-6)  # back at its own init
+    torch.testing.assert_close(s.proprio[1, :12], torch.tensor(go1.HOME_JOINTS, dtype=torch.float32))
+    sim.step(cmd)
+    assert not sim.state().nonfinite.any() and sim.nonfinite_total == 1
+    sim.batch.bind("qpos")[2, 2] = np.inf  # and a non-finite position
+    sim.step(cmd)
+    assert sim.state().nonfinite.tolist() == [False, False, True] and sim.nonfinite_total == 2
+
+
+def test_set_lambda_between_steps_without_rebuild():
+    sim = FullBodySim(FullBodyConfig(num_envs=2, lam=1.0, threads=1))
+    batch, model = sim.batch, sim.model
+    qpos = sim.batch.bind("qpos").copy()
+    sim.set_lambda(0.01)
+    assert sim.batch is batch and sim.model is model
+    np.testing.assert_array_equal(sim.batch.bind("qpos"), qpos)  # mj_setConst did not clobber the state
+    assert sim.substeps == 40 and sim.dt == pytest.approx(0.0005)
+    m0 = sim.batch.get_model(0)
+    assert m0.opt.timestep == pytest.approx(0.0005)
+    assert m0.body_mass[m0.body("FR_calf").id] == pytest.approx(0.01 * 0.195862)
+    assert sim.total_mass() == pytest.approx(go1.TOTAL_MASS_M, abs=1e-9)
+    sim.set_lambda(1.0)
+    assert sim.substeps == 10 and sim.batch.get_model(1).body_mass[1] == pytest.approx(5.204)
+
+
+def test_reset_pose_and_nominal_feet():
+    n = 2
+    sim = FullBodySim(FullBodyConfig(num_envs=n, threads=1))
+    yaw = 0.7
+    rot = torch.tensor(
+        [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]], dtype=torch.float32
+    )
+    init = BodyInit(
+        pos=torch.tensor([[0.5, -0.3, 0.4], [0.0, 0.0, 0.6]]),
+        rot=torch.stack([rot, torch.eye(3)]),
+        lin_vel=torch.tensor([[1.0, 0.0, 0.5], [0.0, 0.0, 0.0]]),
+        ang_vel=torch.tensor([[0.0, 0.0, 2.0], [0.3, 0.0, 0.0]]),
+    )
+    sim.reset(torch.arange(n), init)
+    s = sim.state()
+    torch.testing.assert_close(s.pos, init.pos)
+    torch.testing.assert_close(s.rot, init.rot, atol=1e-6, rtol=0)
+    torch.testing.assert_close(s.lin_vel, init.lin_vel)
+    torch.testing.assert_close(s.ang_vel, init.ang_vel, atol=1e-6, rtol=0)
+    feet_b = (s.feet - s.pos[:, None]) @ s.rot
+    torch.testing.assert_close(
+        feet_b, torch.tensor(go1.NOMINAL_FEET, dtype=torch.float32).expand(n, 4, 3), atol=1e-6, rtol=0
+    )
+    assert not s.contact.any()
+
+
+def test_wall_contact_uses_the_wall_normal():
+    """A stance foot pressed against the wall: its contact normal is -x and its GRF is cut to the wall's cone."""
+    cfg = FullBodyConfig(num_envs=1, threads=1, scene=SceneConfig(kind="wall", wall_distance=0.5))
+    sim = FullBodySim(cfg)
+    sim.batch.expand("opt.gravity")[:] = 0.0
+    # base such that the FR foot (nominal x = 0.1881) sits 2 mm inside the wall face at x = 0.5
+    x = 0.5 - go1.NOMINAL_FEET[0, 0] - go1.FOOT_RADIUS + 0.002
+    sim.reset(torch.arange(1), _init(1, 0.6))
+    sim.reset(
+        torch.arange(1),
+        BodyInit(torch.tensor([[x, 0.0, 0.6]]), torch.eye(3)[None], torch.zeros(1, 3), torch.zeros(1, 3)),
+    )
+    s = sim.state()
+    assert s.contact[0].tolist() == [True, True, False, False]  # both front feet share x
+    found, normal = sim._contacts()
+    np.testing.assert_allclose(normal[0, 0], [-1.0, 0.0, 0.0], atol=1e-9)
+    # push on the wall with a force that is mostly vertical: outside the wall's cone, so it is projected
+    grf = torch.zeros(1, 4, 3)
+    grf[0, 0] = torch.tensor([-20.0, 0.0, 40.0])
+    sim.step(LegCommand(torch.tensor([[True, False, False, False]]), grf, s.feet))
+    a = sim.state().grf[0, 0]
+    assert a[0] < 0 and abs(a[2]) <= sim.cfg.control.mu * (-a[0]) + 1e-4
