@@ -7,6 +7,7 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
 from jobs.cli import UsageError
 from mhit_core.names import MOTIONS
@@ -29,6 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--record-dir", default=None, help="where 'Save rollout' writes (default: the first run's)"
+    )
+    parser.add_argument(
+        "--runs-root",
+        default=os.environ.get("MHIT_VIEWER_RUNS"),
+        help="folder of run directories offered in the panel's Runs dropdown (default $MHIT_VIEWER_RUNS)",
     )
     parser.add_argument(
         "--duration", type=float, default=None, help="serve this many seconds, then exit (scripts)"
@@ -55,8 +61,12 @@ def run(args: argparse.Namespace) -> int:
     except lanes_mod.LaneError as exc:
         raise UsageError(str(exc)) from exc
     cfg = ViewerConfig(speed=args.speed, layout=args.layout)
+    if args.runs_root:
+        if not Path(args.runs_root).is_dir():
+            raise UsageError(f"--runs-root {args.runs_root}: not a directory")
+        cfg.runs_root = Path(args.runs_root)
     if args.record_dir:
-        cfg.record_dir = args.record_dir
+        cfg.record_dir = Path(args.record_dir)
     elif runs and runs[0].run_dir is not None:
         cfg.record_dir = runs[0].run_dir / "recordings"
     app, url = start_viewer(

@@ -53,6 +53,7 @@ class ViewerConfig:
     loop: bool = True  # restart from the start state when an episode ends
     sweep_lams: tuple[float, ...] = (0.01, 0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 1.0)
     record_dir: Path | None = None  # where "save rollout" writes; None = ./recordings
+    runs_root: Path | None = None  # a folder of run directories offered in the "Runs" dropdown
     style: SceneStyle = field(default_factory=SceneStyle)
 
 

@@ -27,8 +27,13 @@ class Panel:
         gui = app.server.gui
         self._syncing = False
         self._sweep_thread: threading.Thread | None = None
-        gui.add_markdown(f"**{app.title}**")
+        self.title = gui.add_markdown(f"**{app.title}**")
         self.status = gui.add_markdown("")
+        self.runs: viser.GuiDropdownHandle | None = None
+        if app.config.runs_root is not None:
+            with gui.add_folder("Runs"):
+                self.runs = gui.add_dropdown("Open run", options=("—",) + tuple(self._run_names()))
+                self.runs_refresh = gui.add_button("Refresh list", icon=viser.Icon.REFRESH)
 
         with gui.add_folder("Playback"):
             self.play_btn = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
@@ -78,6 +83,7 @@ class Panel:
             self.saved = gui.add_markdown("")
 
         self._wire()
+        self._wire_runs()
 
     # ----------------------------------------------------------------------------------------------------------
 
@@ -168,6 +174,40 @@ class Panel:
             self.saved.content = f"saved `{path}`"
             if event.client is not None:
                 event.client.send_file_download(path.name, path.read_bytes())
+
+    def _run_names(self) -> list[str]:
+        root = self.app.config.runs_root
+        if root is None or not root.is_dir():
+            return []
+        found = {p.parent.parent for p in root.glob("**/checkpoints/latest.pt")}
+        return sorted(str(p.relative_to(root)) for p in found)
+
+    def _wire_runs(self) -> None:
+        app = self.app
+        if self.runs is None:
+            return
+
+        @self.runs.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if self._syncing or self.runs.value == "—":
+                return
+            from mhit_core.viewer.lanes import LaneError, build_lanes, resolve_run
+
+            try:
+                built = build_lanes([resolve_run(str(app.config.runs_root / self.runs.value))])
+            except (LaneError, ImportError, ValueError, KeyError) as exc:
+                if event.client is not None:
+                    event.client.add_notification("Cannot open run", str(exc), color="red")
+                return
+            app.scene_cfg = built.scene
+            app.title = built.title
+            self.title.content = f"**{built.title}**"
+            app.load(built.lanes, sweep=built.sweep)
+            app.events.append(("open_run", self.runs.value))
+
+        @self.runs_refresh.on_click
+        def _(_: viser.GuiEvent) -> None:
+            self.runs.options = ("—",) + tuple(self._run_names())
 
     def _sweep(self) -> None:
         self.sweep_bar.visible = True
