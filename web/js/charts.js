@@ -75,7 +75,8 @@ const CONFIG = {
 async function draw(el, data, layout) {
   const Plotly = await whenPlotly();
   await Plotly.react(el, data, layout, CONFIG);
-  el.dataset.points = String(data.reduce((n, t) => n + (t.x ? t.x.length : 0), 0));
+  // The longest trace's length: what tests and users mean by "points on the curve".
+  el.dataset.points = String(data.reduce((n, t) => Math.max(n, t.x ? t.x.length : 0), 0));
 }
 
 /** One metric over iterations: the raw curve faint, its debiased EMA on top. */

@@ -109,7 +109,8 @@ export function stateBadge(state) {
 
 export function progressBar(job) {
   const p = Math.max(0, Math.min(1, Number(job.progress) || 0));
-  const label = job.iterations ? `${job.iteration ?? 0} / ${job.iterations}` : `${Math.round(p * 100)}%`;
+  // Iterations done from the server's progress (job.iteration is the last stored index, which may be 0-based).
+  const label = job.iterations ? `${Math.round(p * job.iterations)} / ${job.iterations}` : `${Math.round(p * 100)}%`;
   return h(
     `div.progress.state-${job.state}`,
     { role: "progressbar", "aria-valuenow": String(Math.round(p * 100)), "aria-valuemin": "0", "aria-valuemax": "100" },

@@ -27,7 +27,7 @@ const GROUP_COLORS = { Headline: "#d62728", "Reward terms": "#1f77b4" };
 /** Seconds left at the mean pace so far, or null before the first iteration. */
 function eta(job) {
   const elapsed = jobDuration(job);
-  const done = Number(job.iteration) || 0;
+  const done = (Number(job.progress) || 0) * (job.iterations || 0);
   if (!elapsed || done <= 0 || !job.iterations) return null;
   return (elapsed / done) * Math.max(0, job.iterations - done);
 }
@@ -144,7 +144,7 @@ export async function render(root, { jobId, runId }) {
     const item = (k, v) => h("div.meta-item", h("span.k", k), h("span.v", v));
     const depends = job?.depends_on?.length ? job.depends_on.map((d, i) => [i ? ", " : "", h("a", { href: `#/jobs/${d}` }, `#${d}`)]) : "–";
     fill(meta, job ? item("State", job.state) : null,
-      job ? item("Iteration", `${job.iteration ?? 0} / ${job.iterations}`) : null,
+      job ? item("Last iteration", job.iteration ?? "–") : null,
       job ? item("Environments", job.num_envs) : null,
       job ? item("Attempt", `${job.attempt ?? 1} of ${job.max_attempts ?? 1}`) : null,
       job ? item("Priority", job.priority ?? 0) : null,
