@@ -86,12 +86,12 @@ def scene_for_motion(motion: str | None) -> SceneConfig:
     if motion is None:
         return SceneConfig()
     try:
-        from mhit_core.motions import make_motion  # type: ignore[attr-defined]
+        from mhit_core.motions import get_motion
 
-        scene = getattr(make_motion(motion), "scene", None)
+        scene = getattr(get_motion(motion), "scene", None)
         if isinstance(scene, SceneConfig):
             return scene
-    except (ImportError, AttributeError, TypeError):
+    except ImportError:  # the motion library is not in this tree yet
         pass
     if motion == "wall_jump":
         return SceneConfig(kind="wall_platform")
