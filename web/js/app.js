@@ -38,6 +38,7 @@ async function route() {
   const match = ROUTES.map((r) => ({ r, m: r.re.exec(path) })).find((x) => x.m);
   for (const a of document.querySelectorAll("[data-nav]")) a.classList.toggle("active", match && a.dataset.nav === match.r.nav);
   clear(app);
+  document.title = `${match ? match.r.nav[0].toUpperCase() + match.r.nav.slice(1) : "Not found"} — mhit`;
   if (!match) {
     app.innerHTML = `<section class="card empty"><h2>Page not found</h2><p><a href="#/jobs">Back to the jobs</a></p></section>`;
     return;

@@ -146,6 +146,7 @@ export async function render(root, { experimentId }) {
   );
 
   function renderHead() {
+    document.title = `${exp.name} · experiment #${exp.id} — mhit`;
     const states = {};
     for (const j of jobs) states[j.state] = (states[j.state] || 0) + 1;
     const active = jobs.filter((j) => ACTIVE_STATES.has(j.state) && j.state !== "cancelling");

@@ -113,6 +113,7 @@ export async function render(root, { jobId, runId }) {
   function renderHead() {
     const viewerUrl = job?.viewer_url || run?.viewer_url;
     const title = job ? `${job.motion} · ${job.method} · seed ${job.seed}` : `${run.motion} · ${run.method} · seed ${run.seed}`;
+    document.title = job ? `#${job.id} ${job.state} · ${title} — mhit` : `run #${run.id} · ${title} — mhit`;
     fill(head, h(
         "div.page-head",
         h(
