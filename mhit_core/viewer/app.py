@@ -108,7 +108,7 @@ class ViewerApp:
         self.server.scene.configure_environment_map(hdri=None)
         self.server.scene.add_light_ambient("/ambient", intensity=1.2)
         cam = self.server.initial_camera
-        cam.position, cam.look_at = (0.5, -2.4, 1.0), (0.4, 0.0, 0.3)
+        cam.position, cam.look_at = (0.6, -2.2, 0.9), (0.3, 0.0, 0.25)
         self.panel = Panel(self)
         self.load(lanes, sweep=sweep)
         self._thread = threading.Thread(target=self._loop, name="mhit-viewer", daemon=True)
@@ -137,6 +137,7 @@ class ViewerApp:
             self.panel.on_lanes_changed()
             self.reset()
             self.playback.playing = self.config.autoplay and bool(self.lanes)
+        self.panel.sync()
 
     def fullbody_lanes(self) -> list[Lane]:
         return [lane for lane in self.lanes if lane.source.kind == "fullbody"]
@@ -261,6 +262,7 @@ class ViewerApp:
                 path = lane.track.com_path(self.playback.index, self.config.style.trail_points)
                 lane.drawing.draw(snap, path)
             self.panel.show_state(snaps)
+            self.panel.sync()
         self.draws += 1
 
     def current(self) -> list[Snapshot] | None:
@@ -285,7 +287,6 @@ class ViewerApp:
                     self.reset()
                 else:
                     self.play(False)
-            self.panel.sync()
             next_t += dt
             delay = next_t - time.perf_counter()
             if delay > 0:

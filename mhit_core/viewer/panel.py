@@ -235,8 +235,10 @@ class Panel:
         pb = self.app.playback
         self._syncing = True
         try:
-            self.play_btn.label = "Pause" if pb.playing else "Play"
-            self.play_btn.icon = viser.Icon.PLAYER_PAUSE if pb.playing else viser.Icon.PLAYER_PLAY
+            label = "Pause" if pb.playing else "Play"
+            if self.play_btn.label != label:
+                self.play_btn.label = label
+                self.play_btn.icon = viser.Icon.PLAYER_PAUSE if pb.playing else viser.Icon.PLAYER_PLAY
             top = max(pb.length - 1, 1)
             if self.scrub.max != top:
                 self.scrub.max = top
