@@ -65,7 +65,7 @@ class JobCreate(BaseModel):
     iterations: int = Field(default=100, ge=1, le=MAX_ITERATIONS)
     num_envs: int = Field(default=100, ge=1, le=MAX_ENVS)
     from_run_id: int | None = Field(
-        default=None, ge=1, description="the SRB run an mhit/dt/it job starts from"
+        default=None, ge=1, le=2**53, description="the SRB run an mhit/dt/it job starts from"
     )
     priority: int = Field(default=0, ge=-1000, le=1000, description="higher runs first")
     max_attempts: int | None = Field(default=None, ge=1, le=20)

@@ -8,9 +8,10 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
-from fastapi import Depends, HTTPException, Path, Request, status
+from fastapi import Depends, HTTPException, Path, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel
 from sqlalchemy import select
 
 from server.db import Database
@@ -29,6 +30,8 @@ class ResponseCache:
         self._items: OrderedDict[tuple, Any] = OrderedDict()
         self._versions: dict[int, int] = {}
         self._size = size
+
+    JOBS = -1  # the version key of the job table (bumped on every job change and heartbeat)
 
     def version(self, run_id: int) -> int:
         return self._versions.get(run_id, 0)
@@ -58,6 +61,10 @@ class Service:
     db: Database
     bus: EventBus
     cache: ResponseCache = field(default_factory=ResponseCache)
+
+
+def json_response(model: BaseModel) -> Response:
+    return Response(model.model_dump_json().encode(), media_type="application/json")
 
 
 def get_service(request: Request) -> Service:
@@ -158,6 +165,7 @@ def publish_jobs(svc: Service, job_ids: list[int]) -> None:
     ids = sorted(set(job_ids))
     if not ids:
         return
+    svc.cache.bump(ResponseCache.JOBS)
     with svc.db.read() as s:
         jobs = list(s.scalars(select(Job).where(Job.id.in_(ids)).order_by(Job.id)).unique())
         for out in jobs_out(s, jobs, svc.settings):

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, HTTPException, Query, Response, status
 from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
 
 from mhit_core.names import METHODS_FROM_SRB
 from server import queue
@@ -13,11 +14,13 @@ from server.models import Job, Run
 from server.routers.common import (
     Authorized,
     JobId,
+    ResponseCache,
     ServiceDep,
     field_error,
     job_or_404,
     job_out,
     jobs_out,
+    json_response,
     publish_jobs,
 )
 from server.schemas import JobCreate, JobList, JobOut, JobState, MethodName, MotionName
@@ -55,8 +58,8 @@ def submit_job(body: JobCreate, svc: ServiceDep) -> JobOut:
     return get_job(job_id, svc)
 
 
-@router.get("")
-def list_jobs(
+@router.get("", response_model=JobList)
+async def list_jobs(
     svc: ServiceDep,
     state: JobState | None = None,
     motion: MotionName | None = None,
@@ -64,8 +67,17 @@ def list_jobs(
     experiment_id: Annotated[int | None, Query(ge=1, le=2**53)] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Annotated[int, Query(ge=0, le=2**53)] = 0,
-) -> JobList:
-    """Newest first."""
+) -> Response:
+    """Newest first. Answers come from a cache keyed by the job table's version (bumped on every change)."""
+    key = ("jobs", svc.cache.version(ResponseCache.JOBS), state, motion, method, experiment_id, limit, offset)
+    cached = svc.cache.get(key)
+    if cached is None:
+        cached = await run_in_threadpool(_list_jobs, svc, state, motion, method, experiment_id, limit, offset)
+        svc.cache.put(key, cached)
+    return cached
+
+
+def _list_jobs(svc, state, motion, method, experiment_id, limit: int, offset: int) -> Response:
     filters = []
     if state is not None:
         filters.append(Job.state == state)
@@ -82,7 +94,7 @@ def list_jobs(
                 select(Job).where(*filters).order_by(Job.id.desc()).limit(limit).offset(offset)
             ).unique()
         )
-        return JobList(items=jobs_out(s, jobs, svc.settings), total=total)
+        return json_response(JobList(items=jobs_out(s, jobs, svc.settings), total=total))
 
 
 @router.get("/{job_id}")

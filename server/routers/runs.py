@@ -7,13 +7,14 @@ import io
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi.responses import FileResponse, StreamingResponse
 from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
 
 from server.models import Artifact, Metric
 from server.queue import safe_artifact_path
-from server.routers.common import RunId, ServiceDep, run_or_404, viewer_url
+from server.routers.common import RunId, ServiceDep, json_response, run_or_404, viewer_url
 from server.schemas import ArtifactOut, MetricsOut, RunOut
 from server.summary import downsample_indices
 
@@ -46,21 +47,27 @@ def _keys(s, run_id: RunId) -> list[str]:
     return sorted(k for (k,) in s.execute(select(Metric.key).where(Metric.run_id == run_id).distinct()))
 
 
-@router.get("/{run_id}/metrics")
-def get_metrics(
+@router.get("/{run_id}/metrics", response_model=MetricsOut)
+async def get_metrics(
     run_id: RunId,
     svc: ServiceDep,
     keys: Annotated[
         str | None, Query(description="comma-separated keys; default all", max_length=4000)
     ] = None,
     max_points: Annotated[int, Query(ge=2, le=100000)] = 500,
-) -> MetricsOut:
-    """Learning curves downsampled to at most `max_points` iterations (evenly spaced, first and last kept)."""
+) -> Response:
+    """Learning curves downsampled to at most `max_points` iterations (evenly spaced, first and last kept).
+    Cached per run until new metrics arrive."""
     wanted = tuple(sorted({k.strip() for k in keys.split(",") if k.strip()})) if keys else None
     cache_key = ("metrics", run_id, svc.cache.version(run_id), wanted, max_points)
     cached = svc.cache.get(cache_key)
-    if cached is not None:
-        return cached
+    if cached is None:
+        cached = await run_in_threadpool(_metrics, svc, run_id, wanted, max_points)
+        svc.cache.put(cache_key, cached)
+    return cached
+
+
+def _metrics(svc, run_id: int, wanted: tuple[str, ...] | None, max_points: int) -> Response:
     with svc.db.read() as s:
         run_or_404(s, run_id)
         all_keys = _keys(s, run_id)
@@ -83,8 +90,7 @@ def get_metrics(
                 if n is not None:
                     series[key][n] = value
         out = MetricsOut(iterations=picked, series=series, keys=all_keys, total_iterations=len(iterations))
-    svc.cache.put(cache_key, out)
-    return out
+    return json_response(out)
 
 
 @router.get("/{run_id}/metrics.csv", response_class=StreamingResponse)

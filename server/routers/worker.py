@@ -19,7 +19,16 @@ from starlette.concurrency import run_in_threadpool
 from server import queue
 from server.models import Artifact, Job
 from server.queue import LeaseLost
-from server.routers.common import Authorized, JobId, Service, ServiceDep, job_or_404, jobs_out, publish_jobs
+from server.routers.common import (
+    Authorized,
+    JobId,
+    ResponseCache,
+    Service,
+    ServiceDep,
+    job_or_404,
+    jobs_out,
+    publish_jobs,
+)
 from server.schemas import (
     ArtifactOut,
     ClaimRequest,
@@ -101,6 +110,7 @@ def heartbeat(job_id: JobId, body: HeartbeatIn, svc: ServiceDep) -> HeartbeatOut
             job = queue.heartbeat(s, job_id, body.lease_token, svc.settings.lease_s, body.executor_ref)
         except LeaseLost as exc:
             raise _lease_lost(exc) from None
+        svc.cache.bump(ResponseCache.JOBS)  # heartbeat_at is part of the job's JSON
         return HeartbeatOut(cancel=job.cancel_requested, lease_expires_at=job.lease_expires_at)
 
 
