@@ -188,7 +188,7 @@ def test_chromium_renders_canvas_and_button_reaches_server(app, tmp_path):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page = browser.new_page(viewport={"width": 960, "height": 600})  # software WebGL: keep it small
             page.goto(app.url, wait_until="load")
             canvas = page.locator("canvas").first
             canvas.wait_for(state="visible", timeout=30000)
