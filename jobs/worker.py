@@ -371,7 +371,10 @@ class JobRunner:
             if latest.is_file() and now - ckpt_sent_at >= upload_every:
                 mtime = latest.stat().st_mtime
                 if mtime != ckpt_mtime:
+                    # With the metrics file, so a resume on another machine has the run's whole history.
                     self._upload("checkpoints/latest.pt", latest)
+                    if tail.path.is_file():
+                        self._upload("metrics.jsonl", tail.path)
                     ckpt_mtime, ckpt_sent_at = mtime, now
             if rc is not None:
                 break
