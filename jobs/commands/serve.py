@@ -142,6 +142,10 @@ def run(args: argparse.Namespace) -> int:
         worker[0] = _start_worker(settings, settings.port)
         url = f"http://{settings.host}:{settings.port}/"
         print(f"mhit serve: dashboard {url}  api {url}docs  data {Path(settings.data).resolve()}", flush=True)
+        # PR_SET_PDEATHSIG fires when the *thread* that forked the worker exits, not the process: this
+        # thread must outlive the worker, or the worker gets SIGTERM as soon as it starts.
+        if worker[0] is not None:
+            worker[0].wait()
 
     threading.Thread(target=_after_start, daemon=True).start()
     try:
