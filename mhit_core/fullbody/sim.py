@@ -36,6 +36,7 @@ from mhit_core.control import (
     project_friction_cone,
     quat_to_rot,
 )
+from mhit_core.fullbody import kernels
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig, build_model, environment_geom_names
 from mhit_core.state import BodyInit, BodyState, LegCommand
@@ -51,6 +52,8 @@ class FullBodyConfig:
     threads: MuJoCo worker threads; 0 means all cores of this machine (os.cpu_count()).
     adaptive_dt: use the dt(lambda) rule of `timestep`; False keeps the nominal step at every lambda.
     max_qvel: a copy whose joint or base speed exceeds this (rad/s or m/s) counts as blown up.
+    use_kernel: run the substep conversion as one compiled loop (`fullbody.kernels`, numba) instead of the numpy
+      reference of `control`; identical results, about 10x less time per substep at N = 256.
     """
 
     num_envs: int = 64
@@ -62,6 +65,7 @@ class FullBodyConfig:
     adaptive_dt: bool = True
     threads: int = 0
     max_qvel: float = 1.0e3
+    use_kernel: bool = True
     device: str = "cpu"
 
     def __post_init__(self) -> None:
@@ -122,6 +126,9 @@ class FullBodySim:
         self._tau = np.zeros((n, 12))
         self._grf_applied = np.zeros((n, 4, 3))
         self._nonfinite = np.zeros(n, dtype=bool)
+        self._in_contact = np.zeros((n, 4), dtype=bool)
+        self._moved = np.zeros((n, 4), dtype=bool)
+        self._use_kernel = cfg.use_kernel and kernels.HAVE_NUMBA
         self.nonfinite_total = 0
         self.lam = cfg.lam
         self.substeps = cfg.timestep.nominal_substeps
@@ -226,6 +233,9 @@ class FullBodySim:
         c = self.cfg.control
         n = self.num_envs
         qpos, qvel = self._qpos, self._qvel
+        if self._use_kernel:
+            self._substeps_kernel(stance, grf_cmd, grf, used_normal, target, use_hold, hold_b)
+            return
         world = np.concatenate([target, grf, np.zeros((n, 1, 3))], axis=1)  # (N, 9, 3): targets, GRFs, v
         for _ in range(self.substeps):
             found, normal = self._contacts()
@@ -258,6 +268,42 @@ class FullBodySim:
             self._ctrl[:] = tau
             self.batch.step(stage=self._stage_vel)
         self._tau[:] = tau
+        self._grf_applied[:] = np.where(in_contact[..., None], grf, 0.0)
+
+    def _substeps_kernel(
+        self,
+        stance: np.ndarray,
+        grf_cmd: np.ndarray,
+        grf: np.ndarray,
+        used_normal: np.ndarray,
+        target: np.ndarray,
+        use_hold: np.ndarray,
+        hold_b: np.ndarray,
+    ) -> None:
+        """The same substep loop with the conversion in `kernels.substep_torques` (one compiled pass)."""
+        c = self.cfg.control
+        zero_rule = c.stance_no_contact == "zero"
+        tau, in_contact, moved = self._tau, self._in_contact, self._moved
+        args = (
+            self._qpos,
+            self._qvel,
+            self._bias,
+            self._sens,
+            stance,
+            used_normal,
+            zero_rule,
+            in_contact,
+            moved,
+        )
+        for _ in range(self.substeps):
+            rest = (use_hold, grf, target, hold_b, c.kp, c.kd, c.gravity_compensation, tau)
+            if kernels.substep_torques(*args, *rest):  # a stance foot met another surface: its cone changes
+                _, normal = self._contacts()
+                grf[moved] = self._project(grf_cmd[moved], normal[moved])
+                used_normal[moved] = normal[moved]
+                kernels.substep_torques(*args, *rest)
+            self._ctrl[:] = tau
+            self.batch.step(stage=self._stage_vel)
         self._grf_applied[:] = np.where(in_contact[..., None], grf, 0.0)
 
     def step_torque(self, tau: torch.Tensor | np.ndarray) -> None:

@@ -1,0 +1,174 @@
+"""Full-body environment throughput: env steps/s with the Sec. IV-B conversion vs raw MuJoCo on the same states.
+
+For each N the backend first runs a standing command (even copies on four feet, odd copies on three with the
+fourth foot swinging to a PD target, so both branches of the conversion run), including the `state()` read an
+environment makes every step. Then the same start states are restored and raw physics steps
+them for the same number of control periods, substeps and threads: `Batch.step(nstep=substeps)` holding the
+torques of the run (the baseline of the ratio), plus per-substep `Batch.step` calls and `mujoco.rollout` with the
+same thread count for the Batch-vs-rollout comparison. The ratio env / raw is the figure of merit (target >= 0.75
+at N = 256 on 2 cores). Timings are wall clock; other processes on the machine lower them all alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--envs", type=int, nargs="+", default=[64, 256], help="batch sizes (default 64 256)")
+    parser.add_argument("--threads", type=int, default=2, help="MuJoCo threads (default 2)")
+    parser.add_argument(
+        "--steps", type=int, default=50, help="control periods timed per measurement (default 50)"
+    )
+    parser.add_argument("--lam", type=float, default=1.0, help="homotopy lambda (default 1)")
+    parser.add_argument("--repeats", type=int, default=3, help="measurements per figure; the best is kept")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def _command(sim, mg: float):
+    """Even copies stand on four feet (m g / 4 each); odd copies stand on three (m g / 3) and swing FR to a point
+    5 cm above its nominal one, so both branches of the conversion (J^T f and the swing PD) run every substep."""
+    import torch
+
+    from mhit_core.robot import go1
+    from mhit_core.state import LegCommand
+
+    n = sim.num_envs
+    s = sim.state()
+    odd = torch.arange(n) % 2 == 1
+    stance = torch.ones(n, 4, dtype=torch.bool)
+    stance[odd, 0] = False
+    fz = torch.where(odd, mg / 3, mg / 4)
+    grf = torch.zeros(n, 4, 3)
+    grf[..., 2] = fz[:, None]
+    nominal = torch.tensor(go1.NOMINAL_FEET, dtype=torch.float32) + torch.tensor([0.0, 0.0, 0.05])
+    target = s.pos[:, None, :] + nominal @ s.rot.transpose(1, 2)
+    return LegCommand(stance, grf, target)
+
+
+def _measure(n: int, threads: int, steps: int, lam: float, repeats: int) -> dict:
+    import torch
+    from mujoco import rollout
+
+    from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
+    from mhit_core.homotopy import nominal_composite
+
+    torch.set_num_threads(1)
+    sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=threads))
+    mg = nominal_composite().mass * 9.81
+    cmd = _command(sim, mg)  # built once: the task's work is not the backend's
+    cmds = [cmd] * steps
+    for k in range(5):  # warm-up (and numba's first call)
+        sim.step(cmds[k])
+        sim.state()
+    b = sim.batch
+    names = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
+    start = {k: b.bind(k).copy() for k in names}
+
+    def restore() -> None:
+        for k, v in start.items():
+            b.bind(k)[:] = v
+        b.forward(stage=sim._stage_vel)
+
+    env_t, raw_t, sub_t = [], [], []
+    taus = np.zeros((steps, n, 12))
+    for _ in range(repeats):
+        restore()
+        t0 = time.perf_counter()
+        for k in range(steps):
+            sim.step(cmds[k])
+            sim.state()
+        env_t.append(time.perf_counter() - t0)
+        restore()
+        for k in range(steps):  # record the torques per period for the raw runs (untimed)
+            sim.step(cmds[k])
+            taus[k] = sim._tau
+        restore()
+        ctrl = b.bind("ctrl")
+        t0 = time.perf_counter()
+        for k in range(steps):
+            ctrl[:] = taus[k]
+            b.step(nstep=sim.substeps, stage=sim._stage_vel)
+        raw_t.append(time.perf_counter() - t0)
+        restore()
+        t0 = time.perf_counter()
+        for k in range(steps):
+            ctrl[:] = taus[k]
+            for _ in range(sim.substeps):
+                b.step(stage=sim._stage_vel)
+        sub_t.append(time.perf_counter() - t0)
+    nonfinite = sim.nonfinite_total
+
+    # mujoco.rollout on the same start states, same torques, same thread count (open loop)
+    import mujoco
+
+    model = b.get_model(0)
+    datas = [mujoco.MjData(model) for _ in range(threads)]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    init = np.zeros((n, mujoco.mj_stateSize(model, spec)))
+    restore()
+    for i in range(n):
+        b.get_data(i, datas[0])
+        mujoco.mj_getState(model, datas[0], init[i], spec)
+    control = np.repeat(taus.transpose(1, 0, 2), sim.substeps, axis=1)  # (n, steps * substeps, nu)
+    roll_t = []
+    with rollout.Rollout(nthread=threads) as r:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            r.rollout(model, datas, init, control)
+            roll_t.append(time.perf_counter() - t0)
+
+    env = n * steps / min(env_t)
+    raw = n * steps / min(raw_t)
+    return {
+        "num_envs": n,
+        "substeps": sim.substeps,
+        "env_steps_per_s": env,
+        "raw_steps_per_s": raw,
+        "ratio": env / raw,
+        "raw_per_substep_call_steps_per_s": n * steps / min(sub_t),
+        "rollout_steps_per_s": n * steps / min(roll_t),
+        "physics_steps_per_s": raw * sim.substeps,
+        "nonfinite": nonfinite,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from jobs.cli import UsageError
+
+    if any(n < 1 for n in args.envs) or args.threads < 1 or args.steps < 10 or args.repeats < 1:
+        raise UsageError("--envs, --threads, --repeats must be >= 1 and --steps >= 10")
+    if not 0 < args.lam <= 1:
+        raise UsageError(f"--lam must be in (0, 1], got {args.lam}")
+    rows = []
+    for n in args.envs:
+        rows.append(_measure(n, args.threads, args.steps, args.lam, args.repeats))
+        if not args.json:
+            r = rows[-1]
+            print(
+                f"N={n:4d} substeps={r['substeps']:2d} threads={args.threads}: env {r['env_steps_per_s']:9.0f} "
+                f"steps/s, raw Batch.step {r['raw_steps_per_s']:9.0f} steps/s, ratio {r['ratio']:.3f}  "
+                f"(raw per-substep calls {r['raw_per_substep_call_steps_per_s']:.0f}, "
+                f"rollout {r['rollout_steps_per_s']:.0f}; physics {r['physics_steps_per_s']:.0f} mj_steps/s)"
+            )
+    main = rows[-1]
+    out = {
+        "benchmark": "fullbody",
+        "lam": args.lam,
+        "threads": args.threads,
+        "control_steps": args.steps,
+        "num_envs": main["num_envs"],
+        "env_steps_per_s": main["env_steps_per_s"],
+        "raw_steps_per_s": main["raw_steps_per_s"],
+        "ratio": main["ratio"],
+        "results": rows,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"ratio at N={main['num_envs']}: {main['ratio']:.3f} (target >= 0.75)")
+    return 0
