@@ -40,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from server.settings import default_slots, default_threads_per_job
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request drowns the job's story
     if not args.api.startswith(("http://", "https://")):
         raise UsageError(f"--api must be an http(s) URL, got {args.api!r}")
     for name in ("slots", "threads"):
