@@ -216,3 +216,31 @@ def test_wall_contact_uses_the_wall_normal():
     sim.step(LegCommand(torch.tensor([[True, False, False, False]]), grf, s.feet))
     a = sim.state().grf[0, 0]
     assert a[0] < 0 and abs(a[2]) <= sim.cfg.control.mu * (-a[0]) + 1e-4
+
+
+def test_kernel_equals_numpy_reference_path():
+    """The fused numba substep (`fullbody.kernels`) and the numpy reference of `control` give the same run."""
+    from mhit_core.fullbody import kernels
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    n = 6
+    runs = []
+    for use_kernel in (True, False):
+        sim = FullBodySim(FullBodyConfig(num_envs=n, lam=0.3, threads=1, use_kernel=use_kernel))
+        g = torch.Generator().manual_seed(5)
+        sim.reset(torch.arange(n), _init(n, 0.3, (torch.rand(n, 3, generator=g) - 0.5)))
+        taus = []
+        for _ in range(30):
+            s = sim.state()
+            stance = torch.rand(n, 4, generator=g) < 0.6
+            grf = (torch.rand(n, 4, 3, generator=g) - 0.5) * torch.tensor([80.0, 80.0, 160.0]) + torch.tensor(
+                [0, 0, 40.0]
+            )
+            target = s.feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.2
+            sim.step(LegCommand(stance, grf, target))
+            taus.append(sim._tau.copy())
+        runs.append((np.array(taus), sim.batch.bind("qpos").copy(), sim.state().grf.clone()))
+    np.testing.assert_allclose(runs[0][0], runs[1][0], atol=1e-9)
+    np.testing.assert_allclose(runs[0][1], runs[1][1], atol=1e-9)
+    torch.testing.assert_close(runs[0][2], runs[1][2])
