@@ -244,3 +244,22 @@ def test_kernel_equals_numpy_reference_path():
     np.testing.assert_allclose(runs[0][0], runs[1][0], atol=1e-9)
     np.testing.assert_allclose(runs[0][1], runs[1][1], atol=1e-9)
     torch.testing.assert_close(runs[0][2], runs[1][2])
+
+
+def test_backend_under_motion_env():
+    """The full-body environment of the issue is MotionEnv over this backend: same observation layout as the
+    SRB's plus proprio, lambda switched through the env, a corrupted copy reported in the step's info."""
+    env_mod = pytest.importorskip("mhit_core.env")
+    env = env_mod.make_env("backflip", backend="fullbody", num_envs=3, threads=1, lam=0.05)
+    assert isinstance(env.backend, FullBodySim) and env.backend.substeps == 23  # dt(0.05): 10 * sqrt(5)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        obs, rew, done, info = env.step(torch.randn(3, 12, generator=g))
+    assert obs["policy"].shape == (3, 30) and obs["proprio"].shape == (3, 36)
+    assert all(torch.isfinite(v).all() for v in obs.values()) and torch.isfinite(rew).all()
+    env.set_lambda(1.0)
+    assert env.backend.substeps == 10
+    env.backend.batch.bind("qvel")[2, 10] = np.nan
+    obs, rew, done, info = env.step(torch.zeros(3, 12))
+    assert info["nonfinite_count"] == 1 and bool(info["nonfinite"][2]) and bool(done[2])
+    assert all(torch.isfinite(v).all() for v in obs.values())
