@@ -2,10 +2,12 @@
 
 An *update* is what the play loop does each control step: step every lane's policy and physics, record the
 snapshots, and redraw every lane (body poses, feet, GRF arrows, CoM line over the last `trail_points` steps,
-labels, panel) inside one `server.atomic()` block. The baseline, measured in the same run, is the bare
+labels, panel) inside one `server.atomic()` block, with a websocket client connected that receives every
+message (so viser really serialises and sends them). The baseline, measured in the same run, is the bare
 simulation: the same lanes' `step()` without recording or drawing. The ratio updates/s ÷ bare steps/s is the
 share of the step rate the viewer keeps; the bar is 30 updates/s. With `--browser` (default when Playwright and
-Chromium are present) a headless Chromium is connected, so viser really serialises and sends every message.
+Chromium are present) a third figure has a headless Chromium rendering the page on the same CPUs (worst case:
+a user's browser normally runs on another machine).
 """
 
 from __future__ import annotations
@@ -67,9 +69,8 @@ def run(args: argparse.Namespace) -> int:
         lanes, built.scene, port=0, config=ViewerConfig(autoplay=False, loop=False), sweep=built.sweep
     )
     browser = None
+    update_browser = None
     try:
-        if args.browser != "no":
-            browser = _connect_browser(app, required=args.browser == "yes")
 
         def bare() -> None:
             for lane in lanes:
@@ -81,8 +82,20 @@ def run(args: argparse.Namespace) -> int:
                 app.reset()
 
         bare_rate = _rate(bare, args.seconds)
-        app.reset()
-        update_rate = _rate(update, args.seconds)
+        drain = _DrainClient(
+            app.port
+        )  # a websocket client that receives every message (the browser is elsewhere)
+        try:
+            app.reset()
+            update_rate = _rate(update, args.seconds)
+        finally:
+            drain.close()
+        sent_kib = drain.bytes / 1024 / max(drain.elapsed, 1e-9)
+        if args.browser != "no":
+            browser = _connect_browser(app, required=args.browser == "yes")
+            if browser is not None:
+                app.reset()
+                update_browser = _rate(update, args.seconds)
         grf_on = sum(lane.drawing.grf.count for lane in app.lanes)
         trail = max(lane.drawing.trail.num_points for lane in app.lanes)
     finally:
@@ -90,26 +103,69 @@ def run(args: argparse.Namespace) -> int:
             browser[1].close()
             browser[0].stop()
         app.stop()
+    best = update_browser if update_browser is not None else update_rate
     out = {
-        "machine": f"{os.cpu_count()} cores",
+        "machine": f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}",
         "lanes": [f"{lane.spec.title} ({lane.source.kind})" for lane in app.lanes],
-        "browser_connected": browser is not None,
         "bare_steps_per_s": round(bare_rate, 1),
         "updates_per_s": round(update_rate, 1),
+        "updates_per_s_browser": None if update_browser is None else round(update_browser, 1),
         "ratio_vs_bare": round(update_rate / bare_rate, 3),
+        "websocket_kib_per_s": round(sent_kib, 1),
         "bar_updates_per_s": BAR,
-        "meets_bar": update_rate >= BAR,
+        "meets_bar": best >= BAR,
         "trail_points_at_end": trail,
         "grf_arrows_at_end": grf_on,
     }
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"lanes: {', '.join(out['lanes'])}; browser connected: {out['browser_connected']}")
-        print(f"bare simulation   {bare_rate:8.1f} steps/s (baseline, same lanes, no drawing)")
-        print(f"viewer updates    {update_rate:8.1f} updates/s  = {update_rate / bare_rate:.2f} x baseline")
-        print(f"bar               {BAR:8.1f} updates/s  -> {'met' if update_rate >= BAR else 'NOT met'}")
+        print(f"lanes: {', '.join(out['lanes'])}; {out['machine']}")
+        print(
+            f"bare simulation   {bare_rate:8.1f} steps/s   (baseline: the same lanes' steps, no recording or drawing)"
+        )
+        print(
+            f"viewer updates    {update_rate:8.1f} updates/s = {update_rate / bare_rate:.2f} x baseline"
+            f" (websocket client, {sent_kib:.0f} KiB/s)"
+        )
+        if update_browser is not None:
+            print(
+                f"  with Chromium   {update_browser:8.1f} updates/s = {update_browser / bare_rate:.2f} x baseline"
+                " (headless client connected, rendering on the same CPUs)"
+            )
+        print(f"bar               {BAR:8.1f} updates/s -> {'met' if best >= BAR else 'NOT met'}")
     return 0
+
+
+class _DrainClient:
+    """Connects to the viewer like the web client (viser's subprotocol) and reads every message it is sent."""
+
+    def __init__(self, port: int) -> None:
+        import threading
+
+        import viser
+        from websockets.sync.client import connect
+
+        self.bytes = 0
+        self.elapsed = 0.0
+        self._ws = connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+        )
+        self._t0 = time.perf_counter()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while True:
+                self.bytes += len(self._ws.recv())
+        except Exception:  # closed
+            pass
+
+    def close(self) -> None:
+        self.elapsed = time.perf_counter() - self._t0
+        self._ws.close()
+        self._thread.join(timeout=5)
 
 
 def _connect_browser(app, required: bool):

@@ -258,7 +258,7 @@ class Panel:
         rows = ["| lane | kind | return | success | peak CoM z |", "|---|---|---|---|---|"]
         for lane, s in zip(lanes, snaps, strict=True):
             ok = "—" if s.success is None else ("yes" if s.success else "no")
-            peak = max(x.com[2] for x in lane.track.snapshots[: self.app.playback.index + 1])
+            peak = lane.track.peak_height(self.app.playback.index)
             rows.append(f"| {lane.spec.title} | {lane.source.kind} | {s.ret:.2f} | {ok} | {peak:.2f} m |")
         extra = [
             f"- **{lane.spec.title}**: " + ", ".join(f"{k} {v}" for k, v in lane.spec.meta.items())

@@ -47,10 +47,25 @@ class Track:
     kind: str  # "srb" or "fullbody"
     snapshots: list[Snapshot] = field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        # Per-step CoM and its running peak height, kept as arrays so each redraw is a slice, not a scan.
+        self._com = np.zeros((256, 3))
+        self._peak = np.zeros(256)
+        for i, snap in enumerate(list(self.snapshots)):
+            self._store(i, snap)
+
     def __len__(self) -> int:
         return len(self.snapshots)
 
+    def _store(self, i: int, snap: Snapshot) -> None:
+        if i >= len(self._com):
+            self._com = np.concatenate([self._com, np.zeros_like(self._com)])
+            self._peak = np.concatenate([self._peak, np.zeros_like(self._peak)])
+        self._com[i] = snap.com
+        self._peak[i] = max(float(snap.com[2]), self._peak[i - 1] if i else -np.inf)
+
     def append(self, snap: Snapshot) -> None:
+        self._store(len(self.snapshots), snap)
         self.snapshots.append(snap)
 
     def truncate(self, n: int) -> None:
@@ -59,7 +74,11 @@ class Track:
     def com_path(self, end: int, max_points: int) -> np.ndarray:
         """CoM positions of steps [end - max_points, end], (K, 3)."""
         lo = max(0, end + 1 - max_points)
-        return np.array([s.com for s in self.snapshots[lo : end + 1]], dtype=np.float64).reshape(-1, 3)
+        return self._com[lo : end + 1].copy()
+
+    def peak_height(self, end: int) -> float:
+        """Highest CoM over steps [0, end]."""
+        return float(self._peak[end]) if 0 <= end < len(self) else float("nan")
 
     def arrays(self) -> dict[str, np.ndarray]:
         out: dict[str, np.ndarray] = {}

@@ -44,7 +44,9 @@ class SceneStyle:
     trail_points: int = 600  # CoM trail length (control steps)
     trail_thickness: float = 0.008  # m
     grf_scale: float = 0.004  # m of arrow per N
-    inertia_density: float = 1000.0  # kg/m^3 of the drawn inertia ellipsoids (size follows the mass)
+    inertia_density: float = (
+        2500.0  # kg/m^3 of the drawn ellipsoids (size follows the mass); ~ the trunk box at λ→0
+    )
     show_inertia: bool = True
     ghost_opacity: float = 0.35  # the SRB in overlay mode
     foot_color: RGB = (40, 40, 45)
@@ -143,7 +145,7 @@ class FullBodyDrawing:
                 radius=1.0,
                 color=style.inertia_color,
                 subdivisions=2,
-                opacity=0.45,
+                opacity=0.35,
                 position=model.body_ipos[b],
                 wxyz=model.body_iquat[b],
                 scale=tuple(self._radii(model, b)),

@@ -155,7 +155,7 @@ class EnvLane:
         if self.kind == "fullbody":
             self._xfrc[0, self._trunk] = self._push_wrench if self._push_steps > 0 else 0.0
             self._push_steps = max(0, self._push_steps - 1)
-        with torch.inference_mode():
+        with torch.no_grad():  # not inference_mode: the env's buffers must stay writable by a later reset
             action = self.policy(self._obs)
             self._obs, reward, done, _ = self.venv.step(action)
         self._ret += float(reward[0])
@@ -225,7 +225,7 @@ def make_sweep(motion: str, policy: Policy | None, num_envs: int = 8, env_overri
         rets, succ = [], []
         for i, lam in enumerate(lams):
             _set_lambda(env, float(lam))
-            with torch.inference_mode():
+            with torch.no_grad():
                 per = run_episodes(pol, env, venv)
             rets.append(float(per["return"].mean()))
             succ.append(float(per["success"].mean()))
