@@ -139,9 +139,29 @@ def _shot(page, name: str) -> None:
         page.screenshot(path=str(SHOTS / f"{name}.png"), full_page=True)
 
 
+# Tiny but real training: 0.4 s rollouts (20 policy steps), 2 epochs, a short final evaluation.
+FAST = {"rollout_s": 0.4, "eval_episodes": 8, "ppo.num_learning_epochs": 2}
+
+
 def _needs_trainer(service: Service) -> None:
     if not _has_serve():
         pytest.skip("`mhit serve` (API + local workers) is not in the tree yet")
+
+
+def _needs_method(method: str, tmp: Path) -> None:
+    """Skip (naming the method) while `mhit train` refuses it as not implemented yet; a crash is no skip."""
+    cmd = [sys.executable, "-m", "jobs.cli", "train", "--motion", "trot", "--method", method]
+    cmd += ["--iterations", "1", "--envs", "2", "--out", str(tmp / f"probe-{method}"), "--no-progress"]
+    cmd += ["--no-eval", "--threads", "1", "--set", "rollout_s=0.04"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:  # it is training: the method exists
+        proc.kill()
+        proc.communicate()
+        return
+    if proc.returncode == 2 and "not implemented" in err:
+        pytest.skip(f"mhit train --method {method}: {err.strip()}")
 
 
 # ---------------------------------------------------------------------------------------------- form
@@ -246,6 +266,7 @@ def test_token_required_message_then_pasted_token_works(tmp_path, page):
         with httpx.Client(base_url=svc.url, timeout=10) as c:
             assert c.get("/api/jobs").json()["total"] == 1
     finally:
+        page.goto("about:blank")  # close the page's event stream, which would hold up a graceful shutdown
         _stop(svc.proc)
 
 
@@ -259,14 +280,18 @@ def _return_points(page) -> int:
     )
 
 
+ITERATIONS = 30
+
+
 @pytest.mark.slow
 def test_submitted_job_reaches_succeeded_while_its_curve_gains_points(service, page):
     _needs_trainer(service)
     page.goto(f"{service.url}/#/new")
     page.select_option("#job-form [name=motion]", "trot")
     page.select_option("#job-form [name=method]", "srb")
-    page.fill("#job-form [name=iterations]", "12")
+    page.fill("#job-form [name=iterations]", str(ITERATIONS))
     page.fill("#job-form [name=num_envs]", "8")
+    page.fill("#job-form [name=overrides]", "\n".join(f"{k} = {v}" for k, v in FAST.items()))
     page.click("#submit-job")
     page.wait_for_url("**/#/jobs/*")
     job_id = int(page.url.rsplit("/", 1)[1])
@@ -295,16 +320,28 @@ def test_submitted_job_reaches_succeeded_while_its_curve_gains_points(service, p
         "n => Number(document.querySelector('.curve-group[data-group=Headline] .chart').dataset.points) >= n",
         arg=len(metrics["iterations"]),
     )
-    assert len(metrics["iterations"]) == 12
-    playwright_sync.expect(page.locator(".head-progress .progress-label")).to_have_text("12 / 12")
+    assert len(metrics["iterations"]) == ITERATIONS
+    assert job["overrides"] == FAST
+    playwright_sync.expect(page.locator(".head-progress .progress-label")).to_have_text(
+        f"{ITERATIONS} / {ITERATIONS}"
+    )
+    # The checkpoints the worker handed over are listed with working download links.
+    link = page.locator('#artifacts a[download="latest.pt"]')
+    playwright_sync.expect(link).to_be_visible()
+    href = link.get_attribute("href")
+    assert href == f"/api/runs/{job['run_id']}/artifacts/checkpoints/latest.pt"
+    with service.client() as c:
+        listed = {a["name"]: a["size"] for a in c.get(f"/api/runs/{job['run_id']}").json()["artifacts"]}
+        assert len(c.get(href).content) == listed["checkpoints/latest.pt"] > 0
     playwright_sync.expect(page.locator("#csv-link")).to_have_attribute(
         "href", f"/api/runs/{job['run_id']}/metrics.csv"
     )
 
 
 @pytest.mark.slow
-def test_experiment_page_shows_bars_boxes_and_band(service, page):
+def test_experiment_page_shows_bars_boxes_and_band(service, page, tmp_path):
     _needs_trainer(service)
+    _needs_method("vanilla", tmp_path)
     body = {
         "name": "dashboard-2x2",
         "motion": "trot",
@@ -313,6 +350,7 @@ def test_experiment_page_shows_bars_boxes_and_band(service, page):
         "iterations": 4,
         "srb_iterations": 4,
         "num_envs": 8,
+        "overrides": FAST,
     }
     with service.client() as c:
         exp = c.post("/api/experiments", json=body).json()

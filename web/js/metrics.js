@@ -86,7 +86,10 @@ export function groupKeys(keys) {
       byPrefix.get(p).push(k);
     } else other.push(k);
   }
-  for (const [p, ks] of byPrefix) groups.push({ title: p.replace(/_/g, " "), keys: ks });
+  for (const [p, ks] of byPrefix) {
+    const t = p.replace(/_/g, " ");
+    groups.push({ title: t[0].toUpperCase() + t.slice(1), keys: ks });
+  }
   if (other.length) groups.push({ title: "Other", keys: other });
   return groups;
 }

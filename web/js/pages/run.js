@@ -56,6 +56,8 @@ export async function render(root, { jobId, runId }) {
   const curvesHost = h("div.curve-groups");
   const artifactsHost = h("div.card.flush");
   const configHost = h("div");
+  const evalHost = h("div");
+  let evalShownFor = null;
   const waiting = h("div.card.empty.waiting", "Waiting for the job to start: its curves appear here live.");
 
   let smoothing = Number(localStorage.getItem(SMOOTH_KEY) ?? 0.6);
@@ -105,6 +107,7 @@ export async function render(root, { jobId, runId }) {
     toolbar,
     waiting,
     curvesHost,
+    evalHost,
     h("h2.section", "Artifacts"),
     artifactsHost,
     configHost,
@@ -161,11 +164,15 @@ export async function render(root, { jobId, runId }) {
     );
   }
 
+  // Artifacts have no event of their own: while the job runs, look for new checkpoints now and then.
+  const refreshRunSoon = throttle(() => loadRun(), 10_000);
+
   function setJob(next) {
     const prevState = job?.state;
     job = { ...job, ...next };
     renderHead();
     if (!run && job.run_id) loadRun();
+    else if (ACTIVE_STATES.has(job.state)) refreshRunSoon();
     else if (prevState !== job.state && !ACTIVE_STATES.has(job.state)) {
       // Finished: fetch the final curves (and the artifacts the worker handed over).
       loadMetrics();
@@ -269,7 +276,8 @@ export async function render(root, { jobId, runId }) {
       return null;
     };
     const tile = (label, value, sub) => h("div.stat", h("div.stat-label", label), h("div.stat-value", value), sub ? h("div.stat-sub", sub) : null);
-    const tiles = [tile("Iteration", iterations.length ? fmtNumber(iterations[iterations.length - 1]) : "–", job ? `of ${job.iterations}` : null)];
+    const done = job ? Math.round((Number(job.progress) || 0) * job.iterations) : iterations.length;
+    const tiles = [tile("Iterations", fmtNumber(done), job ? `of ${job.iterations}` : null)];
     if (ret) {
       const vals = (series[ret] || []).filter(Number.isFinite);
       tiles.push(tile(labelOf(ret), fmtNumber(lastOf(ret)), vals.length ? `best ${fmtNumber(Math.max(...vals))}` : null));
@@ -331,6 +339,42 @@ export async function render(root, { jobId, runId }) {
     );
   }
 
+  /** The final evaluation (eval.json) as tiles, once the worker has handed it over. */
+  async function loadEval() {
+    const art = (run?.artifacts || []).find((a) => a.name === "eval.json");
+    if (!art || evalShownFor === `${art.size}:${art.updated_at}`) return;
+    evalShownFor = `${art.size}:${art.updated_at}`;
+    let ev;
+    try {
+      ev = await get(artifactUrl(run.id, "eval.json"));
+    } catch {
+      return;
+    }
+    const entries = Object.entries(ev || {}).filter(([k, v]) => typeof v === "number" && Number.isFinite(v) && !["seed", "iteration"].includes(k));
+    fill(
+      evalHost,
+      entries.length
+        ? [
+            h("h2.section", "Final evaluation ", h("span.muted.small", `(eval.json${ev.episodes ? `, ${ev.episodes} episodes` : ""}${ev.deterministic ? ", deterministic policy" : ""})`)),
+            h(
+              "div.stats.compact#eval-stats",
+              entries
+                .filter(([k]) => k !== "episodes" && !k.endsWith("_std"))
+                .map(([k, v]) => {
+                  const std = ev[`${k}_std`];
+                  const value = /success/.test(k) ? `${(v * 100).toFixed(0)}%` : fmtNumber(v);
+                  return h(
+                    "div.stat",
+                    h("div.stat-label", k.replace(/_/g, " ")),
+                    h("div.stat-value", value, Number.isFinite(std) ? h("span.stat-std", ` ± ${fmtNumber(std)}`) : null),
+                  );
+                }),
+            ),
+          ]
+        : null,
+    );
+  }
+
   async function loadRun() {
     const id = run?.id || job?.run_id;
     if (!id) return;
@@ -342,6 +386,7 @@ export async function render(root, { jobId, runId }) {
     }
     renderHead();
     renderArtifacts();
+    loadEval();
     if (first) loadMetrics();
   }
 
@@ -371,6 +416,7 @@ export async function render(root, { jobId, runId }) {
 
   renderHead();
   renderArtifacts();
+  loadEval();
   layoutCharts();
   await loadMetrics();
 
