@@ -27,6 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lam", type=float, default=1.0, help="homotopy lambda (default 1)")
     parser.add_argument("--repeats", type=int, default=3, help="measurements per figure; the best is kept")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--dt-study",
+        action="store_true",
+        help="instead: what the nominal step and the dt(lambda) rule do at small lambda (docs/physics.md)",
+    )
 
 
 def _command(sim, mg: float):
@@ -137,8 +142,86 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int) -> dict
     }
 
 
+def _dt_run(lam: float, mode: str, substeps: int | None, scale_armature: bool, n: int = 16) -> dict:
+    """75 control periods (1.5 s) of a drop (zero torque, from 0.45 m, random spin) or random commands."""
+    import torch
+
+    from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
+    from mhit_core.homotopy import HomotopyConfig
+    from mhit_core.state import BodyInit, LegCommand
+
+    torch.set_num_threads(1)
+    cfg = FullBodyConfig(
+        num_envs=n, lam=lam, threads=1, adaptive_dt=substeps != 10, homotopy=HomotopyConfig(scale_armature)
+    )
+    sim = FullBodySim(cfg)
+    if substeps not in (None, 10):  # a fixed fine step (the reference)
+        sim.batch.expand("opt.timestep")[:] = sim.control_dt / substeps
+        sim.substeps, sim.dt = substeps, sim.control_dt / substeps
+    g = torch.Generator().manual_seed(0)
+    spin = (torch.rand(n, 3, generator=g) - 0.5) * 4
+    sim.reset(
+        torch.arange(n),
+        BodyInit(
+            torch.tensor([0, 0, 0.45]).repeat(n, 1), torch.eye(3).repeat(n, 1, 1), torch.zeros(n, 3), spin
+        ),
+    )
+    traj, max_qd = [], 0.0
+    t0 = time.perf_counter()
+    for _ in range(75):
+        if mode == "drop":
+            sim.step_torque(np.zeros(12))
+        else:
+            s = sim.state()
+            stance = torch.rand(n, 4, generator=g) < 0.5
+            grf = (torch.rand(n, 4, 3, generator=g) - 0.5) * torch.tensor([100.0, 100.0, 200.0])
+            grf[..., 2] += 40.0
+            target = s.feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.2
+            sim.step(LegCommand(stance, grf, target))
+        max_qd = max(max_qd, float(np.abs(sim.batch.bind("qvel")[:, 6:]).max()))
+        traj.append(sim.batch.bind("qpos")[:, :3].copy())
+    return {
+        "substeps": sim.substeps,
+        "nonfinite": sim.nonfinite_total,
+        "max_leg_qvel": max_qd,
+        "traj": np.array(traj),
+        "ms_per_step": (time.perf_counter() - t0) / 75 * 1e3,
+    }
+
+
+def _dt_study(as_json: bool) -> int:
+    rows = []
+    for mode in ("drop", "random"):
+        for lam in (0.01, 0.1, 1.0):
+            for arm in (False, True):
+                ref = _dt_run(lam, mode, 80, arm)
+                for name, sub in (("nominal", 10), ("rule", None)):
+                    r = _dt_run(lam, mode, sub, arm)
+                    dev = np.abs(r["traj"] - ref["traj"]).max(axis=(1, 2))
+                    rows.append({
+                        "mode": mode, "lam": lam, "scale_armature": arm, "dt": name, "substeps": r["substeps"],
+                        "nonfinite": r["nonfinite"], "max_leg_qvel": r["max_leg_qvel"],
+                        "dev_0_2s_mm": float(dev[9] * 1e3), "dev_1_5s_mm": float(dev[-1] * 1e3),
+                        "ref_nonfinite": ref["nonfinite"], "ms_per_step": r["ms_per_step"],
+                    })  # fmt: skip
+                    if not as_json:
+                        x = rows[-1]
+                        print(
+                            f"{mode:6s} lam={lam:<4} scale_armature={arm!s:5} {name:7s} substeps={x['substeps']:2d} "
+                            f"nonfinite={x['nonfinite']} max|qd_leg|={x['max_leg_qvel']:5.1f} rad/s  base deviation "
+                            f"from a 0.25 ms reference: {x['dev_0_2s_mm']:6.2f} mm at 0.2 s, {x['dev_1_5s_mm']:6.1f} mm "
+                            f"at 1.5 s  ({x['ms_per_step']:.1f} ms per control step, 16 copies, 1 thread)"
+                        )
+    if as_json:
+        print(json.dumps({"benchmark": "fullbody-dt-study", "rows": rows}))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from jobs.cli import UsageError
+
+    if args.dt_study:
+        return _dt_study(args.json)
 
     if any(n < 1 for n in args.envs) or args.threads < 1 or args.steps < 10 or args.repeats < 1:
         raise UsageError("--envs, --threads, --repeats must be >= 1 and --steps >= 10")

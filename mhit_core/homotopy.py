@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import mujoco
 import numpy as np
@@ -46,9 +46,20 @@ class HomotopyConfig:
     scale_armature: scale the leg joints' armature (reflected rotor inertia, 0.01 kg m^2) by lam as well. Default
       False: armature is a property of the drive, not of the link masses Eq. 2 moves, and keeping it bounds the
       joint-space mass matrix away from singular at small lam (the legs stay controllable by the swing PD).
+    com_interpolation: "linear" (default) is Eq. 2 as written, c_trunk = lam c_trunk,full + (1 - lam) c_comp. Because
+      the trunk mass changes with lam too, the whole robot's CoM (home pose) then wanders by up to 3.6 mm (at lam =
+      0.5) from c_comp. "mass_weighted" interpolates the first moment instead, m_trunk(lam) c_trunk(lam) =
+      lam m_trunk,full c_trunk,full + (1 - lam) m_comp c_comp, which keeps the whole-body CoM fixed at c_comp.
     """
 
     scale_armature: bool = False
+    com_interpolation: Literal["linear", "mass_weighted"] = "linear"
+
+    def __post_init__(self) -> None:
+        if self.com_interpolation not in ("linear", "mass_weighted"):
+            raise ValueError(
+                f"com_interpolation must be 'linear' or 'mass_weighted', got {self.com_interpolation!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -213,9 +224,14 @@ def params_at(full: FullParams, lam: float, cfg: HomotopyConfig | None = None) -
         elif name == go1.TRUNK_BODY:
             tensor = lam * p.tensor + (1.0 - lam) * comp.inertia
             moments, quat = _principal(tensor)
+            mass = lam * p.mass + (1.0 - lam) * comp.mass
+            if cfg.com_interpolation == "linear":
+                ipos = lam * p.ipos + (1.0 - lam) * comp.com
+            else:
+                ipos = (lam * p.mass * p.ipos + (1.0 - lam) * comp.mass * comp.com) / mass
             out[name] = BodyParams(
-                mass=lam * p.mass + (1.0 - lam) * comp.mass,
-                ipos=lam * p.ipos + (1.0 - lam) * comp.com,
+                mass=mass,
+                ipos=ipos,
                 inertia=moments,
                 iquat=quat,
             )

@@ -194,3 +194,17 @@ def test_dt_rule():
         TimestepConfig(control_dt=0.02, nominal_dt=0.003)  # not an integer number of steps
     with pytest.raises(ValueError):
         substeps(0.0, cfg)
+
+
+@pytest.mark.parametrize("lam", [0.1, 0.5])
+def test_mass_weighted_com_keeps_the_whole_body_com(base, lam):
+    full = homotopy.full_params(base)
+    lin, mw = base.__copy__(), base.__copy__()
+    homotopy.apply_to_model(lin, homotopy.params_at(full, lam))
+    homotopy.apply_to_model(
+        mw, homotopy.params_at(full, lam, homotopy.HomotopyConfig(com_interpolation="mass_weighted"))
+    )
+    c_lin = homotopy.composite_of(lin, homotopy.home_qpos(lin)).com
+    c_mw = homotopy.composite_of(mw, homotopy.home_qpos(mw)).com
+    np.testing.assert_allclose(c_mw, full.composite.com, atol=1e-12)
+    assert np.linalg.norm(c_lin - full.composite.com) > 1e-3  # Eq. 2 as written moves it by millimetres
