@@ -5,13 +5,16 @@ Every environment runs exactly one episode with the deterministic policy (the Ga
 mean over episodes (and reported with its standard deviation where useful):
 
 - `success_rate`: the motion's success criterion at the end of the episode (`info["success"]`).
-- `keyframe_orientation_error`: ||R - R_target||_F at the motion's orientation keyframes (the paper's
-  ||R - R_target||), averaged over the keyframes an episode reaches.
+- `keyframe_orientation_error`: ||R - R_target||_F over the masked target columns (the paper's
+  ||R - R_target||), averaged over the steps of keyframes that have an orientation target.
 - `rotation_rate`: alpha^T w, the angular velocity about the motion's axis alpha (world frame, as in the
   r_rot reward), averaged over the episode ("pitch rate" for the backflip).
 - `cross_axis_error`: ||w - (alpha^T w) alpha||, averaged over the episode.
 - `total_rotation`: the integral of alpha^T w over the episode, in radians (2*pi for a full flip).
+- `velocity_error`, `yaw_rate_error` (gaits): mean ||v_xy - v_cmd|| and |w_z - w_cmd|.
 - `return`, `episode_length`.
+
+Metrics a motion does not define (no axis, no orientation keyframe, no commands) are null.
 """
 
 from __future__ import annotations
@@ -24,46 +27,23 @@ import torch
 
 from mhit_core.training.config import TrainConfig
 
-
-def _body_state(env: Any) -> Any:
-    for owner in (env, getattr(env, "backend", None)):
-        if owner is None:
-            continue
-        fn = getattr(owner, "state", None)
-        if callable(fn):
-            return fn()
-        if fn is not None and hasattr(fn, "rot"):
-            return fn
-    raise AttributeError("the environment exposes no body state (env.state() or env.backend.state())")
-
-
-def _axis(env: Any) -> torch.Tensor | None:
-    motion = getattr(env, "motion", None)
-    for owner in (motion, env):
-        for name in ("axis", "rotation_axis", "alpha"):
-            a = getattr(owner, name, None)
-            if a is not None:
-                a = torch.as_tensor(
-                    a, dtype=torch.float32, device=torch.device(getattr(env, "device", "cpu"))
-                )
-                if a.numel() == 3 and float(a.norm()) > 0:
-                    return a.reshape(3) / a.norm()
-                return None
-    return None
-
-
-def _orientation_targets(env: Any, info: dict, n: int) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """(mask (N,), R_target (N,3,3)) where this step is an orientation keyframe, from the env's info or motion."""
-    tgt = info.get("keyframe_rot") if isinstance(info, dict) else None
-    mask = info.get("keyframe") if isinstance(info, dict) else None
-    if isinstance(tgt, torch.Tensor) and isinstance(mask, torch.Tensor):
-        return mask.reshape(n).bool(), tgt.reshape(n, 3, 3)
-    return None
+_TRACKED = {
+    "total_rotation": "total_rotation",
+    "rotation_rate": "rotation_rate",
+    "cross_axis_error": "cross_axis_error",
+    "orientation_error": "keyframe_orientation_error",
+    "velocity_error": "velocity_error",
+    "yaw_rate_error": "yaw_rate_error",
+}
 
 
 @torch.no_grad()
-def run_episodes(policy: Any, env: Any, venv: Any) -> dict[str, Any]:
-    """Roll every env for one episode with `policy` (TensorDict -> mean action); per-episode tensors."""
+def run_episodes(policy: Any, venv: Any) -> dict[str, torch.Tensor]:
+    """Roll every env for exactly one episode with `policy` (TensorDict -> mean action); per-episode tensors.
+
+    The motion metrics are the MotionEnv's own per-episode tracker (`info["episode_metrics"]`, read at the
+    step an episode ends, before its reset), the same sums its success criterion uses.
+    """
     n = venv.num_envs
     dev = venv.device
     obs = venv.reset()
@@ -71,56 +51,42 @@ def run_episodes(policy: Any, env: Any, venv: Any) -> dict[str, Any]:
     ret = torch.zeros(n, device=dev)
     length = torch.zeros(n, device=dev)
     success = torch.zeros(n, device=dev)
-    axis = _axis(env)
-    rot_int = torch.zeros(n, device=dev)
-    cross_sum = torch.zeros(n, device=dev)
-    kf_err = torch.zeros(n, device=dev)
-    kf_cnt = torch.zeros(n, device=dev)
-    dt = venv.control_dt
-    limit = int(venv.max_episode_length) + 2
-    for _ in range(limit):
-        state = _body_state(env)
-        w = state.ang_vel
-        a = policy(obs)
-        obs, reward, done, extras = venv.step(a)
-        info = getattr(venv, "last_info", {}) or {}
+    tracked: dict[str, torch.Tensor] = {}
+    for _ in range(int(venv.max_episode_length) + 2):
+        obs, reward, done, _extras = venv.step(policy(obs))
+        info = venv.last_info
         live = alive.float()
         ret += reward * live
         length += live
-        if axis is not None:
-            rate = w @ axis
-            rot_int += rate * dt * live
-            cross_sum += (w - rate[:, None] * axis).norm(dim=-1) * live
-        kf = _orientation_targets(env, info, n)
-        if kf is not None:
-            m, r_t = kf
-            rot = info.get("keyframe_rot_actual", state.rot)
-            m = m & alive
-            kf_err += torch.linalg.matrix_norm(rot - r_t) * m.float()
-            kf_cnt += m.float()
-        d = done.bool() & alive
-        if bool(d.any()):
+        ended = done.bool() & alive
+        if bool(ended.any()):
             s = info.get("success")
             if isinstance(s, torch.Tensor):
-                success[d] = s.reshape(n)[d].float()
+                success[ended] = s.reshape(n)[ended].float()
+            em = info.get("episode_metrics") or {}
+            for key, value in em.items():
+                if key == "orientation_error" and "orientation_steps" in em:
+                    # an episode that ended before any orientation keyframe has no such error (not 0)
+                    value = torch.where(em["orientation_steps"].reshape(n) > 0, value.reshape(n), math.nan)
+                if key in _TRACKED:
+                    buf = tracked.setdefault(_TRACKED[key], torch.full((n,), math.nan, device=dev))
+                    buf[ended] = value.reshape(n)[ended].float()
         alive &= ~done.bool()
         if not bool(alive.any()):
             break
-    out = {"return": ret, "length": length, "success": success}
-    if axis is not None:
-        out["total_rotation"] = rot_int
-        out["rotation_rate"] = rot_int / (length * dt).clamp_min(dt)
-        out["cross_axis_error"] = cross_sum / length.clamp_min(1)
-    if bool((kf_cnt > 0).any()):
-        out["keyframe_orientation_error"] = kf_err[kf_cnt > 0] / kf_cnt[kf_cnt > 0]
+    out = {"return": ret[~alive], "length": length[~alive], "success": success[~alive]}
+    for key, buf in tracked.items():
+        out[key] = buf[~alive]
     return out
 
 
 def summarise(per_episode: dict[str, torch.Tensor], dt: float) -> dict[str, Any]:
     def mean(x: torch.Tensor) -> float:
+        x = x[torch.isfinite(x)]
         return float(x.float().mean()) if x.numel() else math.nan
 
     def std(x: torch.Tensor) -> float:
+        x = x[torch.isfinite(x)]
         return float(x.float().std(unbiased=False)) if x.numel() else math.nan
 
     n = per_episode["return"].numel()
@@ -132,7 +98,9 @@ def summarise(per_episode: dict[str, torch.Tensor], dt: float) -> dict[str, Any]
         "episode_length": mean(per_episode["length"]),
         "episode_length_s": mean(per_episode["length"]) * dt,
     }
-    for key in ("keyframe_orientation_error", "rotation_rate", "cross_axis_error", "total_rotation"):
+    keys = ["keyframe_orientation_error", "rotation_rate", "cross_axis_error", "total_rotation"]
+    keys += [k for k in ("velocity_error", "yaw_rate_error") if k in per_episode]
+    for key in keys:
         if key in per_episode:
             res[key] = mean(per_episode[key])
             res[f"{key}_std"] = std(per_episode[key])
@@ -152,19 +120,32 @@ def evaluate_policy(
 
     spec = METHOD_SPECS[cfg.method]
     saved = rng_state()
+    threads = torch.get_num_threads()
     seed_everything(seed)
     was_training = policy.training
     policy.eval()
     try:
+        if cfg.rollout_threads:
+            torch.set_num_threads(min(threads, cfg.rollout_threads))
         env = build_env(cfg, spec, num_envs=episodes, seed=seed)
         if spec.lam != "none":
             apply_lambda(env, cfg.schedule.lam_end)
         venv = MotionVecEnv(env)
-        per = run_episodes(lambda o: policy(o.to(venv.device)), env, venv)
+        per = run_episodes(lambda o: policy(o.to(venv.device)), venv)
+        # Metrics a motion does not define are reported as null, not as a misleading 0.
+        if float(env.axis.norm()) == 0.0:
+            for key in ("total_rotation", "rotation_rate", "cross_axis_error"):
+                per.pop(key, None)
+        if not bool(env.tables.kf_mask.any()):
+            per.pop("keyframe_orientation_error", None)
+        if not env.motion.has_commands:
+            per.pop("velocity_error", None)
+            per.pop("yaw_rate_error", None)
         res = summarise(per, venv.control_dt)
     finally:
         policy.train(was_training)
         set_rng_state(saved)
+        torch.set_num_threads(threads)
     res.update({"motion": cfg.motion, "method": cfg.method, "seed": seed, "deterministic": True})
     return res
 

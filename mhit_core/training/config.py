@@ -84,7 +84,11 @@ class TrainConfig:
     rollout_s: float = 4.0  # seconds of simulated time per environment per iteration (paper: 4 s)
     checkpoint_every: int = 50  # iterations between checkpoints (one is always written at the end)
     eval_episodes: int = 100  # episodes of the final evaluation written to eval.json
-    threads: int | None = None  # torch threads; None: $MHIT_TORCH_THREADS or all cores
+    threads: int | None = None  # torch threads of the PPO update; None: $MHIT_TORCH_THREADS or all cores
+    # torch threads while stepping the environments (rollout, evaluation). The SRB at ~100 envs is bound by
+    # per-op overhead, where intra-op threads only add synchronisation (measured: 21 ms/step with 1 thread,
+    # 260 ms with 2 on the shared 2-core machine); null: the same as `threads`.
+    rollout_threads: int | None = 1
     device: str = "cpu"
     init_checkpoint: str | None = None  # `--from`: an SRB checkpoint to start from (mhit, dt, it)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -113,6 +117,8 @@ class TrainConfig:
             raise ConfigError(f"rollout_s: must be a positive number of seconds, got {self.rollout_s}")
         if self.threads is not None and self.threads <= 0:
             raise ConfigError(f"threads: must be a positive integer, got {self.threads}")
+        if self.rollout_threads is not None and self.rollout_threads <= 0:
+            raise ConfigError(f"rollout_threads: must be a positive integer, got {self.rollout_threads}")
         if self.method in METHODS_FROM_SRB and not self.init_checkpoint:
             raise ConfigError(
                 f"init_checkpoint: method {self.method!r} starts from an SRB checkpoint (--from)"

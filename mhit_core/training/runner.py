@@ -159,7 +159,7 @@ def env_settings(env: Any) -> dict[str, Any]:
     """The environment's own resolved settings, if it exposes them as a dict or a dataclass."""
     import dataclasses
 
-    for name in ("config_dict", "to_dict"):
+    for name in ("config", "config_dict", "to_dict"):
         fn = getattr(env, name, None)
         if callable(fn):
             with contextlib.suppress(Exception):
@@ -197,7 +197,9 @@ class Trainer:
     # ------------------------------------------------------------------ set-up
     def _setup(self) -> None:
         cfg = self.cfg
-        torch.set_num_threads(resolve_threads(cfg.threads))
+        self.update_threads = resolve_threads(cfg.threads)
+        self.rollout_threads = min(self.update_threads, cfg.rollout_threads or self.update_threads)
+        torch.set_num_threads(self.update_threads)
         seed_everything(cfg.seed)
         self.env = build_env(cfg, self.spec)
         self.venv = MotionVecEnv(self.env, cfg={"motion": cfg.motion, "method": cfg.method})
@@ -218,7 +220,8 @@ class Trainer:
             "samples_per_iteration": self.num_steps * self.venv.num_envs,
             "obs_dims": self.obs_dims,
             "num_actions": self.venv.num_actions,
-            "threads": torch.get_num_threads(),
+            "threads": self.update_threads,
+            "rollout_threads": self.rollout_threads,
             "backend": self.spec.backend,
             "env": env_settings(self.env),
             "rsl_rl": _jsonable(self.train_cfg),
@@ -310,6 +313,7 @@ class Trainer:
         self.set_lambda_for(it)
         t0 = time.perf_counter()
         obs = venv.get_observations()
+        torch.set_num_threads(self.rollout_threads)
         with torch.inference_mode():
             for _ in range(self.num_steps):
                 actions = alg.act(obs)
@@ -317,6 +321,7 @@ class Trainer:
                 alg.process_env_step(obs, rewards, dones, extras)
             alg.compute_returns(obs)
         t1 = time.perf_counter()
+        torch.set_num_threads(self.update_threads)
         losses = alg.update()
         t2 = time.perf_counter()
         return self._metrics(losses, t1 - t0, t2 - t1)

@@ -1,0 +1,154 @@
+"""`mhit train` / `mhit eval` end to end: exit codes, the run directory, SIGTERM, resume (real SRB env)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mhit_core.training.config import TrainConfig
+
+ENV = {**os.environ, "GIT_PYTHON_REFRESH": "quiet", "MHIT_TORCH_THREADS": "1"}
+# Small, fast runs: 16 envs x 0.5 s rollouts.
+SMALL = [
+    "--envs",
+    "16",
+    "--set",
+    "rollout_s=0.5",
+    "--set",
+    "eval_episodes=8",
+    "--threads",
+    "1",
+    "--no-progress",
+]
+
+
+def _mhit(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "jobs.cli", *args], capture_output=True, text=True, timeout=timeout, env=ENV
+    )
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "jobs.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+    )
+
+
+def _iterations(run: Path) -> list[int]:
+    return [json.loads(line)["iteration"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def _wait_lines(run: Path, n: int, proc: subprocess.Popen, timeout: float = 120) -> None:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if (run / "metrics.jsonl").exists() and len(_iterations(run)) >= n:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"trainer exited early: {proc.returncode} {proc.stderr.read()[-2000:]}")
+        time.sleep(0.1)
+    raise AssertionError("timed out waiting for metrics")
+
+
+@pytest.mark.parametrize(
+    ("args", "word"),
+    [
+        (["--motion", "moonwalk"], "moonwalk"),
+        (["--motion", "backflip", "--method", "magic"], "magic"),
+        (["--motion", "backflip", "--iterations", "0"], "--iterations"),
+        (["--motion", "backflip", "--envs", "-4"], "--envs"),
+        (["--motion", "backflip", "--seed", "-1"], "--seed"),
+        (["--motion", "backflip", "--set", "ppo.lr=1"], "ppo.lr"),
+        (["--motion", "backflip", "--method", "dt", "--from", "/no/such.pt"], "/no/such.pt"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(tmp_path, args, word):
+    out = _mhit("train", *args, "--out", str(tmp_path / "r"))
+    assert out.returncode == 2, out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and word in lines[0]
+    assert not (tmp_path / "r" / "metrics.jsonl").exists()
+
+
+def test_run_directory_complete_and_eval_reproduces(tmp_path):
+    run = tmp_path / "run"
+    out = _mhit("train", "--motion", "backflip", "--iterations", "3", "--set", "checkpoint_every=2", *SMALL,
+                "--out", str(run))  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    cfg = TrainConfig.load(run / "config.json")
+    assert (cfg.motion, cfg.method, cfg.iterations, cfg.num_envs) == ("backflip", "srb", 3, 16)
+    assert cfg.resolved["num_steps_per_env"] >= 1
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["iteration"] for x in lines] == [0, 1, 2]
+    for x in lines:
+        assert isinstance(x["time"], float)
+        m = x["metrics"]
+        assert all(isinstance(v, float) for v in m.values())
+        assert {"loss/value", "loss/surrogate", "perf/samples_per_s", "nonfinite_resets"} <= set(m)
+        assert any(k.startswith("reward/") for k in m), m
+    names = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert names == ["latest.pt", "model_000001.pt", "model_000002.pt"]
+    status = json.loads((run / "status.json").read_text())
+    assert status == {"state": "succeeded", "iteration": 3, "iterations": 3, "message": "done"}
+    ev = json.loads((run / "eval.json").read_text())
+    for key in (
+        "success_rate",
+        "keyframe_orientation_error",
+        "rotation_rate",
+        "cross_axis_error",
+        "total_rotation",
+    ):
+        assert key in ev
+    assert 0.0 <= ev["success_rate"] <= 1.0 and ev["episodes"] == 8
+
+    again = _mhit(
+        "eval", str(run / "checkpoints" / "latest.pt"), "--episodes", "8", "--json", "--threads", "1"
+    )
+    assert again.returncode == 0, again.stderr[-3000:]
+    res = json.loads(again.stdout)
+    assert 0.0 <= res["success_rate"] <= 1.0 and res["total_rotation"] is not None
+
+
+def test_sigterm_cancels_with_checkpoint_then_resume_has_no_duplicates(tmp_path):
+    run = tmp_path / "run"
+    proc = _spawn("train", "--motion", "backflip", "--iterations", "500", "--set", "checkpoint_every=1000",
+                  *SMALL, "--out", str(run))  # fmt: skip
+    _wait_lines(run, 2, proc)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) == 143
+    status = json.loads((run / "status.json").read_text())
+    done = _iterations(run)
+    assert status["state"] == "cancelled" and status["iteration"] == len(done)
+    assert done == list(range(len(done)))
+    import torch
+
+    ckpt = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
+    assert ckpt["next_iteration"] == len(done) and "optimizer_state_dict" in ckpt and "rng" in ckpt
+
+    total = len(done) + 2
+    out = _mhit("train", "--resume", str(run), "--iterations", str(total), "--threads", "1", "--no-progress")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert _iterations(run) == list(range(total))
+    assert json.loads((run / "status.json").read_text())["state"] == "succeeded"
+
+
+def test_resume_after_kill_drops_iterations_past_the_checkpoint(tmp_path):
+    run = tmp_path / "run"
+    proc = _spawn("train", "--motion", "backflip", "--iterations", "500", "--set", "checkpoint_every=2",
+                  *SMALL, "--set", "eval_episodes=4", "--out", str(run))  # fmt: skip
+    _wait_lines(run, 3, proc)
+    proc.send_signal(signal.SIGKILL)  # no chance to checkpoint: metrics may run ahead of latest.pt
+    proc.wait(timeout=60)
+    before = _iterations(run)
+    out = _mhit("train", "--resume", str(run), "--iterations", str(len(before) + 1), "--threads", "1",
+                "--no-progress")  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert _iterations(run) == list(range(len(before) + 1))
