@@ -207,7 +207,7 @@ class JobRunner:
     def _path(self, what: str) -> str:
         return f"/api/worker/jobs/{self.job_id}/{what}"
 
-    def _upload(self, name: str, path: Path) -> None:
+    def _upload(self, name: str, path: Path, patience: float = 600) -> None:
         with open(path, "rb") as fh:
             data = fh.read()
         self.api.request(
@@ -215,10 +215,10 @@ class JobRunner:
             self._path(f"artifacts/{name}"),
             content=data,
             headers={"X-Lease-Token": self.token},
-            give_up_after=600,
+            give_up_after=patience,
         )
 
-    def _post_metrics(self, tail: MetricsTail) -> int:
+    def _post_metrics(self, tail: MetricsTail, patience: float = 900) -> int:
         posted = 0
         while rows := tail.read():
             items = [
@@ -229,7 +229,11 @@ class JobRunner:
                 }
                 for r in rows
             ]
-            self.api.post(self._path("metrics"), json={"lease_token": self.token, "items": items})
+            self.api.post(
+                self._path("metrics"),
+                json={"lease_token": self.token, "items": items},
+                give_up_after=patience,
+            )
             tail.commit()
             posted += len(items)
         return posted
@@ -337,6 +341,7 @@ class JobRunner:
         hb_s = float(spec["heartbeat_s"])
         grace = float(spec["cancel_grace_s"])
         upload_every = float(spec["checkpoint_upload_s"])
+        patience = max(2.0, 2 * hb_s)  # how long one in-loop report may retry before the loop moves on
         try:
             argv = self._prepare()
         except FileNotFoundError as exc:
@@ -361,34 +366,38 @@ class JobRunner:
         while True:
             rc = ex.poll()
             now = time.monotonic()
-            if not config_sent and (self.run_dir / "config.json").is_file():
-                self._upload("config.json", self.run_dir / "config.json")
-                config_sent = True
-            if tail.read():
-                rows = list(tail.pending)
-                self._post_metrics(tail)
-                iteration = max([iteration or -1, *(r["iteration"] for r in rows)])
-            if latest.is_file() and now - ckpt_sent_at >= upload_every:
-                mtime = latest.stat().st_mtime
-                if mtime != ckpt_mtime:
-                    # With the metrics file, so a resume on another machine has the run's whole history.
-                    self._upload("checkpoints/latest.pt", latest)
-                    if tail.path.is_file():
-                        self._upload("metrics.jsonl", tail.path)
-                    ckpt_mtime, ckpt_sent_at = mtime, now
+            try:  # reports; while the API is away they wait (training goes on), the loop stays responsive
+                if not config_sent and (self.run_dir / "config.json").is_file():
+                    self._upload("config.json", self.run_dir / "config.json", patience)
+                    config_sent = True
+                if tail.read():
+                    rows = list(tail.pending)
+                    self._post_metrics(tail, patience)
+                    iteration = max([iteration or -1, *(r["iteration"] for r in rows)])
+                if latest.is_file() and now - ckpt_sent_at >= upload_every:
+                    mtime = latest.stat().st_mtime
+                    if mtime != ckpt_mtime:
+                        # With the metrics file, so a resume on another machine has the run's whole history.
+                        self._upload("checkpoints/latest.pt", latest, patience)
+                        if tail.path.is_file():
+                            self._upload("metrics.jsonl", tail.path, patience)
+                        ckpt_mtime, ckpt_sent_at = mtime, now
+                if rc is None and now >= next_hb:
+                    reply = self.api.post(
+                        self._path("heartbeat"),
+                        json={"lease_token": self.token, "iteration": iteration, "executor_ref": ex.ref},
+                        give_up_after=patience,
+                    ).json()
+                    next_hb = now + hb_s
+                    if reply.get("cancel") and not self.cancelled:
+                        log.info("job %s: cancel requested; SIGTERM to its process group", self.job_id)
+                        self.cancelled = True
+                        ex.terminate()
+                        term_at = now
+            except ConnectionError as exc:
+                log.warning("job %s: API unreachable (%s); training goes on, reports wait", self.job_id, exc)
             if rc is not None:
                 break
-            if now >= next_hb:
-                reply = self.api.post(
-                    self._path("heartbeat"),
-                    json={"lease_token": self.token, "iteration": iteration, "executor_ref": ex.ref},
-                ).json()
-                next_hb = now + hb_s
-                if reply.get("cancel") and not self.cancelled:
-                    log.info("job %s: cancel requested; SIGTERM to its process group", self.job_id)
-                    self.cancelled = True
-                    ex.terminate()
-                    term_at = now
             if self.interrupt.is_set() and term_at is None:
                 ex.terminate()
                 term_at = now

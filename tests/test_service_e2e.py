@@ -56,9 +56,16 @@ class EventLog(threading.Thread):
         self.url, self.headers = url, headers or {}
         self.events: list[tuple[str, str, dict]] = []
         self.stop = threading.Event()
+        self.response: httpx.Response | None = None
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.response is not None:
+            self.response.close()
 
     def run(self) -> None:
         with httpx.stream("GET", self.url, headers=self.headers, timeout=None) as r:
+            self.response = r
             ev: dict[str, str] = {}
             for line in r.iter_lines():
                 if self.stop.is_set():
@@ -144,7 +151,7 @@ def test_submit_runs_to_success_with_every_iteration_stored_once(api, tmp_path):
             ids = [ln[4:] for ln in r.iter_lines() if ln.startswith("id: ")]
         assert ids == [e[0] for e in events.events[1:4]]
     finally:
-        events.stop.set()
+        events.close()
         worker.stop()
 
 

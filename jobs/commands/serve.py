@@ -108,7 +108,14 @@ def run(args: argparse.Namespace) -> int:
     settings = _settings(args)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     app = create_app(settings)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level.lower())
+    # Open event streams would hold a graceful shutdown forever: give them a few seconds.
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=args.log_level.lower(),
+        timeout_graceful_shutdown=3,
+    )
     worker: list[subprocess.Popen | None] = [None]
 
     class Server(uvicorn.Server):
