@@ -7,8 +7,10 @@ trainer with tiny settings, so the browser sees real SSE events and real metrics
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -339,75 +341,133 @@ def test_submitted_job_reaches_succeeded_while_its_curve_gains_points(service, p
 
 
 @pytest.mark.slow
-def test_experiment_page_shows_bars_boxes_and_band(service, page, tmp_path):
+def test_cancel_from_the_job_list_goes_live_to_cancelled(service, page):
     _needs_trainer(service)
-    _needs_method("vanilla", tmp_path)
-    body = {
-        "name": "dashboard-2x2",
-        "motion": "trot",
-        "methods": ["srb", "vanilla"],
-        "seeds": 2,
-        "iterations": 4,
-        "srb_iterations": 4,
-        "num_envs": 8,
-        "overrides": FAST,
-    }
     with service.client() as c:
-        exp = c.post("/api/experiments", json=body).json()
-    page.goto(f"{service.url}/#/experiments/{exp['id']}")
+        body = {"motion": "trot", "method": "srb", "iterations": 2000, "num_envs": 8, "overrides": FAST}
+        job = c.post("/api/jobs", json=body).json()
+    page.goto(f"{service.url}/#/jobs")
+    row = page.locator(f'tr.job-row[data-job-id="{job["id"]}"]')
+    # The row turns running by itself (SSE), then gains iterations.
+    playwright_sync.expect(row).to_have_attribute("data-state", "running", timeout=150_000)
+    page.wait_for_function(
+        "id => { const r = document.querySelector(`tr[data-job-id='${id}'] .progress-label`);"
+        " return r && parseInt(r.textContent) >= 1; }",
+        arg=job["id"],
+        timeout=120_000,
+    )
+    row.locator('button[data-action="cancel"]').click()
+    playwright_sync.expect(row).to_have_attribute("data-state", re.compile("cancelling|cancelled"))
+    playwright_sync.expect(row).to_have_attribute("data-state", "cancelled", timeout=90_000)
+    assert row.locator('button[data-action="cancel"]').count() == 0
     with service.client() as c:
-        deadline = time.monotonic() + 150
+        done = c.get(f"/api/jobs/{job['id']}").json()
+        names = {a["name"] for a in c.get(f"/api/runs/{done['run_id']}").json()["artifacts"]}
+    assert done["state"] == "cancelled" and done["progress"] < 1
+    assert "checkpoints/latest.pt" in names
+
+
+def _check_experiment_page(service: Service, page, methods: list[str]) -> None:
+    """Submit a sweep from the form, let it train, and read the Fig. 4 charts the page drew."""
+    page.goto(f"{service.url}/#/new?kind=sweep")
+    page.fill("#sweep-form [name=name]", f"dashboard-{len(methods)}x2")
+    page.select_option("#sweep-form [name=motion]", "trot")
+    for box in page.locator("#sweep-form input[name=methods]").all():
+        box.set_checked(box.get_attribute("value") in methods)
+    page.fill("#sweep-form [name=seeds]", "2")
+    page.fill("#sweep-form [name=iterations]", "6")
+    page.fill("#sweep-form [name=srb_iterations]", "6")
+    page.fill("#sweep-form [name=num_envs]", "8")
+    page.fill("#sweep-form [name=overrides]", json.dumps(FAST))
+    page.click("#submit-sweep")
+    page.wait_for_url("**/#/experiments/*")
+    exp_id = int(page.url.rsplit("/", 1)[1])
+    with service.client() as c:
+        exp = c.get(f"/api/experiments/{exp_id}").json()
+        assert exp["methods"] == methods and exp["seeds"] == 2
+        deadline = time.monotonic() + 200
         while time.monotonic() < deadline:
-            jobs = c.get("/api/jobs", params={"experiment_id": exp["id"], "limit": 50}).json()["items"]
+            jobs = c.get("/api/jobs", params={"experiment_id": exp_id, "limit": 50}).json()["items"]
             if jobs and all(j["state"] in ("succeeded", "failed", "cancelled") for j in jobs):
                 break
             time.sleep(1)
     assert [j["state"] for j in jobs] == ["succeeded"] * len(jobs), jobs
-    # The page updates itself from the events; wait until every seed of both methods is in the bars.
+    n = 2 * len(methods)
+    # The page updates itself from the events: wait until every seed of every method is in the bars.
     page.wait_for_function(
-        """() => {
+        """n => {
           const el = document.querySelector('#normalized-chart');
           const seeds = el && el.data && el.data.find((t) => t.name === 'seeds');
-          return seeds && seeds.y.filter((v) => v !== null).length === 4;
+          return seeds && seeds.y.filter((v) => v !== null).length === n;
         }""",
+        arg=n,
         timeout=30_000,
     )
     conv = page.evaluate(
-        "() => document.querySelector('#converged-chart').data.find((t) => t.meta === 'bars').x"
+        """() => { const t = document.querySelector('#converged-chart').data.find((t) => t.meta === 'bars');
+                   return t.x.map((m, i) => [m, t.y[i]]); }"""
     )
-    assert conv == ["srb", "vanilla"]
+    assert [m for m, _ in conv] == methods
+    assert all(v is not None and 0 <= v < 6 for _, v in conv)
     boxes = page.evaluate(
         """() => {
           const t = document.querySelector('#normalized-chart').data.find((t) => t.meta === 'boxes');
           return t.x.map((m, i) => [m, t.base[i], t.y[i]]);
         }"""
     )
-    assert [b[0] for b in boxes] == ["srb", "vanilla"]
+    assert [b[0] for b in boxes] == methods
     assert all(b[2] >= 0 for b in boxes)  # max - min
+    # The box spans exactly the seeds' normalized returns reported by the API.
+    with service.client() as c:
+        summary = c.get(f"/api/experiments/{exp_id}/summary").json()
+    for method, base, height in boxes:
+        vals = [r["normalized_return"] for r in summary["methods"][method]["runs"]]
+        assert base == pytest.approx(min(vals)) and base + height == pytest.approx(max(vals))
     band = page.evaluate(
         """() => document.querySelector('#curves-chart').data
-             .filter((t) => t.meta === 'band').map((t) => ({name: t.name, n: t.x.length}))"""
+             .filter((t) => t.meta === 'band').map((t) => ({name: t.name, n: t.x.length, fill: t.fill}))"""
     )
-    assert [b["name"] for b in band] == ["srb band", "vanilla band"]
-    assert all(b["n"] >= 2 for b in band)
-    # Two seeds per method: the band's upper edge is the max over seeds, never below the mean line.
-    gaps = page.evaluate(
-        """() => {
+    assert [b["name"] for b in band] == [f"{m} band" for m in methods]
+    assert all(b["n"] == 6 and b["fill"] == "tonexty" for b in band)
+    # Two seeds per method: the band runs from the min to the max over seeds around the mean line, and
+    # the seeds differ somewhere (a band, not a line).
+    edges = page.evaluate(
+        """ms => {
           const d = document.querySelector('#curves-chart').data;
-          const out = [];
-          for (const m of ['srb', 'vanilla']) {
+          return ms.map((m) => {
             const lo = d.find((t) => t.name === m + ' min'), hi = d.find((t) => t.name === m + ' band');
             const mean = d.find((t) => t.name === m);
-            out.push(hi.y.map((v, i) => [lo.y[i], mean.y[i], v]));
-          }
-          return out;
-        }"""
+            return hi.y.map((v, i) => [lo.y[i], mean.y[i], v]);
+          });
+        }""",
+        methods,
     )
-    for method in gaps:
+    for method in edges:
         for lo, mean, hi in method:
             assert lo - 1e-9 <= mean <= hi + 1e-9
-    assert page.locator("#summary-table tr.method-row").count() == 2
-    _shot(page, "experiment-page")
+        assert any(hi - lo > 1e-9 for lo, _, hi in method)
+    assert page.locator("#summary-table tr.method-row").count() == len(methods)
+    _shot(page, f"experiment-page-{len(methods)}")
+
+
+@pytest.mark.slow
+def test_experiment_page_shows_bars_boxes_and_band(service, page, tmp_path):
+    """The issue's test: a 2-method x 2-seed experiment (needs a second method that trains)."""
+    _needs_trainer(service)
+    _needs_method("vanilla", tmp_path)
+    _check_experiment_page(service, page, ["srb", "vanilla"])
+
+
+@pytest.mark.slow
+def test_experiment_page_over_seeds_of_the_one_method_that_trains(service, page, tmp_path):
+    """Until a second method trains, the same page checks over two seeds of SRB pretraining alone."""
+    _needs_trainer(service)
+    try:
+        _needs_method("vanilla", tmp_path)
+    except pytest.skip.Exception:
+        _check_experiment_page(service, page, ["srb"])
+        return
+    pytest.skip("covered by the 2-method test")
 
 
 def test_pages_render_without_errors(service, page):

@@ -183,6 +183,7 @@ export function barChart(el, rows, { title, yTitle, box = false, format = ".4g" 
       x: methods,
       y: rows.map((r) => r.value),
       type: "bar",
+      width: 0.6,
       marker: { color: colors.map((c) => withAlpha(c, 0.75)), line: { color: colors, width: 1 } },
       name: "mean",
       hovertemplate: `%{x}: %{y:${format}}<extra>mean</extra>`,

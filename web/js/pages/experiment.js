@@ -54,6 +54,9 @@ export function heatmapsOf(summary) {
   return out;
 }
 
+// eval.json bookkeeping, not results (spreads over seeds are shown as min-max instead of the per-run std).
+const SKIP_EVAL = new Set(["seed", "iteration", "episodes"]);
+
 /** Numeric top-level eval.json values of each run, as {keys, rows: [{method, stats: {key: {mean, min, max, n}}}]}. */
 export function evalTable(summary) {
   const keys = new Set();
@@ -62,7 +65,7 @@ export function evalTable(summary) {
     const values = {};
     for (const r of m.runs || []) {
       for (const [k, v] of Object.entries(r.eval || {})) {
-        if (typeof v !== "number" || !Number.isFinite(v)) continue;
+        if (typeof v !== "number" || !Number.isFinite(v) || SKIP_EVAL.has(k) || k.endsWith("_std")) continue;
         keys.add(k);
         (values[k] ||= []).push(v);
       }
@@ -217,7 +220,7 @@ export async function render(root, { experimentId }) {
           "tr.method-row",
           h("td", h("span.swatch", { style: `background:${colorOf(method, i)}` }), h("strong", method)),
           h("td.num", `${(m.runs || []).length}`),
-          h("td.num", fmtNumber(m.converged_iteration?.mean, 0)),
+          h("td.num", fmtNumber(m.converged_iteration?.mean, 1)),
           h("td.num", fmtNumber(m.final_return?.mean)),
           h("td.num", fmtNumber(nr.mean)),
           h("td.num", fmtNumber(range, 4)),
