@@ -135,6 +135,27 @@ def test_rollout_step_moves_body_poses(app):
     np.testing.assert_allclose(lane.drawing.fullbody.body_pose("trunk")[0], before["trunk"][0], atol=1e-9)
 
 
+def test_lanes_share_the_start_state_and_sweep_plots_return_and_success(app):
+    if app.sweep_fn is None:
+        pytest.skip("no motion environment in this tree")
+    start = app.current()
+    for snap in start[1:]:
+        np.testing.assert_allclose(snap.pos, start[0].pos, atol=1e-5)
+        np.testing.assert_allclose(snap.rot, start[0].rot, atol=1e-5)
+    for _ in range(3):
+        app.step()
+    app.reset()  # a replay starts where the first episode did
+    np.testing.assert_allclose(app.current()[0].pos, start[0].pos, atol=1e-6)
+
+    lams, returns, success = app.run_sweep([0.05, 1.0])
+    assert lams.tolist() == [0.05, 1.0]
+    assert np.isfinite(returns).all() and ((success >= 0) & (success <= 1)).all()
+    plotted = app.panel.sweep_plot.data
+    np.testing.assert_allclose(plotted[0], lams)
+    np.testing.assert_allclose(plotted[1], returns)
+    np.testing.assert_allclose(plotted[2], success)
+
+
 def test_save_rollout_writes_npz_and_json(app, tmp_path):
     for _ in range(5):
         app.step()

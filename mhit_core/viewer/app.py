@@ -172,7 +172,7 @@ class ViewerApp:
                 self.playback.seek(self.playback.index + 1)
             else:
                 current = self.playback.current()
-                if current is not None and any(s.done for s in current):
+                if current is not None and all(s.done for s in current):
                     return False
                 self.playback.record([lane.source.step() for lane in self.lanes])
             if draw:

@@ -76,7 +76,26 @@ def load_actor(path: str | Path) -> tuple[Policy, dict]:
 def _make_env(motion: str, backend: str, num_envs: int, env_overrides: dict | None = None) -> Any:
     from mhit_core.env import make_env
 
-    return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **(env_overrides or {}))
+    kw = dict(env_overrides or {})
+    if backend == "fullbody":
+        kw.setdefault("threads", 1)  # one robot per lane: MuJoCo's batch threads would only contend
+    try:
+        return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **kw)
+    except TypeError:
+        # A run's env overrides can name settings of the backend it trained on only (e.g. SRB substeps);
+        # keep those the other backend also has.
+        keep = {k: v for k, v in kw.items() if _accepts(motion, backend, k, v)}
+        return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **keep)
+
+
+def _accepts(motion: str, backend: str, key: str, value: Any) -> bool:
+    from mhit_core.env import make_env
+
+    try:
+        make_env(motion, backend=backend, num_envs=1, device="cpu", **{key: value})
+    except TypeError:
+        return False
+    return True
 
 
 def _set_lambda(env: Any, lam: float) -> None:
@@ -103,10 +122,12 @@ class EnvLane:
         policy: Policy | None,
         lam: float = 1.0,
         env_overrides: dict | None = None,
+        seed: int = 0,
     ) -> None:
         from mhit_core.training.vecenv import MotionVecEnv
 
         self.kind = "fullbody" if backend == "fullbody" else "srb"
+        self.seed = seed
         self.env = _make_env(motion, backend, 1, env_overrides)
         self.venv = MotionVecEnv(self.env)
         self.backend = self.env.backend
@@ -144,6 +165,10 @@ class EnvLane:
         self._push_steps = max(1, int(steps))
 
     def reset(self) -> Snapshot:
+        # Re-seeding before every reset draws the same initial-state noise in every lane and every replay.
+        gen = getattr(self.env, "generator", None)
+        if isinstance(gen, torch.Generator):
+            gen.manual_seed(self.seed)
         self._obs = self.venv.reset()
         self._ret, self._t, self._push_steps = 0.0, 0.0, 0
         if self.kind == "fullbody":
@@ -152,6 +177,8 @@ class EnvLane:
         return self._last
 
     def step(self) -> Snapshot:
+        if self._last is not None and self._last.done:  # finished: hold the end until every lane is done
+            return self._last
         if self.kind == "fullbody":
             self._xfrc[0, self._trunk] = self._push_wrench if self._push_steps > 0 else 0.0
             self._push_steps = max(0, self._push_steps - 1)
@@ -212,11 +239,31 @@ def _composite_com() -> np.ndarray:
     return _COMP_COM
 
 
+@torch.no_grad()
+def _one_episode_each(policy: Policy, venv: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every environment runs exactly one episode: (return, success) per environment."""
+    n = venv.num_envs
+    obs = venv.reset()
+    alive = torch.ones(n, dtype=torch.bool)
+    ret = torch.zeros(n)
+    ok = torch.zeros(n)
+    for _ in range(int(venv.max_episode_length) + 2):
+        obs, reward, done, _ = venv.step(policy(obs))
+        ret += reward.cpu() * alive
+        ended = done.cpu().bool() & alive
+        s = (venv.last_info or {}).get("success")
+        if bool(ended.any()) and isinstance(s, torch.Tensor):
+            ok[ended] = s.cpu().reshape(n)[ended].float()
+        alive &= ~ended
+        if not bool(alive.any()):
+            break
+    return ret, ok
+
+
 def make_sweep(motion: str, policy: Policy | None, num_envs: int = 8, env_overrides: dict | None = None):
     """A λ sweep of `policy` on the full body: `num_envs` episodes per λ, mean return and success rate."""
 
     def sweep(lams: np.ndarray, progress: Callable[[float], None]) -> tuple[np.ndarray, np.ndarray]:
-        from mhit_core.evaluation.evaluate import run_episodes
         from mhit_core.training.vecenv import MotionVecEnv
 
         env = _make_env(motion, "fullbody", num_envs, env_overrides)
@@ -225,10 +272,10 @@ def make_sweep(motion: str, policy: Policy | None, num_envs: int = 8, env_overri
         rets, succ = [], []
         for i, lam in enumerate(lams):
             _set_lambda(env, float(lam))
-            with torch.no_grad():
-                per = run_episodes(pol, env, venv)
-            rets.append(float(per["return"].mean()))
-            succ.append(float(per["success"].mean()))
+            env.generator.manual_seed(0)  # the same start states at every lambda
+            ret, ok = _one_episode_each(pol, venv)
+            rets.append(float(ret.mean()))
+            succ.append(float(ok.mean()))
             progress((i + 1) / len(lams))
         return np.array(rets), np.array(succ)
 
@@ -239,23 +286,24 @@ def build_motion_lanes(runs: list, motion: str, scene: SceneConfig, show_srb: bo
     """Lanes for a motion: the SRB lane of the first policy, then one full-body lane per run (or the zero policy)."""
     from mhit_core.viewer.lanes import BuiltLanes
 
-    policies: list[tuple[str, Policy | None, dict]] = []
+    policies: list[tuple[str, Policy | None, dict, dict]] = []
     for ref in runs:
-        actor, _ = load_actor(ref.checkpoint)
-        policies.append((ref.title, actor, ref.meta()))
+        actor, config = load_actor(ref.checkpoint)
+        policies.append((ref.title, actor, ref.meta(), dict(config.get("env") or {})))
     if not policies:
-        policies.append(("zero policy", None, {"policy": "zero (action offsets)"}))
+        policies.append(("zero policy", None, {"policy": "zero (action offsets)"}, {}))
     lanes: list[LaneSpec] = []
     if show_srb:
-        title, pol, meta = policies[0]
-        lanes.append(LaneSpec(f"SRB · {title}", EnvLane(motion, "srb", pol), meta))
-    for title, pol, meta in policies:
-        lanes.append(LaneSpec(f"full body · {title}", EnvLane(motion, "fullbody", pol, lam=lam), meta))
+        title, pol, meta, env = policies[0]
+        lanes.append(LaneSpec(f"SRB · {title}", EnvLane(motion, "srb", pol, env_overrides=env), meta))
+    for title, pol, meta, env in policies:
+        src = EnvLane(motion, "fullbody", pol, lam=lam, env_overrides=env)
+        lanes.append(LaneSpec(f"full body · {title}", src, meta))
     # Draw the world the physics collides with: the full-body backend's own scene where it has one.
     for spec in lanes:
         cfg = getattr(getattr(spec.source.backend, "cfg", None), "scene", None)
         if isinstance(cfg, SceneConfig):
             scene = cfg
             break
-    sweep = make_sweep(motion, policies[0][1])
+    sweep = make_sweep(motion, policies[0][1], env_overrides=policies[0][3])
     return BuiltLanes(lanes, scene, sweep, f"mhit viewer · {motion}")
