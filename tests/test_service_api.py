@@ -288,3 +288,22 @@ def test_openapi_documents_the_routes(client):
         "/api/worker/claim",
     ):
         assert p in paths, p
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["worker", "--api", "ftp://host"],
+        ["worker", "--job", "3"],
+        ["serve", "--workers", "-1"],
+    ],
+)
+def test_service_commands_refuse_bad_flags_in_one_line(argv, tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "jobs.cli", *argv, *(["--data", str(tmp_path)] if argv[0] == "serve" else [])],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
