@@ -272,6 +272,48 @@ def test_token_required_message_then_pasted_token_works(tmp_path, page):
         _stop(svc.proc)
 
 
+# ------------------------------------------------------------------------------------- job list
+
+
+def test_job_list_filters_paginates_and_shows_new_jobs_live(tmp_path, page):
+    svc = _start(tmp_path, workers=0)  # nothing trains: the 31 jobs stay queued
+    try:
+        with svc.client() as c:
+            for i in range(30):
+                motion = "trot" if i % 3 else "backflip"
+                r = c.post("/api/jobs", json={"motion": motion, "method": "srb", "seed": i, "iterations": 5})
+                assert r.status_code == 201
+        page.goto(f"{svc.url}/#/jobs")
+        rows = page.locator("tr.job-row")
+        playwright_sync.expect(rows).to_have_count(25)
+        playwright_sync.expect(page.locator(".pager")).to_contain_text("1–25 of 30")
+        assert rows.first.get_attribute("data-job-id") == "30"  # newest first
+        page.click("#next-page")
+        playwright_sync.expect(rows).to_have_count(5)
+        playwright_sync.expect(page.locator(".pager")).to_contain_text("26–30 of 30")
+        assert "offset=25" in page.url  # the view is bookmarkable
+        page.click("#prev-page")
+        playwright_sync.expect(rows).to_have_count(25)
+
+        page.select_option("#filter-motion", "backflip")
+        playwright_sync.expect(rows).to_have_count(10)
+        assert {r.locator("td").nth(2).inner_text() for r in rows.all()} == {"backflip"}
+        # A new matching job appears at the top by itself (SSE); a non-matching one does not.
+        with svc.client() as c:
+            c.post("/api/jobs", json={"motion": "trot", "method": "srb", "iterations": 5})
+            new = c.post("/api/jobs", json={"motion": "backflip", "method": "srb", "iterations": 5}).json()
+        playwright_sync.expect(rows).to_have_count(11)
+        playwright_sync.expect(rows.first).to_have_attribute("data-job-id", str(new["id"]))
+
+        page.reload()  # the filter lives in the URL
+        playwright_sync.expect(rows).to_have_count(11)
+        assert page.locator("#filter-motion").input_value() == "backflip"
+        _shot(page, "job-list")
+    finally:
+        page.goto("about:blank")
+        _stop(svc.proc)
+
+
 # ------------------------------------------------------------------------------ live training (slow)
 
 
