@@ -214,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
         mode = "closed loop" if args.think <= 0 else f"{args.think * 1e3:.0f} ms think time"
         print(
             f"{args.clients} concurrent clients ({mode}, {args.procs} load processes), "
-            f"<= {args.requests} requests or {args.seconds:.0f} s per endpoint; {os.cpu_count()} cores"
+            f"<= {args.requests} requests or {args.seconds:.0f} s per endpoint; {os.cpu_count()} cores, "
+            f"load average {os.getloadavg()[0]:.1f}"
         )
         print(f"{'endpoint':32s} {'n':>6s} {'err':>4s} {'p50 ms':>8s} {'p99 ms':>8s} {'p99/healthz':>12s}")
         for name, (lat, errors) in results.items():
