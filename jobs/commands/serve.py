@@ -66,6 +66,14 @@ def _settings(args: argparse.Namespace):
         settings.check_bind()
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    try:  # a bad URL or a missing driver is a usage error, not a traceback at start-up
+        from sqlalchemy import create_engine
+
+        create_engine(settings.database_url).dispose()
+    except Exception as exc:  # noqa: BLE001 - any driver error becomes one line
+        raise UsageError(
+            f"--db {settings.database_url}: {type(exc).__name__}: {exc}".splitlines()[0]
+        ) from None
     return settings
 
 
