@@ -65,10 +65,12 @@ def _has_serve() -> bool:
     return (REPO / "jobs" / "commands" / "serve.py").exists()
 
 
-def _start(tmp: Path, token: str | None = None, workers: int = 2) -> Service:
+def _start(
+    tmp: Path, token: str | None = None, workers: int = 2, env: dict[str, str] | None = None
+) -> Service:
     """`mhit serve` on a free loopback port: API, dashboard and local workers, SQLite under `tmp`."""
     port = _free_port()
-    env = {**os.environ, "MHIT_TORCH_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "MHIT_TORCH_THREADS": "1", "PYTHONUNBUFFERED": "1", **(env or {})}
     env.pop("MHIT_TOKEN", None)
     if token:
         env["MHIT_TOKEN"] = token
@@ -276,7 +278,8 @@ def test_token_required_message_then_pasted_token_works(tmp_path, page):
 
 
 def test_job_list_filters_paginates_and_shows_new_jobs_live(tmp_path, page):
-    svc = _start(tmp_path, workers=0)  # nothing trains: the 31 jobs stay queued
+    viewer = "http://127.0.0.1:8080/?run={run_id}"
+    svc = _start(tmp_path, workers=0, env={"MHIT_VIEWER_URL": viewer})  # nothing trains: jobs stay queued
     try:
         with svc.client() as c:
             for i in range(30):
@@ -309,6 +312,12 @@ def test_job_list_filters_paginates_and_shows_new_jobs_live(tmp_path, page):
         playwright_sync.expect(rows).to_have_count(11)
         assert page.locator("#filter-motion").input_value() == "backflip"
         _shot(page, "job-list")
+
+        # The run page links to the 3D viewer the server names.
+        page.goto(f"{svc.url}/#/jobs/{new['id']}")
+        link = page.locator("#viewer-link")
+        playwright_sync.expect(link).to_have_attribute("href", viewer.format(run_id=new["run_id"]))
+        assert link.get_attribute("target") == "_blank"
     finally:
         page.goto("about:blank")
         _stop(svc.proc)
