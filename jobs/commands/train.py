@@ -130,17 +130,17 @@ def run(args: argparse.Namespace) -> int:
     import os
 
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # rsl_rl imports GitPython
-    from mhit_core.training.checkpoints import RunDir
     from mhit_core.training.config import ConfigError
     from mhit_core.training.methods import MethodNotImplemented, get_method
 
+    # Everything up to the Trainer is torch-free, so bad input is answered at once.
     cfg = resolve_config(args)
     try:
         get_method(cfg.method)
     except MethodNotImplemented as exc:
         raise UsageError(str(exc)) from None
     out = Path(args.resume or args.out)
-    if not args.resume and RunDir(out).holds_run():
+    if not args.resume and any((out / p).exists() for p in ("metrics.jsonl", "checkpoints", "config.json")):
         raise UsageError(
             f"--out {out} already holds a run; continue it with --resume {out} or choose another"
         )
