@@ -1,8 +1,8 @@
 // Submit a single job or a sweep (an experiment: one motion x methods x seeds).
 // Validation is the API's: a 422 names each field and its message is shown under that field.
 
-import { ApiError, names, post } from "../api.js";
-import { h } from "../format.js";
+import { ApiError, get, names, post, withQuery } from "../api.js";
+import { fill, fmtTime, h } from "../format.js";
 import { toast } from "../ui.js";
 
 const METHOD_HELP = {
@@ -74,6 +74,34 @@ export async function render(root, { query }) {
   }
   const pre = (k, d) => query.get(k) ?? d;
 
+  // Finished SRB runs of the chosen motion, to start an mhit / dt / it job from (fills the run id).
+  const srbPicker = h(
+    "select.srb-picker#srb-picker",
+    {
+      onchange: (ev) => {
+        if (!ev.target.value) return;
+        jobForm.elements.from_run_id.value = ev.target.value;
+        jobForm.dispatchEvent(new Event("input"));
+      },
+    },
+    h("option", { value: "" }, "an SRB run for mhit / dt / it…"),
+  );
+  async function loadSrbRuns() {
+    const motion = jobForm.elements.motion.value;
+    try {
+      const page = await get(withQuery("/api/jobs", { method: "srb", motion, state: "succeeded", limit: 50 }));
+      fill(
+        srbPicker,
+        h("option", { value: "" }, page.items.length ? `pick a finished SRB run of ${motion}…` : `no finished SRB run of ${motion} yet`),
+        page.items.map((j) =>
+          h("option", { value: String(j.run_id) }, `run #${j.run_id} · seed ${j.seed} · ${j.iterations} it. · ${fmtTime(j.finished_at)}`),
+        ),
+      );
+    } catch {
+      /* the picker is a convenience: the id field still works */
+    }
+  }
+
   // ---- single job ----
   const jobForm = h(
     "form.card.form#job-form",
@@ -89,7 +117,7 @@ export async function render(root, { query }) {
       field("seed", "Seed", num({ value: pre("seed", "0") })),
       field("iterations", "Iterations", num({ value: pre("iterations", "200") }), "PPO iterations (the λ schedule takes 900 in the paper)"),
       field("num_envs", "Environments", num({ value: pre("num_envs", "100") }), "parallel environments (paper: 100)"),
-      field("from_run_id", "Start from run", num({ value: pre("from_run_id", ""), placeholder: "none" }), "an SRB run for mhit / dt / it"),
+      field("from_run_id", "Start from run", num({ value: pre("from_run_id", ""), placeholder: "none" }), srbPicker),
       field("priority", "Priority", num({ value: pre("priority", "0") }), "higher runs first"),
     ),
     field(
@@ -161,6 +189,8 @@ export async function render(root, { query }) {
     h("section.page.narrow", h("div.page-head", h("h1", "New training")), tabs, jobForm, sweepForm),
   );
   show(kind);
+  jobForm.elements.motion.addEventListener("change", loadSrbRuns);
+  loadSrbRuns();
 
   const intOrNull = (v) => (v === "" ? null : Number(v));
   function jobBody() {
