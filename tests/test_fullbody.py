@@ -101,26 +101,25 @@ def test_random_actions_1000_steps_stay_finite(lam):
     sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=1))
     g = torch.Generator().manual_seed(0)
     seen_contact = seen_trunk = False
+    limits = torch.tensor(go1.TORQUE_LIMITS, dtype=torch.float32) + 1e-4
+    s = sim.state()
     for i in range(1000):
-        s = sim.state()
-        obs = _obs(s)
-        assert torch.isfinite(obs).all(), i
-        seen_contact |= bool(s.contact.any())
-        seen_trunk |= bool(s.trunk_contact.any())
         stance = torch.rand(n, 4, generator=g) < 0.5
         grf = (torch.rand(n, 4, 3, generator=g) - 0.5) * torch.tensor([200.0, 200.0, 400.0])
         target = s.feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.3
         sim.step(LegCommand(stance, grf, target))
-        # applied GRFs respect the friction cone (floor normal here) and the bound
-        a = sim.state().grf
-        fn, ft = a[..., 2], a[..., :2].norm(dim=-1)
+        s = sim.state()
+        assert torch.isfinite(_obs(s)).all(), i
+        seen_contact |= bool(s.contact.any())
+        seen_trunk |= bool(s.trunk_contact.any())
+        # applied GRFs respect the friction cone (floor normal here) and the bound; torques the motor limits
+        fn, ft = s.grf[..., 2], s.grf[..., :2].norm(dim=-1)
         assert (fn >= -1e-6).all() and (ft <= sim.cfg.control.mu * fn + 1e-4).all()
-        assert (a.norm(dim=-1) <= sim.cfg.control.grf_max + 1e-3).all()
-        assert (
-            sim.state().proprio[:, 24:].abs() <= torch.tensor(go1.TORQUE_LIMITS, dtype=torch.float32) + 1e-4
-        ).all()
+        assert (s.grf.norm(dim=-1) <= sim.cfg.control.grf_max + 1e-3).all()
+        assert (s.proprio[:, 24:].abs() <= limits).all()
         if i % 250 == 249:
             sim.reset(torch.arange(n), _init(n))
+            s = sim.state()
     assert seen_contact and seen_trunk
 
 
@@ -263,3 +262,17 @@ def test_backend_under_motion_env():
     obs, rew, done, info = env.step(torch.zeros(3, 12))
     assert info["nonfinite_count"] == 1 and bool(info["nonfinite"][2]) and bool(done[2])
     assert all(torch.isfinite(v).all() for v in obs.values())
+
+
+def test_rot_to_quat_round_trip():
+    from mhit_core.control import quat_to_rot
+    from mhit_core.fullbody.sim import rot_to_quat
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(500, 4))
+    q[:4] = np.eye(4)[[1, 2, 3, 0]]  # 180-degree turns about x, y, z and the identity
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    rot = quat_to_rot(q)
+    back = rot_to_quat(rot)
+    np.testing.assert_allclose(quat_to_rot(back), rot, atol=1e-12)
+    assert (back[:, 0] >= 0).all()

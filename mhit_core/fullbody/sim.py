@@ -94,11 +94,33 @@ class FullBodyConfig:
 
 
 def rot_to_quat(rot: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) rotations -> (n, 4) unit quaternions (w, x, y, z)."""
-    out = np.empty((rot.shape[0], 4))
-    for i in range(rot.shape[0]):  # reset path only, not the hot loop
-        mujoco.mju_mat2Quat(out[i], np.ascontiguousarray(rot[i]).reshape(-1))
-    return out
+    """(n, 3, 3) rotations -> (n, 4) unit quaternions (w, x, y, z), w >= 0 (Shepperd: the largest of the four
+    candidates in the denominator, so near-180-degree rotations stay accurate)."""
+    m = rot
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    k = cand.argmax(1)
+    q = np.empty((len(m), 4))
+    r = 2.0 * np.sqrt(np.maximum(1.0 + 2.0 * cand[np.arange(len(m)), k] - tr, 1e-12))  # = 4 |q_k|
+    for case in range(4):
+        i = k == case
+        if not i.any():
+            continue
+        mi, ri = m[i], r[i]
+        if case == 0:
+            q[i] = np.stack([0.25 * ri, (mi[:, 2, 1] - mi[:, 1, 2]) / ri, (mi[:, 0, 2] - mi[:, 2, 0]) / ri,
+                             (mi[:, 1, 0] - mi[:, 0, 1]) / ri], 1)  # fmt: skip
+        elif case == 1:
+            q[i] = np.stack([(mi[:, 2, 1] - mi[:, 1, 2]) / ri, 0.25 * ri, (mi[:, 0, 1] + mi[:, 1, 0]) / ri,
+                             (mi[:, 0, 2] + mi[:, 2, 0]) / ri], 1)  # fmt: skip
+        elif case == 2:
+            q[i] = np.stack([(mi[:, 0, 2] - mi[:, 2, 0]) / ri, (mi[:, 0, 1] + mi[:, 1, 0]) / ri, 0.25 * ri,
+                             (mi[:, 1, 2] + mi[:, 2, 1]) / ri], 1)  # fmt: skip
+        else:
+            q[i] = np.stack([(mi[:, 1, 0] - mi[:, 0, 1]) / ri, (mi[:, 0, 2] + mi[:, 2, 0]) / ri,
+                             (mi[:, 1, 2] + mi[:, 2, 1]) / ri, 0.25 * ri], 1)  # fmt: skip
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
 class FullBodySim:
@@ -174,16 +196,14 @@ class FullBodySim:
         self._reset_np(idx, fields)
 
     def _reset_np(self, idx: np.ndarray, init: dict[str, np.ndarray]) -> None:
+        """Reset copies `idx` to `init` (arrays aligned with idx): home joints, base pose and velocity."""
         self.batch.reset(idx, keyframe=self._home_key, stage=int(mujoco.mjtStage.mjSTAGE_NONE))
-        rot = init["rot"] if len(init["rot"]) == len(idx) else init["rot"][idx]
-        sel = (lambda a: a) if len(init["pos"]) == len(idx) else (lambda a: a[idx])
-        self._qpos[idx, 0:3] = sel(init["pos"])
+        rot = init["rot"]
+        self._qpos[idx, 0:3] = init["pos"]
         self._qpos[idx, 3:7] = rot_to_quat(rot)
         self._qpos[idx, 7:] = go1.HOME_JOINTS
-        self._qvel[idx, 0:3] = sel(init["lin_vel"])
-        self._qvel[idx, 3:6] = np.einsum(
-            "nji,nj->ni", rot, sel(init["ang_vel"])
-        )  # free joint: body-frame omega
+        self._qvel[idx, 0:3] = init["lin_vel"]
+        self._qvel[idx, 3:6] = np.einsum("nji,nj->ni", rot, init["ang_vel"])  # free joint: body-frame omega
         self._qvel[idx, 6:] = 0.0
         self._ctrl[idx] = 0.0
         self._tau[idx] = 0.0
