@@ -29,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def steps_per_second(motion: str, n: int, seconds: float) -> float:
     import torch
+
     from mhit_core.env import make_env
 
     env = make_env(motion, backend="srb", num_envs=n, device="cpu")
@@ -48,11 +49,11 @@ def steps_per_second(motion: str, n: int, seconds: float) -> float:
     return steps * n / dt
 
 
-def iteration_split(motion: str, iterations: int) -> dict[str, float]:
+def iteration_split(motion: str, iterations: int, threads: int) -> dict[str, float]:
     from mhit_core.training.config import TrainConfig
     from mhit_core.training.runner import Trainer
 
-    cfg = TrainConfig(motion=motion, method="srb", iterations=iterations, threads=None)
+    cfg = TrainConfig(motion=motion, method="srb", iterations=iterations, threads=threads)
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, tmp, progress=False, evaluate=False)
         tr._setup()
@@ -78,14 +79,16 @@ def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     from mhit_core.training.runner import resolve_threads
 
-    torch.set_num_threads(resolve_threads(args.threads))
+    threads = resolve_threads(args.threads)
+    torch.set_num_threads(threads)
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     sps = {n: steps_per_second(args.motion, n, args.seconds) for n in sizes}
-    split = iteration_split(args.motion, max(1, args.iterations))
+    split = iteration_split(args.motion, max(1, args.iterations), threads)
+    torch.set_num_threads(threads)
     base = sps.get(100) or next(iter(sps.values()))
     out = {
         "motion": args.motion,
-        "threads": torch.get_num_threads(),
+        "threads": threads,
         "steps_per_s": {str(n): v for n, v in sps.items()},
         "ratio_vs_n100": {str(n): v / base for n, v in sps.items()},
         "target_steps_per_s_at_4096": TARGET,

@@ -84,3 +84,22 @@ def test_metrics_truncated_to_checkpoint(tmp_path):
     assert rd.truncate_metrics(5) == 5
     rows = [json.loads(line) for line in rd.metrics.read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3, 4]
+
+
+ZOO = sorted(p.parent.name for p in __import__("pathlib").Path(__file__).parents[1].glob("zoo/*/policy.pt"))
+
+
+@pytest.mark.parametrize("entry", ZOO or [pytest.param(None, marks=pytest.mark.skip(reason="zoo is empty"))])
+def test_zoo_entry_reproduces_its_recorded_success_rate(entry):
+    """`mhit eval` on a zoo policy gives the success rate recorded beside it (deterministic evaluation)."""
+    from pathlib import Path
+
+    from mhit_core.evaluation.evaluate import evaluate_checkpoint
+
+    root = Path(__file__).parents[1] / "zoo" / entry
+    recorded = json.loads((root / "eval.json").read_text())
+    res = evaluate_checkpoint(
+        str(root / "policy.pt"), episodes=recorded["episodes"], seed=recorded["seed"], threads=1
+    )
+    assert res["success_rate"] == pytest.approx(recorded["success_rate"], abs=0.011)
+    assert recorded["success_rate"] >= 0.9
