@@ -498,6 +498,37 @@ def _check_experiment_page(service: Service, page, methods: list[str]) -> None:
             assert lo - 1e-9 <= mean <= hi + 1e-9
         assert any(hi - lo > 1e-9 for lo, _, hi in method)
     assert page.locator("#summary-table tr.method-row").count() == len(methods)
+
+    # Any metric can be compared: the page aggregates the runs' own series (here the episode length).
+    page.check("#show-seeds")
+    page.select_option("#curve-key", "episode_length")
+    page.wait_for_function(
+        """n => { const d = document.querySelector('#curves-chart').data;
+                  return d.filter((t) => t.meta === 'seed').length === n
+                         && document.querySelector('#curve-key').value === 'episode_length'
+                         && d.find((t) => t.meta === 'band'); }""",
+        arg=n,
+    )
+    page.fill("#exp-smoothing", "0")  # compare raw values
+    got = page.evaluate(
+        """ms => { const d = document.querySelector('#curves-chart').data;
+                   return ms.map((m) => [d.find((t) => t.name === m + ' min').y,
+                                         d.find((t) => t.name === m + ' band').y,
+                                         d.find((t) => t.name === m).y]); }""",
+        methods,
+    )
+    with service.client() as c:
+        for method, (lo, hi, mean) in zip(methods, got, strict=True):
+            per_seed = [
+                c.get(f"/api/runs/{r['run_id']}/metrics", params={"keys": "episode_length"}).json()["series"][
+                    "episode_length"
+                ]
+                for r in summary["methods"][method]["runs"]
+            ]
+            by_it = list(zip(*per_seed, strict=True))
+            assert lo == pytest.approx([min(v) for v in by_it])
+            assert hi == pytest.approx([max(v) for v in by_it])
+            assert mean == pytest.approx([sum(v) / len(v) for v in by_it])
     _shot(page, f"experiment-page-{len(methods)}")
 
 

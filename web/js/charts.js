@@ -114,10 +114,29 @@ export function lineChart(el, { x, y, title, smoothing = 0, color = "#d62728", y
  * Seeds aggregated per method: a mean line with a min-max band, as W&B and Aim draw grouped runs.
  * curves: {method: {iterations, mean, min, max}}.
  */
-export function bandChart(el, curves, { smoothing = 0, title } = {}) {
+export function bandChart(el, curves, { smoothing = 0, title, seeds = {}, yTitle = "return" } = {}) {
   const traces = [];
-  Object.entries(curves).forEach(([method, c], i) => {
+  const methods = [...new Set([...Object.keys(curves), ...Object.keys(seeds)])];
+  // Individual seeds first (underneath), thin, in their method's colour.
+  methods.forEach((method, i) => {
     const color = colorOf(method, i);
+    for (const s of seeds[method] || []) {
+      traces.push({
+        x: s.x,
+        y: debiasedEma(s.y, smoothing),
+        type: "scatter",
+        mode: "lines",
+        line: { width: 1, color: withAlpha(color, 0.55) },
+        legendgroup: method,
+        showlegend: false,
+        name: `${method} seed ${s.seed}`,
+        meta: "seed",
+        hovertemplate: `${method} seed ${s.seed}: %{y:.4g}<extra></extra>`,
+      });
+    }
+  });
+  Object.entries(curves).forEach(([method, c]) => {
+    const color = colorOf(method, methods.indexOf(method));
     const x = c.iterations || [];
     const lo = debiasedEma(c.min || [], smoothing);
     const hi = debiasedEma(c.max || [], smoothing);
@@ -166,7 +185,7 @@ export function bandChart(el, curves, { smoothing = 0, title } = {}) {
       showlegend: true,
       legend: { orientation: "h", y: 1.12, x: 0 },
       xaxis: { title: { text: "iteration" } },
-      yaxis: { title: { text: "return" } },
+      yaxis: { title: { text: yTitle } },
     }),
   );
 }

@@ -105,6 +105,30 @@ export async function render(root, { experimentId }) {
   const summaryNote = h("div.muted.note");
   const table = jobTable({ empty: "This experiment has no jobs." });
   const smoothValue = h("output", smoothing.toFixed(3));
+  // The curve chart compares the summary's return by default; any other metric (or the individual seeds)
+  // is aggregated here from each run's downsampled series.
+  let curveKey = "";
+  let showSeeds = false;
+  let keysLoaded = false;
+  const runSeries = new Map(); // run_id -> {iterations, values} of curveKey
+  const keySelect = h(
+    "select#curve-key",
+    {
+      onchange: (ev) => {
+        curveKey = ev.target.value;
+        runSeries.clear();
+        refreshCurves();
+      },
+    },
+    h("option", { value: "" }, "return"),
+  );
+  const seedsBox = h("input#show-seeds", {
+    type: "checkbox",
+    onchange: (ev) => {
+      showSeeds = ev.target.checked;
+      refreshCurves();
+    },
+  });
 
   page.append(
     head,
@@ -120,6 +144,8 @@ export async function render(root, { experimentId }) {
       h(
         "div.chart-head",
         h("div", h("div.chart-title", "Learning curves"), h("div.chart-sub", "mean over seeds, band from min to max")),
+        h("label.filter.inline", h("span", "Metric"), keySelect),
+        h("label.check.inline", seedsBox, h("span", "seeds")),
         h(
           "label.slider",
           h("span", "Smoothing"),
@@ -194,10 +220,89 @@ export async function render(root, { experimentId }) {
     );
   }
 
+  const runsOf = () => {
+    const out = [];
+    for (const [method, m] of Object.entries(summary?.methods || {})) for (const r of m.runs || []) out.push({ method, ...r });
+    return out;
+  };
+
+  async function loadKeys() {
+    const first = runsOf().find((r) => r.iterations_done > 0);
+    if (keysLoaded || !first) return;
+    try {
+      const m = await get(withQuery(`/api/runs/${first.run_id}/metrics`, { max_points: 2 }));
+      const keys = (m.keys || []).filter((k) => k !== summary.return_key);
+      fill(keySelect, h("option", { value: "" }, summary.return_key || "return"), keys.map((k) => h("option", { value: k, selected: k === curveKey }, k)));
+      keysLoaded = true;
+    } catch {
+      /* keep the return only */
+    }
+  }
+
+  /** Fetch every run's series of the chosen metric (the summary's return key when none is chosen). */
+  async function loadRunSeries() {
+    const key = curveKey || summary?.return_key;
+    if (!key) return;
+    await Promise.all(
+      runsOf().map(async (r) => {
+        try {
+          const m = await get(withQuery(`/api/runs/${r.run_id}/metrics`, { keys: key, max_points: 500 }));
+          runSeries.set(r.run_id, { iterations: m.iterations || [], values: (m.series || {})[key] || [] });
+        } catch {
+          runSeries.delete(r.run_id);
+        }
+      }),
+    );
+  }
+
+  /** Mean, min and max over seeds at every iteration any seed reached, as the server's summary does. */
+  function aggregate() {
+    const curves = {};
+    const byMethod = {};
+    for (const r of runsOf()) {
+      const sr = runSeries.get(r.run_id);
+      if (!sr) continue;
+      (byMethod[r.method] ||= []).push(sr);
+    }
+    for (const [method, list] of Object.entries(byMethod)) {
+      const at = new Map();
+      for (const sr of list) {
+        sr.iterations.forEach((it, i) => {
+          const v = sr.values[i];
+          if (v === null || v === undefined || !Number.isFinite(v)) return;
+          if (!at.has(it)) at.set(it, []);
+          at.get(it).push(v);
+        });
+      }
+      const its = [...at.keys()].sort((a, b) => a - b);
+      curves[method] = {
+        iterations: its,
+        mean: its.map((it) => at.get(it).reduce((a, b) => a + b, 0) / at.get(it).length),
+        min: its.map((it) => Math.min(...at.get(it))),
+        max: its.map((it) => Math.max(...at.get(it))),
+      };
+    }
+    return curves;
+  }
+
+  async function refreshCurves() {
+    if (curveKey || showSeeds) await loadRunSeries();
+    drawCurves();
+  }
+
   function drawCurves() {
     if (!summary) return;
-    const curves = summary.curves || {};
-    bandChart(curvesEl, curves, { smoothing }).catch((e) => (curvesEl.textContent = e.message));
+    const curves = curveKey ? aggregate() : summary.curves || {};
+    const seeds = {};
+    if (showSeeds) {
+      for (const r of runsOf()) {
+        const sr = runSeries.get(r.run_id);
+        if (sr) (seeds[r.method] ||= []).push({ seed: r.seed, x: sr.iterations, y: sr.values });
+      }
+    }
+    bandChart(curvesEl, curves, { smoothing, seeds, yTitle: curveKey || summary.return_key || "return" }).catch(
+      (e) => (curvesEl.textContent = e.message),
+    );
   }
 
   function drawSummary() {
@@ -208,7 +313,8 @@ export async function render(root, { experimentId }) {
       : "No return curves yet: bars and curves fill in as runs report metrics.";
     barChart(convergedEl, barRows(summary, "converged_iteration"), { yTitle: "iteration", format: ".0f" }).catch((e) => (convergedEl.textContent = e.message));
     barChart(normalizedEl, barRows(summary, "normalized_return"), { yTitle: "normalized return", box: true }).catch((e) => (normalizedEl.textContent = e.message));
-    drawCurves();
+    loadKeys();
+    refreshCurves();
 
     const rows = [];
     methods.forEach((method, i) => {
