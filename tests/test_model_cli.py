@@ -27,7 +27,7 @@ def test_json_contract_and_eq2_values():
     out = _mhit("model", "--lam", "0.3", "--json")
     assert out.returncode == 0, out.stderr
     doc = json.loads(out.stdout)
-    assert set(doc) >= {"lam", "total_mass", "mjcf", "bodies", "composite"}
+    assert set(doc) >= {"lam", "total_mass", "mjcf", "bodies", "composite", "nominal_composite"}
     assert doc["lam"] == 0.3 and doc["mjcf"].endswith("go1.xml")
     assert abs(doc["total_mass"] - 12.743448) < 1e-9
     assert abs(sum(b["mass"] for b in doc["bodies"].values()) - 12.743448) < 1e-9

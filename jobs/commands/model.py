@@ -3,7 +3,8 @@ the total mass, and the composite the SRB uses. Torch-free: numpy + mujoco only,
 
 `--json` prints one JSON object: {"lam", "total_mass", "mjcf", "bodies": {name: {"mass", "com" (body frame),
 "inertia" (3x3 about the body's CoM, body frame)}}, "composite": {"mass", "com" (trunk frame), "inertia" (3x3 about
-the composite CoM, trunk frame)}}.
+the composite CoM, trunk frame)}, "nominal_composite": {...}}: "composite" is the robot at this lambda lumped at the
+home pose, "nominal_composite" the lambda = 1 robot's (the SRB body Eq. 2 interpolates toward).
 """
 
 from __future__ import annotations
@@ -59,6 +60,8 @@ def describe(lam: float, scale_armature: bool = False) -> dict:
         "mjcf": str(go1.MJCF_PATH),
         "bodies": bodies,
         "composite": comp.to_dict(),
+        # the Eq. 2 endpoint (the SRB's body): the lambda = 1 robot lumped at the home pose
+        "nominal_composite": homotopy.nominal_composite().to_dict(),
     }
 
 
@@ -89,5 +92,12 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{'composite':<10} {c['mass']:>10.6f}  {_fmt(c['com']):<30}  {' '.join(f'{x:+.3e}' for x in flat)}"
     )
-    print("(composite: whole robot at the home pose, CoM and inertia in the trunk frame)")
+    n = out["nominal_composite"]
+    i = n["inertia"]
+    flat = [i[0][0], i[1][1], i[2][2], i[0][1], i[0][2], i[1][2]]
+    print(f"{'nominal':<10} {n['mass']:>10.6f}  {_fmt(n['com']):<30}  {' '.join(f'{x:+.3e}' for x in flat)}")
+    print(
+        "(composite: the robot at this lambda lumped at the home pose; nominal: the lambda = 1 robot's, the SRB"
+    )
+    print(" body of Eq. 2; CoM and inertia about it in the trunk frame)")
     return 0
