@@ -442,8 +442,75 @@ class JobRunner:
             self._upload(p.relative_to(self.run_dir).as_posix(), p)
 
 
+class DispatchedJob:
+    """A job whose runner the executor starts elsewhere (`mhit worker --job ID --lease-token T`).
+
+    The remote runner talks to the API itself (spec, heartbeats with the cancel flag, metrics, artifacts,
+    finish); this side only watches the execution to free the slot, and stops it when the worker stops.
+    If the execution dies without finishing the job, the lease runs out and the reaper requeues it.
+    """
+
+    def __init__(
+        self,
+        api: ApiClient,
+        spec: dict[str, Any],
+        *,
+        work_dir: Path,
+        executor: Executor,
+        threads: int,
+        python: str = sys.executable,
+        on_exit: Callable[[DispatchedJob], None] | None = None,
+    ) -> None:
+        self.api, self.spec, self.work_dir, self.executor = api, spec, work_dir, executor
+        self.job_id: int = spec["job_id"]
+        self.threads, self.python, self.on_exit = threads, python, on_exit
+        self.interrupt = threading.Event()
+        self.execution: Execution | None = None
+        self.thread = threading.Thread(target=self._main, name=f"dispatch-{self.job_id}", daemon=True)
+
+    def argv(self) -> list[str]:
+        return [
+            self.python, "-m", "jobs.cli", "worker", "--api", self.api.base_url, "--job", str(self.job_id),
+            "--lease-token", self.spec["lease_token"], "--threads", str(self.threads), "--work", str(self.work_dir),
+        ]  # fmt: skip
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _main(self) -> None:
+        try:
+            env = dict(os.environ)
+            token = self.api.http.headers.get("Authorization", "").removeprefix("Bearer ")
+            if token:
+                env["MHIT_TOKEN"] = token  # in the environment, not on a command line others can read
+            log_path = (
+                self.work_dir / "logs" / f"job-{self.job_id:06d}.attempt{self.spec['attempt']}.runner.log"
+            )
+            self.execution = ex = self.executor.launch(
+                self.argv(), cwd=self.work_dir, env=env, log_path=log_path
+            )
+            log.info("job %s: dispatched its runner (%s)", self.job_id, ex.ref)
+            stopped_at: float | None = None
+            while ex.poll() is None:
+                if self.interrupt.is_set() and stopped_at is None:
+                    ex.terminate()  # the runner hands the job back (its trainer checkpoints)
+                    stopped_at = time.monotonic()
+                if stopped_at is not None and time.monotonic() - stopped_at > float(
+                    self.spec["cancel_grace_s"]
+                ):
+                    ex.kill()
+                    stopped_at = float("inf")
+                time.sleep(0.5)
+        except Exception:
+            log.exception("job %s: could not dispatch its runner; the lease will lapse", self.job_id)
+        finally:
+            if self.on_exit:
+                self.on_exit(self)
+
+
 class Worker:
-    """Claims jobs while it has free slots; each job runs in a JobRunner thread with its own process."""
+    """Claims jobs while it has free slots; each job runs in a JobRunner thread with its own process (or,
+    with an executor that `runs_job_runner`, in a runner the executor starts: a DispatchedJob)."""
 
     def __init__(
         self,
@@ -464,11 +531,11 @@ class Worker:
         self.worker_id = worker_id or f"{socket.gethostname()}:{os.getpid()}"
         self.poll_s = poll_s
         self.stopping = threading.Event()
-        self.runners: dict[int, JobRunner] = {}
+        self.runners: dict[int, JobRunner | DispatchedJob] = {}
         self._lock = threading.Lock()
         self._wake = threading.Event()
 
-    def _done(self, runner: JobRunner) -> None:
+    def _done(self, runner: JobRunner | DispatchedJob) -> None:
         with self._lock:
             self.runners.pop(runner.job_id, None)
         self._wake.set()
@@ -507,7 +574,8 @@ class Worker:
                     log.error("claim refused: %s", exc)
                     self.stopping.wait(5.0)
             if spec is not None:
-                runner = JobRunner(
+                kind = DispatchedJob if self.executor.runs_job_runner else JobRunner
+                runner = kind(
                     self.api,
                     spec,
                     work_dir=self.work_dir,

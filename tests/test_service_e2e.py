@@ -238,8 +238,9 @@ def test_sigkill_worker_requeues_and_resumes_from_checkpoint(api, tmp_path):
 
 
 def test_api_restart_mid_job_and_the_job_still_completes(api, tmp_path):
+    """With the `local-runner` executor: the job's runner is its own process, as under Ray or Slurm."""
     iterations = 6
-    worker = WorkerProcess(api.url, tmp_path / "w1").start()
+    worker = WorkerProcess(api.url, tmp_path / "w1", executor="local-runner").start()
     try:
         with api.client() as c:
             job = _job(c, iterations=iterations)
@@ -255,6 +256,8 @@ def test_api_restart_mid_job_and_the_job_still_completes(api, tmp_path):
             )
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 1  # the worker reconnected: nothing was requeued
+            assert done["executor"] == "local-runner"
             assert _stored_iterations(c, job["run_id"]) == list(range(iterations))
+        assert list((tmp_path / "w1" / "logs").glob("job-*.runner.log"))  # the runner ran in its own process
     finally:
         worker.stop()

@@ -105,7 +105,15 @@ class ApiProcess:
 class WorkerProcess:
     """`mhit worker` against an API, in its own work folder."""
 
-    def __init__(self, api_url: str, work: Path, token: str | None = None, slots: int = 1, threads: int = 1):
+    def __init__(
+        self,
+        api_url: str,
+        work: Path,
+        token: str | None = None,
+        slots: int = 1,
+        threads: int = 1,
+        executor: str = "local",
+    ):
         self.cmd = [
             sys.executable,
             "-m",
@@ -121,6 +129,8 @@ class WorkerProcess:
             str(threads),
             "--log-level",
             "INFO",
+            "--executor",
+            executor,
         ]
         if token:
             self.cmd += ["--token", token]

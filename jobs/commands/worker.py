@@ -27,7 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--work", default=os.environ.get("MHIT_WORK", "mhit-work"), help="folder for run dirs"
     )
-    parser.add_argument("--executor", default="local", help="executor (local)")
+    parser.add_argument(
+        "--executor",
+        default="local",
+        help="local (trainer under this worker) or local-runner (a runner process per job)",
+    )
     parser.add_argument("--worker-id", help="name shown on the jobs it runs (default host:pid)")
     parser.add_argument("--job", type=int, help="run only this already claimed job (remote executors)")
     parser.add_argument("--lease-token", help="the claim's lease token (with --job)")

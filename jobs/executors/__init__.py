@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from jobs.executors.base import Execution, Executor
-from jobs.executors.local import LocalExecutor
+from jobs.executors.local import LocalExecutor, LocalRunnerExecutor
 
-EXECUTORS: dict[str, type[Executor]] = {"local": LocalExecutor}
+EXECUTORS: dict[str, type[Executor]] = {"local": LocalExecutor, "local-runner": LocalRunnerExecutor}
 
 
 def get_executor(name: str) -> Executor:
@@ -15,4 +15,4 @@ def get_executor(name: str) -> Executor:
         raise ValueError(f"unknown executor {name!r} (choose from {', '.join(EXECUTORS)})") from None
 
 
-__all__ = ["EXECUTORS", "Execution", "Executor", "LocalExecutor", "get_executor"]
+__all__ = ["EXECUTORS", "Execution", "Executor", "LocalExecutor", "LocalRunnerExecutor", "get_executor"]

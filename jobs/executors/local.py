@@ -73,3 +73,14 @@ class LocalExecutor(Executor):
             preexec_fn=_child_setup,
         )
         return LocalExecution(proc, log)
+
+
+class LocalRunnerExecutor(LocalExecutor):
+    """Each job's runner in a process of its own too (`mhit worker --job ID`), which then starts the trainer.
+
+    The shape of a remote executor (Ray Jobs, Slurm) on this machine: the dispatching worker only watches the
+    runner; the runner speaks to the API itself. Also isolates jobs from each other's worker thread.
+    """
+
+    name = "local-runner"
+    runs_job_runner = True
