@@ -81,7 +81,9 @@ export function jobTable({ empty = "No jobs yet.", showExperiment = false } = {}
       h(
         "td.actions",
         cancelButton(job, (u) => update(u)),
-        job.run_id ? h("a.btn.btn-small.btn-ghost", { href: `#/runs/${job.run_id}`, title: "Open the run" }, "Run") : null,
+        job.viewer_url
+          ? h("a.btn.btn-small.btn-ghost", { href: job.viewer_url, target: "_blank", rel: "noopener", title: "Open the run in the 3D viewer" }, "3D ↗")
+          : null,
       ),
     );
     tr._job = job;
