@@ -378,6 +378,16 @@ def test_submitted_job_reaches_succeeded_while_its_curve_gains_points(service, p
     playwright_sync.expect(page.locator(".head-progress .progress-label")).to_have_text(
         f"{ITERATIONS} / {ITERATIONS}"
     )
+    # Every key the run logs has its chart, each reward term in the reward section, λ/success in the headline.
+    cards = page.evaluate(
+        """() => [...document.querySelectorAll('.chart-card[data-key]')]
+                 .map((c) => [c.dataset.key, c.closest('.curve-group').dataset.group])"""
+    )
+    assert sorted(k for k, _ in cards) == sorted(metrics["keys"])
+    groups = dict(cards)
+    rewards = [k for k in metrics["keys"] if k.startswith("reward/")]
+    assert rewards and all(groups[k] == "Reward terms" for k in rewards)
+    assert groups["return"] == "Headline" and groups["success_rate"] == "Headline"
     # The checkpoints the worker handed over are listed with working download links.
     link = page.locator('#artifacts a[download="latest.pt"]')
     playwright_sync.expect(link).to_be_visible()
