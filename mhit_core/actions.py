@@ -1,0 +1,58 @@
+"""The action layout (paper Sec. III-B-1 and IV-B, docs/architecture.md): 12 numbers, 3 per foot (FR FL RR RL),
+in the base frame. In stance a GRF f = R (grf_offset + grf_scale * a) (world, the force the surface exerts on the
+foot), in swing a residual dr = R (residual_scale * a) added to the nominal swing point. Both backends take the
+same conversion; the scales are configuration recorded in every run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+from mhit_core.srb.dynamics import mv
+
+ACTION_DIM = 12
+
+
+@dataclass
+class ActionConfig:
+    """Scales from policy outputs (order 1) to physical units (docs/srb.md).
+
+    grf_offset: N, base frame; None = (0, 0, m g / 4) for the model's mass: zero action stands the robot.
+    grf_scale: N per unit action, base frame axes (x, y, z): a = 1 asks for ~1.6 body weights per foot along z.
+    residual_scale: m per unit action: a = 1 moves a swing foot 0.1 m off its nominal path.
+    clip: actions are clipped to [-clip, clip] before scaling (bounds what a diverging policy can ask).
+    """
+
+    grf_offset: tuple[float, float, float] | None = None
+    grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
+    residual_scale: float = 0.1
+    clip: float = 10.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ActionConverter:
+    """Policy action (N, 12) -> world GRF for stance feet and world residual for swing feet."""
+
+    def __init__(
+        self, cfg: ActionConfig, mass: float, device: torch.device | str, dtype=torch.float32
+    ) -> None:
+        self.cfg = cfg
+        offset = cfg.grf_offset if cfg.grf_offset is not None else (0.0, 0.0, mass * 9.81 / 4.0)
+        self.grf_offset = torch.tensor(offset, dtype=dtype, device=device)
+        self.grf_scale = torch.tensor(cfg.grf_scale, dtype=dtype, device=device)
+        self.residual_scale = float(cfg.residual_scale)
+
+    def __call__(
+        self, actions: torch.Tensor, rot: torch.Tensor, stance: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns (grf (N, 4, 3) world, zero in swing; residual (N, 4, 3) world, zero in stance)."""
+        a = actions.reshape(-1, 4, 3).clamp(-self.cfg.clip, self.cfg.clip).to(self.grf_offset.dtype)
+        rot4 = rot.unsqueeze(1)
+        st = stance.unsqueeze(-1)
+        grf = torch.where(st, mv(rot4, self.grf_offset + self.grf_scale * a), 0.0)
+        res = torch.where(st, 0.0, mv(rot4, self.residual_scale * a))
+        return grf, res

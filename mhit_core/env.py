@@ -1,0 +1,368 @@
+"""MotionEnv = a Motion + a physics backend (paper Sec. III-B): phase, contact plan, action conversion, nominal
+swing paths, Table II rewards, success, termination and resets, batched over environments.
+
+One `step(actions)`, in the order it runs:
+  1. the plan row of each environment's step counter: stance mask, swing progress, keyframe, gates;
+  2. lift-off bookkeeping: a foot that turns from stance to swing records where it left the ground;
+  3. action conversion (actions.py): stance GRF f = R (offset + scale a), swing residual dr = R (scale a);
+  4. the motion's nominal swing point + residual -> the swing target; `LegCommand` -> `backend.step`;
+  5. rewards from the state after the step (Table II; every term returned), the per-episode tracker;
+  6. termination: trunk contact (everything), a fall for gaits (R_z . z < `gait_fall_cos`), a non-finite state
+     the backend had to reset; timeout at the motion's end (gaits: `episode_length_s`);
+  7. success of the episodes that ended by timeout (the motion's criterion; a terminated episode failed);
+  8. resets of the finished environments (motion initial state + `InitNoise`, new gait commands), observations.
+
+Works with both backends: `make_env(..., backend="srb" | "fullbody")`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from mhit_core.actions import ACTION_DIM, ActionConfig, ActionConverter
+from mhit_core.motions import Motion, MotionTracker, get_motion
+from mhit_core.motions.base import StepContext, orientation_error
+from mhit_core.observations import CRITIC_DIM, POLICY_DIM, critic_obs, policy_obs
+from mhit_core.rewards import RewardInputs, heading_velocity, total_reward
+from mhit_core.robot import go1
+from mhit_core.srb.dynamics import mtv, so3_exp
+from mhit_core.state import Backend, BodyInit, BodyState, LegCommand
+
+
+@dataclass
+class InitNoise:
+    """Uniform noise on the motion's initial state (half-widths): keeps evaluation episodes distinct."""
+
+    pos: float = 0.01  # m, per axis
+    rot: float = 0.03  # rad, rotation vector per axis
+    lin_vel: float = 0.05  # m/s, per axis
+    ang_vel: float = 0.05  # rad/s, per axis
+
+
+@dataclass
+class MotionEnvConfig:
+    """Task-side choices (JSON-serialisable; docs/motions.md)."""
+
+    episode_length_s: float | None = None  # None: the motion's duration (gaits: 4 s, flips and wall: 2 s)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    init_noise: InitNoise = field(default_factory=InitNoise)
+    terminate_on_trunk_contact: bool = True
+    gait_fall_cos: float = 0.5  # gaits end when R_z . z drops below this (60 degrees of tilt)
+    wall_contact_tol: float = 0.01  # m, a foot in contact within foot radius + margin + tol of the wall face
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.action, dict):
+            self.action = ActionConfig(**self.action)
+        if isinstance(self.init_noise, dict):
+            self.init_noise = InitNoise(**self.init_noise)
+        if self.episode_length_s is not None and not self.episode_length_s > 0:
+            raise ValueError(f"episode_length_s must be > 0, got {self.episode_length_s}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class MotionEnv:
+    """N environments of one motion on one backend. Observations are plain dicts of tensors:
+    {"policy": (N, 30), "critic": (N, 49)} (+ "proprio" (N, 36) when the backend reports it)."""
+
+    def __init__(self, motion: Motion, backend: Backend, cfg: MotionEnvConfig | None = None) -> None:
+        self.motion = motion
+        self.backend = backend
+        self.cfg = cfg or MotionEnvConfig()
+        self.num_envs = n = int(backend.num_envs)
+        self.device = dev = torch.device(backend.device)
+        self.control_dt = float(backend.control_dt)
+        self.num_actions = ACTION_DIM
+        self.num_obs = POLICY_DIM
+        self.num_privileged_obs = CRITIC_DIM
+        self.tables = motion.tables(self.control_dt, dev)
+        length_s = self.cfg.episode_length_s if self.cfg.episode_length_s is not None else motion.duration
+        self.max_episode_length = max(1, int(round(length_s / self.control_dt)))
+        if motion.kind != "gait":
+            self.max_episode_length = min(self.max_episode_length, self.tables.episode_steps)
+        self.periodic = self.tables.period_steps != self.tables.episode_steps or motion.kind == "gait"
+        self.mass = float(getattr(backend, "mass", None) or go1.TOTAL_MASS_M)
+        self.converter = ActionConverter(self.cfg.action, self.mass, dev)
+        f32 = torch.float32
+        shoulders = getattr(backend, "shoulders_b", None)
+        if shoulders is None:
+            shoulders = go1.HIP_OFFSETS + np.stack(
+                [np.zeros(4), go1.LEG_SIDE * go1.THIGH_OFFSET, np.zeros(4)], 1
+            )
+        self.shoulders_b = torch.as_tensor(shoulders, dtype=f32, device=dev)
+        nominal = getattr(backend, "nominal_feet_b", None)
+        self.nominal_feet_b = torch.as_tensor(
+            go1.NOMINAL_FEET if nominal is None else nominal, dtype=f32, device=dev
+        )
+        self.axis = torch.tensor(motion.axis, dtype=f32, device=dev)
+        self.scene = getattr(motion, "scene", None)
+        self.generator = torch.Generator(device=dev)
+        self.generator.manual_seed(int(self.cfg.seed))
+
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
+        self.commands = torch.zeros(n, 3, dtype=f32, device=dev)
+        self.prev_stance = torch.ones(n, 4, dtype=torch.bool, device=dev)
+        self.liftoff_world = torch.zeros(n, 4, 3, dtype=f32, device=dev)
+        self.liftoff_base = self.nominal_feet_b.expand(n, 4, 3).clone()
+        self.tracker = MotionTracker(n, dev)
+        self.phase = torch.zeros(n, dtype=f32, device=dev)  # observation phase (read by the viewer)
+        self.nonfinite_total = 0
+        self._obs: dict[str, torch.Tensor] | None = None
+        self.reset()
+
+    # -- plan lookup --------------------------------------------------------------------------------------
+
+    def _row(self, step: torch.Tensor) -> torch.Tensor:
+        p = self.tables.period_steps
+        return step % p if self.periodic else step.clamp(max=p - 1)
+
+    def _phase_at(self, step: torch.Tensor) -> torch.Tensor:
+        p = self.tables.period_steps
+        row = step % p if self.periodic else step.clamp(max=p)
+        return self.tables.phase[row]
+
+    # -- resets -------------------------------------------------------------------------------------------
+
+    def _noisy_init(self, n: int) -> BodyInit:
+        init = self.motion.initial_state(n, self.device)
+        z = self.cfg.init_noise
+        g = self.generator
+
+        def u(scale: float, shape=(n, 3)) -> torch.Tensor:
+            return (2.0 * torch.rand(shape, device=self.device, generator=g) - 1.0) * scale
+
+        rot = so3_exp(u(z.rot)) @ init.rot
+        return BodyInit(
+            pos=init.pos + u(z.pos),
+            rot=rot,
+            lin_vel=init.lin_vel + u(z.lin_vel),
+            ang_vel=init.ang_vel + u(z.ang_vel),
+        )
+
+    def reset(self, ids: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Reset the environments `ids` (all when None) and return the observations of every environment."""
+        if ids is None:
+            ids = torch.arange(self.num_envs, device=self.device)
+        elif ids.dtype == torch.bool:
+            ids = ids.nonzero().squeeze(-1)
+        if ids.numel() > 0:
+            self._reset_ids(ids)
+        self._obs = self._observe()
+        return self._obs
+
+    def _reset_ids(self, ids: torch.Tensor) -> None:
+        n = int(ids.numel())
+        self.backend.reset(ids, self._noisy_init(n))
+        self.episode_length_buf[ids] = 0
+        self.commands[ids] = self.motion.sample_commands(n, self.device, self.generator).to(
+            self.commands.dtype
+        )
+        self.prev_stance[ids] = True
+        st = self.backend.state()
+        self.liftoff_world[ids] = st.feet[ids].to(self.liftoff_world.dtype)
+        self.liftoff_base[ids] = mtv(
+            st.rot[ids].unsqueeze(1), st.feet[ids] - st.pos[ids].unsqueeze(1)
+        ).float()
+        self.tracker.reset(ids)
+
+    # -- observations -------------------------------------------------------------------------------------
+
+    def _observe(self, state: BodyState | None = None) -> dict[str, torch.Tensor]:
+        s = state if state is not None else self.backend.state()
+        step = self.episode_length_buf
+        self.phase = self._phase_at(step)
+        pol = policy_obs(s, self.phase, self.commands).float()
+        row = self._row(step)
+        target = self.tables.kf_pos[self.tables.keyframe[row]]
+        obs = {"policy": pol, "critic": critic_obs(pol, s, self.tables.stance[row], target).float()}
+        if s.proprio is not None:
+            obs["proprio"] = s.proprio.float()
+        return obs
+
+    def get_observations(self) -> dict[str, torch.Tensor]:
+        if self._obs is None:
+            self._obs = self._observe()
+        return self._obs
+
+    # -- the step -----------------------------------------------------------------------------------------
+
+    def step(self, actions: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
+        tb = self.tables
+        dt = self.control_dt
+        actions = torch.nan_to_num(actions.to(self.device, torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        step = self.episode_length_buf
+        row = self._row(step)
+        stance = tb.stance[row]
+        kf = tb.keyframe[row]
+        s0 = self.backend.state()
+        rot0 = s0.rot.float()
+        # 2. lift-off bookkeeping
+        lift = (self.prev_stance & ~stance).unsqueeze(-1)
+        feet0 = s0.feet.float()
+        self.liftoff_world = torch.where(lift, feet0, self.liftoff_world)
+        feet_b = mtv(rot0.unsqueeze(1), feet0 - s0.pos.float().unsqueeze(1))
+        self.liftoff_base = torch.where(lift, feet_b, self.liftoff_base)
+        # 3. actions -> GRF / residual
+        grf, residual = self.converter(actions, rot0, stance)
+        # 4. nominal swing + residual
+        phase_mid = ((step.float() + 0.5) * dt / self.motion.duration).clamp(0.0, 1.0)
+        ctx = StepContext(
+            step=step, idx=row, state=s0, stance=stance, swing_s=tb.swing_s[row], command=self.commands,
+            liftoff_world=self.liftoff_world, liftoff_base=self.liftoff_base, phase=phase_mid, kf=kf,
+        )  # fmt: skip
+        nominal = self.motion.nominal_swing(ctx, self.shoulders_b, self.nominal_feet_b)
+        self.backend.step(LegCommand(stance=stance, grf=grf, foot_target=nominal + residual))
+        self.prev_stance = stance
+        s1 = self.backend.state()
+        # 5. rewards
+        inp = RewardInputs(
+            pos=s1.pos.float(), rot=s1.rot.float(), lin_vel=s1.lin_vel.float(), ang_vel=s1.ang_vel.float(),
+            grf=grf, residual=residual, command=self.commands, axis=self.axis,
+            target_pos=tb.kf_pos[kf], target_rot=tb.kf_rot[kf], target_mask=tb.kf_mask[kf],
+            air=tb.air[row], landing=tb.landing[row],
+        )  # fmt: skip
+        neg, pos = self.motion.reward_terms(inp)
+        reward = torch.nan_to_num(total_reward(neg, pos), nan=0.0, posinf=0.0, neginf=0.0)
+        terms = {**neg, **pos}
+        self._track(inp, s1, reward)
+        # 6. termination and timeouts
+        self.episode_length_buf += 1
+        nonfinite = s1.nonfinite.to(torch.bool)
+        terminated = nonfinite.clone()
+        if self.cfg.terminate_on_trunk_contact:
+            terminated |= s1.trunk_contact.to(torch.bool)
+        if self.motion.kind == "gait":
+            terminated |= inp.rot[:, 2, 2] < self.cfg.gait_fall_cos
+        time_outs = (self.episode_length_buf >= self.max_episode_length) & ~terminated
+        done = terminated | time_outs
+        # 7. success of finished episodes, metrics
+        final = BodyState(
+            pos=inp.pos, rot=inp.rot, lin_vel=inp.lin_vel, ang_vel=inp.ang_vel, feet=s1.feet, contact=s1.contact,
+            grf=s1.grf, trunk_contact=s1.trunk_contact, nonfinite=nonfinite,
+        )  # fmt: skip
+        success = self.motion.success(final, self.tracker) & time_outs
+        n_bad = int(nonfinite.sum())
+        self.nonfinite_total += n_bad
+        info: dict[str, Any] = {
+            "reward_terms": terms,
+            "time_outs": time_outs,
+            "terminated": terminated,
+            "success": success,
+            "episode_done": done,
+            "nonfinite": nonfinite,
+            "nonfinite_count": n_bad,
+        }
+        if bool(done.any()):
+            info["episode_metrics"] = self.tracker.metrics()
+            self._reset_ids(done.nonzero().squeeze(-1))
+            s1 = None  # the backend state changed for the reset environments
+        self._obs = self._observe(s1)
+        return self._obs, reward, done, info
+
+    def _track(self, inp: RewardInputs, s: BodyState, reward: torch.Tensor) -> None:
+        tr = self.tracker
+        w = inp.ang_vel
+        along = (w * self.axis).sum(-1)
+        tr.rotation += along * self.control_dt
+        tr.sums["rot_rate"] += along
+        tr.sums["cross_axis"] += (w - along.unsqueeze(-1) * self.axis).norm(dim=-1)
+        has_target = inp.target_mask.any(-1)
+        err = orientation_error(inp.rot, inp.target_rot, inp.target_mask)
+        tr.sums["ori_err"] += torch.where(has_target, err, 0.0)
+        tr.ori_steps += has_target.float()
+        if self.motion.has_commands:
+            v = heading_velocity(inp.rot, inp.lin_vel)
+            tr.sums["vel_err"] += (v[:, :2] - inp.command[:, :2]).norm(dim=-1)
+            tr.sums["yaw_err"] += (w[:, 2] - inp.command[:, 2]).abs()
+        tr.sums["return"] += reward
+        tr.steps += 1.0
+        tr.trunk_contact |= s.trunk_contact.to(torch.bool)
+        if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
+            tol = go1.FOOT_RADIUS + 0.002 + self.cfg.wall_contact_tol
+            near_wall = s.feet[..., 0] > self.scene.wall_distance - tol
+            tr.wall_contact |= (s.contact.to(torch.bool) & near_wall).any(-1)
+
+    # -- helpers for tools --------------------------------------------------------------------------------
+
+    def set_lambda(self, lam: float) -> None:
+        fn = getattr(self.backend, "set_lambda", None)
+        if not callable(fn):
+            raise AttributeError(f"the {type(self.backend).__name__} backend has no lambda")
+        fn(lam)
+
+    def config(self) -> dict[str, Any]:
+        """The resolved configuration of this environment (for a run's config.json)."""
+        out = {"motion": _motion_dict(self.motion), "env": self.cfg.to_dict()}
+        bcfg = getattr(self.backend, "cfg", None)
+        if bcfg is not None and hasattr(bcfg, "to_dict"):
+            out["backend"] = bcfg.to_dict()
+        return out
+
+
+def _motion_dict(motion: Motion) -> dict[str, Any]:
+    d = {}
+    for f in dataclasses.fields(motion):
+        v = getattr(motion, f.name)
+        d[f.name] = asdict(v) if dataclasses.is_dataclass(v) else v
+    return d
+
+
+def _split_overrides(overrides: dict[str, Any], *targets: type) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = [{} for _ in targets]
+    for key, value in overrides.items():
+        for i, t in enumerate(targets):
+            if key in {f.name for f in dataclasses.fields(t)}:
+                out[i][key] = value
+                break
+        else:
+            raise TypeError(f"make_env() got an unexpected keyword argument {key!r}")
+    return out
+
+
+def make_env(
+    motion_name: str,
+    backend: str = "srb",
+    num_envs: int = 100,
+    device: str | torch.device = "cpu",
+    seed: int = 0,
+    motion: dict[str, Any] | None = None,
+    **overrides: Any,
+) -> MotionEnv:
+    """Build a MotionEnv for `motion_name` on the SRB (`backend="srb"`) or full-body MuJoCo (`"fullbody"`) model.
+
+    `motion` holds Motion field overrides (e.g. {"duration": 4.0}); any other keyword goes to the first of
+    MotionEnvConfig, SRBConfig (srb) / FullBodyConfig (fullbody) that has a field of that name, e.g.
+    `make_env("backflip", mu=0.6, action={"grf_scale": [30, 30, 60]}, substeps=8)`. The scene is the motion's
+    unless `scene=` is given.
+    """
+    if not (isinstance(num_envs, int) and num_envs >= 1):
+        raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+    m = get_motion(motion_name, **(motion or {}))
+    if backend == "srb":
+        from mhit_core.srb.sim import SRBConfig, SRBSim
+
+        env_kw, be_kw = _split_overrides(overrides, MotionEnvConfig, SRBConfig)
+        be_kw.setdefault("scene", m.scene)
+        sim = SRBSim(num_envs, SRBConfig(**be_kw), device=device)
+    elif backend == "fullbody":
+        from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
+
+        env_kw, be_kw = _split_overrides(overrides, MotionEnvConfig, FullBodyConfig)
+        be_kw.setdefault("scene", m.scene)
+        be_kw.pop("num_envs", None)
+        fb_cfg = FullBodyConfig.from_dict({**be_kw, "num_envs": num_envs, "device": str(device)})
+        sim = FullBodySim(fb_cfg)
+    else:
+        raise ValueError(f"unknown backend {backend!r}; choose 'srb' or 'fullbody'")
+    env_kw.setdefault("seed", seed)
+    return MotionEnv(m, sim, MotionEnvConfig(**env_kw))
+
+
+__all__ = ["InitNoise", "MotionEnv", "MotionEnvConfig", "make_env"]

@@ -1,0 +1,199 @@
+"""Wall-assisted motions (paper Sec. III-B-2, Table III): a series of bounding gaits over 2 s toward a wall, guided
+by keyframe targets per phase; the swing path blends a local Bezier with a world-frame target,
+
+    r_bar = eta r_b(s) + (1 - eta) r_w,   eta = 16 (phi - 0.5)^4,
+
+phi the motion phase t / 2 s, s the foot's swing progress. r_b is the Bezier through (-0.1, 0, -0.2),
+(0, 0, -0.1), (0.1, 0, -0.2) in the local (shoulder, base) frame; r_w is the foot's current position while
+phi < 0.5 (so near the wall the residual moves the foot freely in the world, to find the wall) and, from phi = 0.5
+on, the nominal foot position of the upcoming keyframe target (p_target + R_target r_nominal).
+
+The contact plan (docs/motions.md draws it) moves the front pair (FR, FL) and the rear pair (RR, RL) as in a bound:
+the front pair lifts and lands first, the rear pair pushes last. Phases, as Table III numbers them:
+bound (0), air (1), jump up (2), air (3), wall (4), air (5), landing (6).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from mhit_core.motions.base import (
+    FULL,
+    NONE,
+    Z_ONLY,
+    ContactPlan,
+    Interval,
+    Keyframe,
+    Motion,
+    StepContext,
+    SuccessConfig,
+    quad_bezier,
+    rot_y,
+    rot_z,
+)
+from mhit_core.rewards import RewardInputs, WallRewards, wall_terms
+from mhit_core.robot.scenes import SceneConfig
+from mhit_core.srb.dynamics import mv
+
+Rot = tuple[tuple[float, ...], ...]
+IDENTITY: Rot = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+BODY_ON_WALL: Rot = rot_y(-math.pi / 2)  # R_z = -x, R_x = +z: pitched nose-up, belly against the wall
+TURNED: Rot = rot_z(math.pi)  # R_z = z, R_x = -x
+UPSIDE_DOWN: Rot = rot_y(math.pi)  # R_z = -z, R_x = -x
+
+# (name, end time, target position, target rotation, which columns are targets)
+PhaseSpec = tuple[str, float, tuple[float, float, float], Rot, tuple[bool, bool, bool]]
+
+TURN_PHASES: tuple[PhaseSpec, ...] = (  # Table III
+    ("bound", 0.30, (0.4, 0.0, 0.3), IDENTITY, NONE),
+    ("air", 0.40, (0.4, 0.0, 0.3), IDENTITY, NONE),
+    ("jump_up", 0.70, (0.85, 0.0, 0.6), IDENTITY, NONE),
+    ("air", 0.90, (0.85, 0.0, 0.6), BODY_ON_WALL, Z_ONLY),
+    ("wall", 1.20, (0.2, 0.0, 0.3), BODY_ON_WALL, Z_ONLY),
+    ("air", 1.60, (0.2, 0.0, 0.3), TURNED, FULL),
+    ("landing", 2.00, (0.0, 0.0, 0.3), TURNED, FULL),
+)
+# Front pair: bound stance, jump-up stance, wall stance, landing; the rear pair 0.05 s later (it pushes last).
+TURN_FRONT: tuple[Interval, ...] = ((0.0, 0.25), (0.40, 0.55), (0.90, 1.15), (1.60, 2.0))
+TURN_REAR: tuple[Interval, ...] = ((0.0, 0.30), (0.45, 0.70), (0.95, 1.20), (1.65, 2.0))
+
+# Wall-assisted jump onto the platform at the foot of the wall (scene wall_platform: top 0.4 m over x in
+# [0.5, 1.1]): jump at the wall, walk the feet up it, push upward off it, rotate back upright over the platform.
+JUMP_PHASES: tuple[PhaseSpec, ...] = (
+    ("bound", 0.30, (0.2, 0.0, 0.3), IDENTITY, NONE),
+    ("air", 0.40, (0.2, 0.0, 0.3), IDENTITY, NONE),
+    ("jump_up", 0.70, (0.75, 0.0, 0.8), IDENTITY, NONE),
+    ("air", 0.90, (0.8, 0.0, 0.85), BODY_ON_WALL, Z_ONLY),
+    ("wall", 1.20, (0.8, 0.0, 0.95), BODY_ON_WALL, Z_ONLY),
+    ("air", 1.60, (0.8, 0.0, 0.8), IDENTITY, FULL),
+    ("landing", 2.00, (0.8, 0.0, 0.7), IDENTITY, FULL),
+)
+
+# Wall-assisted backflip: as the turn up to the wall, then push up and away while pitching on backwards
+# (alpha = -y here), through upside-down (R_z = -z) to land upright facing +x, back near the start.
+BACKFLIP_PHASES: tuple[PhaseSpec, ...] = (
+    ("bound", 0.30, (0.4, 0.0, 0.3), IDENTITY, NONE),
+    ("air", 0.40, (0.4, 0.0, 0.3), IDENTITY, NONE),
+    ("jump_up", 0.70, (0.85, 0.0, 0.6), IDENTITY, NONE),
+    ("air", 0.85, (0.85, 0.0, 0.6), BODY_ON_WALL, Z_ONLY),
+    ("wall", 1.10, (0.7, 0.0, 0.7), BODY_ON_WALL, Z_ONLY),
+    ("air", 1.60, (0.45, 0.0, 0.75), UPSIDE_DOWN, Z_ONLY),
+    ("landing", 2.00, (0.3, 0.0, 0.3), IDENTITY, FULL),
+)
+BACKFLIP_FRONT: tuple[Interval, ...] = ((0.0, 0.25), (0.40, 0.55), (0.85, 1.05), (1.60, 2.0))
+BACKFLIP_REAR: tuple[Interval, ...] = ((0.0, 0.30), (0.45, 0.70), (0.90, 1.10), (1.65, 2.0))
+
+
+@dataclass
+class WallMotion(Motion):
+    name: str = "wall_turn"
+    kind: str = "wall"
+    duration: float = 2.0
+    axis: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    phases: tuple[PhaseSpec, ...] = TURN_PHASES
+    front_stance: tuple[Interval, ...] = TURN_FRONT
+    rear_stance: tuple[Interval, ...] = TURN_REAR
+    local_path: tuple[tuple[float, float, float], ...] = (
+        (-0.1, 0.0, -0.2),
+        (0.0, 0.0, -0.1),
+        (0.1, 0.0, -0.2),
+    )
+    init_height: float = 0.288
+    scene: SceneConfig = field(default_factory=lambda: SceneConfig(kind="wall"))
+    rewards: WallRewards = field(default_factory=WallRewards)
+    success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
+
+    def contact_plan(self) -> ContactPlan:
+        f, r = self.front_stance, self.rear_stance
+        return ContactPlan(stance=(f, f, r, r), duration=self.duration, periodic=False)
+
+    def keyframes(self) -> list[Keyframe]:
+        out, t0 = [], 0.0
+        for name, t1, pos, rot, mask in self.phases:
+            out.append(Keyframe(name, t0, t1, pos, rot, mask))
+            t0 = t1
+        return out
+
+    def gates(self, t_mid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        air = np.zeros(t_mid.shape[0], dtype=bool)
+        landing = np.zeros(t_mid.shape[0], dtype=bool)
+        for kf in self.keyframes():
+            inside = (t_mid >= kf.start) & (t_mid < kf.end)
+            if kf.name == "air":
+                air |= inside
+            if kf.name == "landing":
+                landing |= inside
+        return air, landing
+
+    def nominal_swing(self, ctx: StepContext, shoulders_b: torch.Tensor, nominal_feet_b: torch.Tensor):
+        s = ctx.state
+        dt, dev = shoulders_b.dtype, shoulders_b.device
+        c0, c1, c2 = (torch.tensor(p, dtype=dt, device=dev) for p in self.local_path)
+        local = quad_bezier(shoulders_b + c0, shoulders_b + c1, shoulders_b + c2, ctx.swing_s.unsqueeze(-1))
+        r_b = s.pos.unsqueeze(1) + mv(s.rot.unsqueeze(1), local)
+        tables = self._kf_cache(dt, dev)
+        nxt = (ctx.kf + 1).clamp(max=tables[0].shape[0] - 1)
+        kf_pos, kf_rot = tables[0][nxt], tables[1][nxt]  # (N, 3), (N, 3, 3)
+        kf_feet = kf_pos.unsqueeze(1) + mv(kf_rot.unsqueeze(1), nominal_feet_b.expand(len(nxt), 4, 3))
+        r_w = torch.where((ctx.phase < 0.5)[:, None, None], s.feet, kf_feet)
+        eta = (16.0 * (ctx.phase - 0.5) ** 4)[:, None, None]
+        return eta * r_b + (1.0 - eta) * r_w
+
+    def _kf_cache(self, dtype, device):
+        key = (dtype, str(device))
+        cache = getattr(self, "_kf_tensors", None)
+        if cache is None or cache[0] != key:
+            kfs = self.keyframes()
+            pos = torch.tensor([k.pos for k in kfs], dtype=dtype, device=device)
+            rot = torch.tensor([k.rot for k in kfs], dtype=dtype, device=device)
+            object.__setattr__(self, "_kf_tensors", (key, (pos, rot)))
+            cache = self._kf_tensors
+        return cache[1]
+
+    def reward_terms(self, inp: RewardInputs):
+        return wall_terms(inp, self.rewards)
+
+
+def wall_turn(**overrides) -> WallMotion:
+    kw = dict(
+        success_cfg=SuccessConfig(
+            upright_cos=0.9, final_pos=(0.0, 0.0, 0.3), pos_tol=0.2, final_rot=TURNED, rot_tol=0.6,
+            require_wall_contact=True,
+        ),
+    )  # fmt: skip
+    kw.update(overrides)
+    return WallMotion(name="wall_turn", **kw)
+
+
+def wall_jump(**overrides) -> WallMotion:
+    kw = dict(
+        phases=JUMP_PHASES,
+        scene=SceneConfig(kind="wall_platform"),
+        success_cfg=SuccessConfig(
+            upright_cos=0.9, final_pos=(0.8, 0.0, 0.7), pos_tol=0.2, require_wall_contact=True
+        ),
+    )
+    kw.update(overrides)
+    return WallMotion(name="wall_jump", **kw)
+
+
+def wall_backflip(**overrides) -> WallMotion:
+    kw = dict(
+        phases=BACKFLIP_PHASES,
+        front_stance=BACKFLIP_FRONT,
+        rear_stance=BACKFLIP_REAR,
+        axis=(0.0, -1.0, 0.0),
+        success_cfg=SuccessConfig(
+            min_rotation=2 * math.pi - 0.5, upright_cos=0.9, final_height=0.3, height_tol=0.1,
+            require_wall_contact=True,
+        ),
+    )  # fmt: skip
+    kw.update(overrides)
+    return WallMotion(name="wall_backflip", **kw)
+
+
+__all__ = ["WallMotion", "wall_backflip", "wall_jump", "wall_turn"]

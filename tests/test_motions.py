@@ -1,0 +1,205 @@
+"""The motion library: contact plans (Table I, gaits, the wall plan), swing paths, keyframes, success criteria."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mhit_core.motions import MOTION_FACTORIES, MotionTracker, get_motion
+from mhit_core.motions.base import StepContext
+from mhit_core.names import MOTIONS
+from mhit_core.srb.sim import SRBSim
+from mhit_core.state import BodyState
+
+torch.set_num_threads(1)
+DT = 0.02
+
+
+def test_registry_is_the_names_module():
+    assert tuple(MOTION_FACTORIES) == MOTIONS
+    with pytest.raises(ValueError, match="unknown motion 'cartwheel'"):
+        get_motion("cartwheel")
+
+
+def test_trot_plan_diagonal_pairs_of_0p2_s():
+    t = get_motion("trot").tables(DT)
+    assert t.period_steps == 20 and t.episode_steps == 200  # 0.4 s cycle, 4 s episode
+    st = t.stance
+    assert torch.equal(st[:, 0], st[:, 3]) and torch.equal(st[:, 1], st[:, 2])  # FR+RL, FL+RR
+    assert torch.equal(st[:, 0], ~st[:, 1])
+    assert st[:10, 0].all() and not st[10:, 0].any()  # 0.2 s stance then 0.2 s swing
+    assert torch.allclose(t.swing_s[10:, 0], torch.arange(1, 11) / 10.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "air"),
+    [
+        ("backflip", [(0.15, 0.7), (0.15, 0.7), (0.30, 0.85), (0.30, 0.85)]),
+        ("sideflip", [(0.15, 0.7), (0.30, 0.85), (0.15, 0.7), (0.30, 0.85)]),
+        ("yawspin", [(0.5, 0.9)] * 4),
+    ],
+)
+def test_flip_plans_are_table_one(name, air):
+    m = get_motion(name)
+    t = m.tables(DT)
+    assert m.duration == 2.0 and t.episode_steps == 100
+    mid = (torch.arange(100, dtype=torch.float64) + 0.5) * DT - 1e-9
+    for foot, (a, b) in enumerate(air):
+        swing = (mid >= a) & (mid < b)
+        assert torch.equal(~t.stance[:, foot], swing), (name, foot)
+    a0, a1 = min(a for a, _ in air), max(b for _, b in air)
+    assert torch.equal(t.air, (mid >= a0) & (mid < a1))
+    assert torch.equal(t.landing, mid >= a1)
+
+
+def test_flip_axes_follow_the_motion():
+    assert get_motion("backflip").axis == (0.0, -1.0, 0.0)
+    assert get_motion("sideflip").axis == (1.0, 0.0, 0.0)
+    assert get_motion("yawspin").axis == (0.0, 0.0, 1.0)
+    assert get_motion("wall_backflip").axis == (0.0, -1.0, 0.0)
+    assert get_motion("wall_turn").axis == (0.0, 0.0, 0.0)
+
+
+def test_wall_turn_keyframes_are_table_three():
+    kfs = get_motion("wall_turn").keyframes()
+    assert [k.name for k in kfs] == ["bound", "air", "jump_up", "air", "wall", "air", "landing"]
+    assert [k.pos for k in kfs] == [(0.4, 0, 0.3), (0.4, 0, 0.3), (0.85, 0, 0.6), (0.85, 0, 0.6), (0.2, 0, 0.3),
+                                    (0.2, 0, 0.3), (0, 0, 0.3)]  # fmt: skip
+    rz = [torch.tensor(k.rot)[:, 2] for k in kfs]
+    rx = [torch.tensor(k.rot)[:, 0] for k in kfs]
+    assert [k.rot_mask for k in kfs[:3]] == [(False, False, False)] * 3
+    for i in (3, 4):
+        assert kfs[i].rot_mask == (False, False, True)
+        assert torch.allclose(rz[i], torch.tensor([-1.0, 0.0, 0.0]), atol=1e-12)
+    for i in (5, 6):
+        assert kfs[i].rot_mask == (True, True, True)
+        assert torch.allclose(rz[i], torch.tensor([0.0, 0.0, 1.0]), atol=1e-12)
+        assert torch.allclose(rx[i], torch.tensor([-1.0, 0.0, 0.0]), atol=1e-12)
+    # every keyframe phase is covered by the plan: all four feet stand on the wall in the wall phase
+    t = get_motion("wall_turn").tables(DT)
+    wall_rows = t.keyframe == 4
+    assert t.stance[wall_rows].any(0).all() and not t.stance[t.keyframe == 3].any()
+
+
+def test_every_motion_builds_tables_and_scene():
+    for name in MOTIONS:
+        m = get_motion(name)
+        t = m.tables(DT)
+        assert t.stance.shape == (t.period_steps, 4) and t.swing_s.shape == (t.period_steps, 4)
+        assert ((t.swing_s >= 0) & (t.swing_s <= 1)).all()
+        assert t.stance[0].all() or m.kind == "gait"  # motions start standing
+    assert get_motion("wall_jump").scene.kind == "wall_platform"
+    assert get_motion("wall_turn").scene.kind == "wall"
+    assert get_motion("backflip").scene.kind == "flat"
+
+
+def _ctx(sim: SRBSim, swing_s: float, phase: float = 0.0, kf: int = 0, command=None) -> StepContext:
+    s = sim.state()
+    n = s.pos.shape[0]
+    feet_b = torch.einsum("nij,nkj->nki", s.rot.transpose(1, 2), s.feet - s.pos[:, None])
+    return StepContext(
+        step=torch.zeros(n, dtype=torch.long), idx=torch.zeros(n, dtype=torch.long), state=s,
+        stance=torch.zeros(n, 4, dtype=torch.bool), swing_s=torch.full((n, 4), swing_s),
+        command=torch.zeros(n, 3) if command is None else command, liftoff_world=s.feet.clone(),
+        liftoff_base=feet_b, phase=torch.full((n,), phase), kf=torch.full((n,), kf, dtype=torch.long),
+    )  # fmt: skip
+
+
+def test_gait_swing_bezier_runs_from_liftoff_to_the_raibert_target_with_clearance():
+    m = get_motion("trot")
+    sim = SRBSim(1)
+    s = sim.state()
+    start = m.nominal_swing(_ctx(sim, 0.0), sim.shoulders_b, sim.nominal_feet_b)
+    assert torch.allclose(start, s.feet, atol=1e-6)
+    end = m.nominal_swing(_ctx(sim, 1.0), sim.shoulders_b, sim.nominal_feet_b)
+    assert torch.allclose(end, s.feet, atol=1e-3)  # at rest with zero command: back to the stance point
+    mid = m.nominal_swing(_ctx(sim, 0.5), sim.shoulders_b, sim.nominal_feet_b)
+    assert torch.allclose(mid[..., 2] - s.feet[..., 2], torch.full((1, 4), 0.1), atol=1e-3)
+    # commanded forward at 1 m/s while moving at 1 m/s: the target moves T_st/2 * v = 0.1 m ahead
+    sim.com_vel[:, 0] = 1.0
+    ahead = m.nominal_swing(_ctx(sim, 1.0, command=torch.tensor([[1.0, 0.0, 0.0]])), sim.shoulders_b,
+                            sim.nominal_feet_b)  # fmt: skip
+    assert torch.allclose(ahead[..., 0] - s.feet[..., 0], torch.full((1, 4), 0.1), atol=1e-3)
+
+
+def test_flip_swing_ends_at_minus_0p3_under_the_shoulder():
+    m = get_motion("backflip")
+    sim = SRBSim(1)
+    end = m.nominal_swing(_ctx(sim, 1.0), sim.shoulders_b, sim.nominal_feet_b)
+    s = sim.state()
+    expect = s.pos[:, None] + sim.shoulders_b[None] + torch.tensor([0.0, 0.0, -0.3])
+    assert torch.allclose(end, expect, atol=1e-6)
+    start = m.nominal_swing(_ctx(sim, 0.0), sim.shoulders_b, sim.nominal_feet_b)
+    assert torch.allclose(start, s.feet, atol=1e-6)
+
+
+def test_wall_swing_eta_blend():
+    m = get_motion("wall_turn")
+    sim = SRBSim(1)
+    s = sim.state()
+    # phi = 0.5: eta = 0, the world target only; before the middle that is the current foot
+    at_half = m.nominal_swing(_ctx(sim, 0.3, phase=0.4999999), sim.shoulders_b, sim.nominal_feet_b)
+    assert torch.allclose(at_half, s.feet, atol=1e-5)
+    # phi = 0 or 1: eta = 1, the local Bezier (r_b(1) = (0.1, 0, -0.2) below the shoulder)
+    local = m.nominal_swing(_ctx(sim, 1.0, phase=1.0), sim.shoulders_b, sim.nominal_feet_b)
+    expect = s.pos[:, None] + sim.shoulders_b[None] + torch.tensor([0.1, 0.0, -0.2])
+    assert torch.allclose(local, expect, atol=1e-6)
+    # phi >= 0.5: the upcoming keyframe's nominal feet (from the wall phase 4 -> air 5 at (0.2, 0, 0.3), turned)
+    late = m.nominal_swing(_ctx(sim, 0.5, phase=0.5, kf=4), sim.shoulders_b, sim.nominal_feet_b)
+    turned = torch.tensor([[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    expect = torch.tensor([0.2, 0.0, 0.3]) + sim.nominal_feet_b @ turned.T
+    assert torch.allclose(late[0], expect, atol=1e-6)
+
+
+def _final(pos, rot, n=None) -> BodyState:
+    pos = torch.as_tensor(pos, dtype=torch.float32)
+    n = pos.shape[0]
+    z = torch.zeros(n, 4, 3)
+    return BodyState(pos=pos, rot=rot, lin_vel=torch.zeros(n, 3), ang_vel=torch.zeros(n, 3), feet=z,
+                     contact=torch.ones(n, 4, dtype=torch.bool), grf=z, trunk_contact=torch.zeros(n, dtype=torch.bool),
+                     nonfinite=torch.zeros(n, dtype=torch.bool))  # fmt: skip
+
+
+def test_backflip_success_criterion_on_hand_built_states():
+    m = get_motion("backflip")
+    n = 5
+    tr = MotionTracker(n, "cpu")
+    tr.rotation[:] = torch.tensor([2 * math.pi, 2 * math.pi, 2 * math.pi - 0.6, 2 * math.pi, 2 * math.pi])
+    tr.trunk_contact[3] = True
+    tilt = 0.6  # cos 0.6 = 0.825 < 0.9: not upright
+    tilted = torch.tensor(
+        [[math.cos(tilt), 0, math.sin(tilt)], [0, 1.0, 0], [-math.sin(tilt), 0, math.cos(tilt)]]
+    )
+    rot = torch.eye(3).repeat(n, 1, 1)
+    rot[1] = tilted
+    pos = [[0, 0, 0.3], [0, 0, 0.3], [0, 0, 0.3], [0, 0, 0.3], [0, 0, 0.45]]
+    ok = m.success(_final(pos, rot), tr)
+    assert ok.tolist() == [
+        True,
+        False,
+        False,
+        False,
+        False,
+    ]  # ok, tilted, short rotation, trunk hit, too high
+
+
+def test_wall_turn_success_needs_the_wall_and_the_turn():
+    m = get_motion("wall_turn")
+    tr = MotionTracker(3, "cpu")
+    tr.wall_contact[:] = torch.tensor([True, False, True])
+    turned = torch.tensor([[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])
+    rot = turned.repeat(3, 1, 1)
+    rot[2] = torch.eye(3)  # landed facing +x: not turned
+    ok = m.success(_final([[0.05, 0, 0.3]] * 3, rot), tr)
+    assert ok.tolist() == [True, False, False]
+
+
+def test_trot_success_is_command_tracking():
+    m = get_motion("trot")
+    tr = MotionTracker(2, "cpu")
+    tr.steps[:] = 10
+    tr.sums["vel_err"][:] = torch.tensor([1.0, 5.0])  # mean 0.1 and 0.5 m/s
+    ok = m.success(_final([[0, 0, 0.28]] * 2, torch.eye(3).repeat(2, 1, 1)), tr)
+    assert ok.tolist() == [True, False]

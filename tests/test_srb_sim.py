@@ -1,0 +1,172 @@
+"""The SRB backend: contact rule, cone, workspace, stance pinning, wall, trunk contact, non-finite guard."""
+
+from __future__ import annotations
+
+import torch
+
+from mhit_core.robot.scenes import SceneConfig
+from mhit_core.srb.sim import SRBConfig, SRBSim
+from mhit_core.state import BodyInit, LegCommand
+
+torch.set_num_threads(1)
+
+
+def _cmd(n, stance, grf, target) -> LegCommand:
+    return LegCommand(stance=stance, grf=grf, foot_target=target)
+
+
+def _init(pos, rot=None, n=1) -> BodyInit:
+    pos = torch.as_tensor(pos, dtype=torch.float32).reshape(1, 3).repeat(n, 1)
+    rot = torch.eye(3).repeat(n, 1, 1) if rot is None else rot
+    return BodyInit(pos=pos, rot=rot, lin_vel=torch.zeros(n, 3), ang_vel=torch.zeros(n, 3))
+
+
+def test_standing_on_four_feet_with_mg_over_4_stays_put():
+    n = 4
+    sim = SRBSim(n)
+    s0 = sim.state()
+    assert s0.contact.all()
+    feet0, pos0 = s0.feet.clone(), s0.pos.clone()
+    mg4 = sim.mass * 9.81 / 4
+    grf = torch.tensor([0.0, 0.0, mg4]).expand(n, 4, 3).clone()
+    cmd = _cmd(n, torch.ones(n, 4, dtype=torch.bool), grf, feet0)
+    for _ in range(100):  # 2 s
+        sim.step(cmd)
+    s = sim.state()
+    assert (s.pos - pos0).abs().max() < 1e-4
+    assert (s.rot - torch.eye(3)).abs().max() < 1e-4
+    assert s.lin_vel.abs().max() < 1e-4 and s.ang_vel.abs().max() < 1e-4
+    assert torch.equal(s.feet, feet0)  # stance feet stay where they touched down
+    assert torch.allclose(s.grf, grf)
+    assert not s.trunk_contact.any()
+
+
+def test_standing_with_too_little_force_sinks():
+    """The converse, so the test above can fail: half the weight and the body falls onto its trunk."""
+    sim = SRBSim(1)
+    grf = torch.tensor([0.0, 0.0, sim.mass * 9.81 / 8]).expand(1, 4, 3).clone()
+    cmd = _cmd(1, torch.ones(1, 4, dtype=torch.bool), grf, sim.state().feet.clone())
+    hit = False
+    for _ in range(50):
+        sim.step(cmd)
+        hit |= bool(sim.state().trunk_contact.any())
+    assert hit
+
+
+def test_grf_outside_the_cone_is_projected_onto_it():
+    mu = 0.5
+    sim = SRBSim(3, SRBConfig(mu=mu, f_max=1000.0))
+    stance = torch.ones(3, 4, dtype=torch.bool)
+    grf = torch.zeros(3, 4, 3)
+    grf[0, :, :] = torch.tensor([100.0, 0.0, 50.0])  # outside: |f_t| = 2 f_n
+    grf[1, :, :] = torch.tensor([10.0, 0.0, -40.0])  # pulling: in the polar cone
+    grf[2, :, :] = torch.tensor([10.0, 5.0, 80.0])  # inside
+    sim.step(_cmd(3, stance, grf, sim.state().feet.clone()))
+    f = sim.state().grf
+    ft = f[0, :, :2].norm(dim=-1)
+    assert torch.allclose(ft, mu * f[0, :, 2], rtol=1e-5)  # on the cone surface
+    a = (mu * 100.0 + 50.0) / (1 + mu * mu)  # the Euclidean projection
+    assert torch.allclose(f[0, :, 2], torch.full((4,), a), rtol=1e-5)
+    assert f[1].abs().max() == 0.0
+    assert torch.allclose(f[2], grf[2])
+
+
+def test_grf_bound_and_no_force_without_contact():
+    sim = SRBSim(2, SRBConfig(f_max=100.0))
+    init = _init([0.0, 0.0, 0.6], n=1)  # env 1 in the air: no foot touches anything
+    sim.reset(torch.tensor([1]), init)
+    grf = torch.tensor([0.0, 0.0, 400.0]).expand(2, 4, 3).clone()
+    sim.step(_cmd(2, torch.ones(2, 4, dtype=torch.bool), grf, sim.state().feet.clone()))
+    s = sim.state()
+    assert torch.allclose(s.grf[0].norm(dim=-1), torch.full((4,), 100.0))
+    assert not s.contact[1].any() and s.grf[1].abs().max() == 0.0
+
+
+def test_swing_target_outside_workspace_lands_on_sphere_and_above_ground():
+    cfg = SRBConfig()
+    sim = SRBSim(1, cfg)
+    s = sim.state()
+    shoulders = s.pos[:, None] + sim.shoulders_b[None]
+    target = s.feet.clone()
+    target[0, 0] = shoulders[0, 0] + torch.tensor([2.0, -1.0, 0.5])  # far away, above the hip
+    target[0, 1] = s.feet[0, 1] + torch.tensor([0.0, 0.0, -0.2])  # into the ground
+    stance = torch.tensor([[False, False, True, True]])
+    mg2 = sim.mass * 9.81 / 2
+    grf = torch.tensor([0.0, 0.0, mg2]).expand(1, 4, 3).clone()
+    sim.step(_cmd(1, stance, grf, target))
+    after = sim.state()
+    # the foot is placed at the start of the period, then the body moves a little: compare at that moment
+    d = (after.feet[0, 0] - (after.pos[0] + after.rot[0] @ sim.shoulders_b[0])).norm()
+    assert abs(d.item() - cfg.workspace_radius) < 2e-3
+    direction = torch.tensor([2.0, -1.0, 0.5]) / torch.tensor([2.0, -1.0, 0.5]).norm()
+    moved = after.feet[0, 0] - shoulders[0, 0]
+    assert torch.allclose(moved / moved.norm(), direction, atol=1e-5)
+    assert abs(after.feet[0, 1, 2].item() - cfg.foot_radius) < 1e-6  # on the ground, not in it
+    assert after.grf[0, :2].abs().max() == 0.0  # swing feet get no force
+
+
+def test_stance_foot_touches_down_and_stays():
+    """Dropped from 5 cm, the stance feet move with the body until they touch, then stay where they touched."""
+    sim = SRBSim(1)
+    sim.reset(torch.tensor([0]), _init([0.0, 0.0, 0.34]))
+    assert not sim.state().contact.any()
+    stance = torch.ones(1, 4, dtype=torch.bool)
+    grf = torch.tensor([0.0, 0.0, sim.mass * 9.81 / 4]).expand(1, 4, 3).clone()
+    feet_at_touchdown = None
+    for _ in range(30):
+        sim.step(_cmd(1, stance, grf, sim.state().feet.clone()))
+        s = sim.state()
+        if s.contact.all() and feet_at_touchdown is None:
+            feet_at_touchdown = s.feet.clone()
+            v_touchdown = s.lin_vel[0, 2].item()
+            z = s.feet[..., 2]  # touched down: within the contact band, never below the surface
+            assert (z >= sim.cfg.foot_radius - 1e-6).all()
+            assert (z < sim.cfg.foot_radius + sim.cfg.contact_margin).all()
+    assert feet_at_touchdown is not None
+    assert torch.equal(sim.state().feet, feet_at_touchdown)
+    # m g in contact: the net force is zero, the body keeps its touch-down speed (free fall would reach -5.9 m/s)
+    assert abs(sim.state().lin_vel[0, 2].item() - v_touchdown) < 1e-4
+    assert -1.1 < v_touchdown < -0.9  # sqrt(2 g 0.05) = 0.99 m/s
+
+
+def test_wall_is_a_contact_surface_with_its_own_normal():
+    scene = SceneConfig(kind="wall", wall_distance=1.0)
+    sim = SRBSim(1, SRBConfig(scene=scene, mu=0.5))
+    # body vertical, its z axis pointing away from the wall (R_z = -x): the feet reach toward the wall (+x)
+    rot = torch.tensor([[[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]])  # rot_y(-90 deg)
+    assert torch.allclose(rot[0] @ torch.tensor([0.0, 0.0, 1.0]), torch.tensor([-1.0, 0.0, 0.0]))
+    x_base = 1.0 - (0.2648 + 0.023)  # feet touch the wall face
+    sim.reset(torch.tensor([0]), _init([x_base, 0.0, 0.6], rot))
+    s = sim.state()
+    assert s.contact.all()
+    assert torch.allclose(s.feet[0, :, 0], torch.full((4,), 1.0 - sim.cfg.foot_radius), atol=1e-4)
+    # push along the wall (tangential, +z) and into the robot (-x): the wall normal is -x
+    grf = torch.tensor([-10.0, 0.0, 40.0]).expand(1, 4, 3).clone()
+    sim.step(_cmd(1, torch.ones(1, 4, dtype=torch.bool), grf, s.feet.clone()))
+    f = sim.state().grf[0]
+    assert torch.allclose(f[:, 2], 0.5 * (-f[:, 0]), rtol=1e-4)  # on the wall's cone: |f_t| = mu f_n
+    assert (f[:, 0] < 0).all()
+
+
+def test_trunk_contact_detected():
+    sim = SRBSim(2)
+    sim.reset(torch.tensor([1]), _init([0.0, 0.0, 0.04]))
+    s = sim.state()
+    zero = torch.zeros(2, 4, 3)
+    sim.step(_cmd(2, torch.ones(2, 4, dtype=torch.bool), zero, s.feet.clone()))
+    assert sim.state().trunk_contact.tolist() == [False, True]
+
+
+def test_nonfinite_state_is_reset_and_reported():
+    sim = SRBSim(3)
+    s = sim.state()
+    grf = torch.tensor([0.0, 0.0, sim.mass * 9.81 / 4]).expand(3, 4, 3).clone()
+    grf[1, 0, 0] = float("nan")
+    sim.step(_cmd(3, torch.ones(3, 4, dtype=torch.bool), grf, s.feet.clone()))
+    after = sim.state()
+    assert after.nonfinite.tolist() == [False, True, False]
+    assert sim.nonfinite_total == 1
+    assert torch.isfinite(after.pos).all() and torch.isfinite(after.rot).all()
+    assert abs(after.pos[1, 2].item() - sim.home_height) < 1e-6  # back to the standing pose
+    sim.step(_cmd(3, torch.ones(3, 4, dtype=torch.bool), grf.nan_to_num(0.0), after.feet.clone()))
+    assert not sim.state().nonfinite.any()
