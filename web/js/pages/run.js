@@ -285,7 +285,7 @@ export async function render(root, { jobId, runId }) {
     const sk = keys.find((k) => /^success_rate$/i.test(k)) || keys.find((k) => /success/i.test(k));
     if (sk) tiles.push(tile("Success rate", lastOf(sk) === null ? "–" : `${(lastOf(sk) * 100).toFixed(0)}%`));
     const lk = keys.find((k) => /^(lam|lambda)$/i.test(k));
-    if (lk) tiles.push(tile("λ", fmtNumber(lastOf(lk))));
+    if (lk) tiles.push(tile(h("span.nocase", "λ"), fmtNumber(lastOf(lk))));
     const ek = keys.find((k) => /episode_length/i.test(k));
     if (ek) tiles.push(tile("Episode length", fmtNumber(lastOf(ek))));
     fill(stats, ...tiles);
