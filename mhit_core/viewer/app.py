@@ -220,6 +220,9 @@ class ViewerApp:
         for i, lane in enumerate(self.lanes):
             offset = 0.0 if ghost else -spacing * (i - (len(self.lanes) - 1) / 2)
             lane.drawing.place(offset, ghost)
+        self.panel.show_layout(layout)
+        with self.lock:
+            self._draw()
 
     def show_inertia(self, visible: bool) -> None:
         for lane in self.fullbody_lanes():

@@ -125,7 +125,8 @@ class Panel:
 
         @self.layout.on_update
         def _(_: viser.GuiEvent) -> None:
-            app.set_layout(str(self.layout.value))
+            if not self._syncing:
+                app.set_layout(str(self.layout.value))
 
         @self.inertia.on_update
         def _(_: viser.GuiEvent) -> None:
@@ -249,12 +250,17 @@ class Panel:
 
     def show_state(self, snaps: list[Snapshot]) -> None:
         lanes = self.app.lanes
-        s0 = snaps[0]
         lam = next(
             (s.lam for lane, s in zip(lanes, snaps, strict=True) if lane.source.kind == "fullbody"), None
         )
         lam_txt = f"{lam:.3f}" if lam is not None else "—"
-        self.status.content = f"t **{s0.t:.2f} s** · phase **{s0.phase:.2f}** · λ **{lam_txt}** · step {self.app.playback.index}"
+        # The longest-running lane's clock: a lane whose episode ended early holds its last state.
+        live = max(snaps, key=lambda s: s.t)
+        ended = sum(s.done for s in snaps)
+        self.status.content = (
+            f"t **{live.t:.2f} s** · phase **{live.phase:.2f}** · λ **{lam_txt}** · step {self.app.playback.index}"
+            + (f" · {ended}/{len(snaps)} lanes ended" if ended else "")
+        )
         rows = ["| lane | kind | return | success | peak CoM z |", "|---|---|---|---|---|"]
         for lane, s in zip(lanes, snaps, strict=True):
             ok = "—" if s.success is None else ("yes" if s.success else "no")
@@ -266,6 +272,14 @@ class Panel:
             if lane.spec.meta
         ]
         self.compare.content = "\n".join(rows + ([""] + extra if extra else []))
+
+    def show_layout(self, layout: str) -> None:
+        self._syncing = True
+        try:
+            if self.layout.value != layout:
+                self.layout.value = layout
+        finally:
+            self._syncing = False
 
     def sweep_progress(self, fraction: float) -> None:
         self.sweep_bar.value = float(np.clip(100.0 * fraction, 0.0, 100.0))

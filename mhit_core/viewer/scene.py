@@ -326,12 +326,14 @@ class LaneDrawing:
             self.srb = SrbDrawing(server, composite, self.root, style, style.srb_color)
         self.grf = GrfArrows(server, self.root, style)
         self.trail = ComTrail(server, self.root, style, self.color)
+        self._label_lift = 0.45
         self.label = server.scene.add_label(
             f"{self.root}/label", title, position=(0.0, 0.0, 0.75), anchor="bottom-center"
         )
 
     def place(self, offset_y: float, ghost: bool) -> None:
         self.frame.position = (0.0, float(offset_y), 0.0)
+        self._label_lift = 0.45 + (0.12 * self.index if ghost else 0.0)  # overlaid lanes: stack the labels
         # The scene is drawn once per visible position: overlaid lanes share lane 0's world.
         for h in self.world.handles.values():
             h.visible = (not ghost) or self.index == 0
@@ -348,6 +350,6 @@ class LaneDrawing:
             self.srb.set_contact(snap.contact)
         self.grf.update(snap.feet, snap.grf, snap.contact)
         self.trail.update(path)
-        self.label.position = (float(snap.pos[0]), float(snap.pos[1]), float(snap.pos[2]) + 0.45)
+        self.label.position = (float(snap.pos[0]), float(snap.pos[1]), float(snap.pos[2]) + self._label_lift)
         lam = "SRB" if self.kind == "srb" else f"λ {snap.lam:.3f}"
         self.label.text = f"{self.title}\nt {snap.t:5.2f} s · phase {snap.phase:4.2f} · {lam}"
