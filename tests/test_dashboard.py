@@ -248,6 +248,43 @@ def test_smoothing_is_tensorboards_debiased_ema(service, page):
     assert capped == pytest.approx(_tensorboard_ema([1, 2, 3], 0.999))
 
 
+def test_disturbance_grids_are_read_and_drawn_as_heatmaps(service, page):
+    """No trainer writes disturbance grids yet: check the page's reader and heatmap on the documented format."""
+    page.goto(f"{service.url}/#/jobs")
+    grid = {
+        "force_norms": [0, 20, 40],
+        "torque_norms": [0, 5],
+        "success": [[1.0, 0.9], [0.8, 0.5], [0.3, 0.0]],
+    }
+    summary = {
+        "methods": {
+            "mhit": {"runs": [{"seed": 0, "eval": {"disturbances": grid}}, {"seed": 1, "eval": {}}]},
+            "dt": {"runs": [{"seed": 0, "eval": None}]},
+        }
+    }
+    found = page.evaluate("s => import('/js/pages/experiment.js').then((m) => m.heatmapsOf(s))", summary)
+    assert found == [{"title": "mhit · seed 0", "x": [0, 5], "y": [0, 20, 40], "z": grid["success"]}]
+    # A summary-level field wins over the runs' eval.json.
+    top = page.evaluate(
+        "s => import('/js/pages/experiment.js').then((m) => m.heatmapsOf(s))",
+        {**summary, "heatmaps": {"dt": grid}},
+    )
+    assert [m["title"] for m in top] == ["dt"]
+    drawn = page.evaluate(
+        """g => Promise.all([import('/js/charts.js')]).then(async ([c]) => {
+             const el = document.createElement('div'); el.style.width = '400px'; el.style.height = '300px';
+             document.body.append(el);
+             await c.heatmap(el, {x: g.torque_norms, y: g.force_norms, z: g.success});
+             const t = el.data[0];
+             return {type: t.type, z: t.z, zmin: t.zmin, zmax: t.zmax, text: t.text};
+           })""",
+        grid,
+    )
+    assert drawn["type"] == "heatmap" and drawn["z"] == grid["success"]
+    assert (drawn["zmin"], drawn["zmax"]) == (0, 1)  # one colour scale for every panel
+    assert drawn["text"][1] == ["80", "50"]  # success in percent on the cells
+
+
 # ------------------------------------------------------------------------------------------ token
 
 
