@@ -57,6 +57,7 @@ export async function render(root, { jobId, runId }) {
   const artifactsHost = h("div.card.flush");
   const configHost = h("div");
   const evalHost = h("div");
+  const logHost = h("div");
   let evalShownFor = null;
   const waiting = h("div.card.empty.waiting", "Waiting for the job to start: its curves appear here live.");
 
@@ -110,6 +111,7 @@ export async function render(root, { jobId, runId }) {
     evalHost,
     h("h2.section", "Artifacts"),
     artifactsHost,
+    logHost,
     configHost,
   );
 
@@ -375,6 +377,34 @@ export async function render(root, { jobId, runId }) {
     );
   }
 
+  /** The tail of the trainer's log, when the worker hands one over (an artifact of kind "log" or *.log). */
+  async function loadLog() {
+    const logs = (run?.artifacts || []).filter((a) => a.kind === "log" || /\.log$/.test(a.name));
+    if (!logs.length) return fill(logHost);
+    const art = logs[logs.length - 1];
+    let text;
+    try {
+      const resp = await fetch(artifactUrl(run.id, art.name), { headers: { Range: "bytes=-65536" } });
+      text = await resp.text();
+    } catch {
+      return;
+    }
+    const lines = text.split("\n");
+    const tail = lines.slice(-300).join("\n");
+    const pre = h("pre.mono", tail);
+    const box = h(
+      "details.card.config#log",
+      { open: job?.state === "failed" },
+      h("summary", `Training log · ${art.name}`, lines.length > 300 ? h("span.muted", ` (last 300 lines)`) : null),
+      pre,
+    );
+    // The newest lines matter: keep the log scrolled to its end whenever it is shown.
+    const toEnd = () => requestAnimationFrame(() => (pre.scrollTop = pre.scrollHeight));
+    box.addEventListener("toggle", toEnd);
+    fill(logHost, box);
+    toEnd();
+  }
+
   async function loadRun() {
     const id = run?.id || job?.run_id;
     if (!id) return;
@@ -387,6 +417,7 @@ export async function render(root, { jobId, runId }) {
     renderHead();
     renderArtifacts();
     loadEval();
+    loadLog();
     if (first) loadMetrics();
   }
 
@@ -417,6 +448,7 @@ export async function render(root, { jobId, runId }) {
   renderHead();
   renderArtifacts();
   loadEval();
+  loadLog();
   layoutCharts();
   await loadMetrics();
 
