@@ -88,11 +88,20 @@ def api(tmp_path):
     proc.stop()
 
 
-def test_submit_runs_to_success_with_every_iteration_stored_once(api, tmp_path):
+@pytest.fixture
+def api_with_token(tmp_path):
+    proc = ApiProcess(tmp_path / "data", token="e2e-token", **FAST).start()
+    yield proc
+    proc.stop()
+
+
+def test_submit_runs_to_success_with_every_iteration_stored_once(api_with_token, tmp_path):
+    api = api_with_token  # with a token: the worker must carry it on every call
     events = EventLog(f"{api.url}/api/events")
     events.start()
-    worker = WorkerProcess(api.url, tmp_path / "w1").start()
+    worker = WorkerProcess(api.url, tmp_path / "w1", token=api.token).start()
     try:
+        assert httpx.post(f"{api.url}/api/jobs", json={"motion": "trot", "method": "srb"}).status_code == 401
         with api.client() as c:
             job = _job(c, iterations=4)
             done = wait_for(
