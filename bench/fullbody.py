@@ -6,7 +6,9 @@ environment makes every step. Then the same start states are restored and raw ph
 them for the same number of control periods, substeps and threads: `Batch.step(nstep=substeps)` holding the
 torques of the run (the baseline of the ratio), plus per-substep `Batch.step` calls and `mujoco.rollout` with the
 same thread count for the Batch-vs-rollout comparison. The ratio env / raw is the figure of merit (target >= 0.75
-at N = 256 on 2 cores). Timings are wall clock; other processes on the machine lower them all alike.
+at N = 256 on 2 cores); env / per-substep calls isolates the conversion's own cost (a closed-loop controller must
+call the physics once per substep). The measurements are interleaved and the fastest of `--repeats` is kept, since
+other processes on a shared machine slow them unevenly.
 """
 
 from __future__ import annotations
@@ -25,7 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--steps", type=int, default=50, help="control periods timed per measurement (default 50)"
     )
     parser.add_argument("--lam", type=float, default=1.0, help="homotopy lambda (default 1)")
-    parser.add_argument("--repeats", type=int, default=3, help="measurements per figure; the best is kept")
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="interleaved measurements per figure; the fastest is kept (default 5)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
         "--dt-study",
@@ -136,6 +143,7 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int) -> dict
         "raw_steps_per_s": raw,
         "ratio": env / raw,
         "raw_per_substep_call_steps_per_s": n * steps / min(sub_t),
+        "ratio_vs_per_substep_calls": env / (n * steps / min(sub_t)),
         "rollout_steps_per_s": n * steps / min(roll_t),
         "physics_steps_per_s": raw * sim.substeps,
         "nonfinite": nonfinite,
@@ -236,6 +244,7 @@ def run(args: argparse.Namespace) -> int:
                 f"N={n:4d} substeps={r['substeps']:2d} threads={args.threads}: env {r['env_steps_per_s']:9.0f} "
                 f"steps/s, raw Batch.step {r['raw_steps_per_s']:9.0f} steps/s, ratio {r['ratio']:.3f}  "
                 f"(raw per-substep calls {r['raw_per_substep_call_steps_per_s']:.0f}, "
+                f"ratio to them {r['ratio_vs_per_substep_calls']:.3f}, "
                 f"rollout {r['rollout_steps_per_s']:.0f}; physics {r['physics_steps_per_s']:.0f} mj_steps/s)"
             )
     main = rows[-1]
