@@ -377,7 +377,7 @@ export async function render(root, { experimentId }) {
                         const st = r.stats[k];
                         return h(
                           "td.num",
-                          st ? [fmtNumber(st.mean), st.n > 1 ? h("span.muted.small", ` ${fmtNumber(st.min)}–${fmtNumber(st.max)}`) : null] : "–",
+                          st ? [fmtNumber(st.mean), st.n > 1 && st.max > st.min ? h("span.muted.small", ` ${fmtNumber(st.min)}–${fmtNumber(st.max)}`) : null] : "–",
                         );
                       }),
                     ),
