@@ -191,6 +191,7 @@ class Trainer:
         self.spec = get_method(cfg.method)
         self.schedule = LambdaSchedule(cfg.schedule)
         self._signal: int | None = None
+        self._started = False
         self.start_iteration = 0
         self.lam: float | None = None
 
@@ -244,6 +245,10 @@ class Trainer:
             self.run_dir.truncate_metrics(0)
             return
         ckpt = load_checkpoint(self.run_dir.latest, map_location=self.cfg.device)
+        if int(ckpt["next_iteration"]) > self.cfg.iterations:
+            raise TrainingError(
+                f"the run already has {ckpt['next_iteration']} iterations; --iterations must be at least that"
+            )
         self.alg.load(ckpt, None, strict=True)
         self.start_iteration = int(ckpt["next_iteration"])
         if "rng" in ckpt:
@@ -358,18 +363,20 @@ class Trainer:
     # ------------------------------------------------------------------ the run
     def run(self) -> int:
         rd, cfg = self.run_dir, self.cfg
-        rd.create()
         it = 0
         with self._signals():
+            # A config the environment rejects (an unknown env.* key) fails here, before anything is written.
+            self._setup()
+            rd.create()
             try:
-                rd.write_status("running", 0, cfg.iterations, "starting")
-                self._setup()
                 if self.resume:
                     self._restore()
                 elif cfg.init_checkpoint:
                     self._init_from(cfg.init_checkpoint)
-                cfg.save(rd.config)
                 it = self.start_iteration
+                cfg.save(rd.config)
+                rd.write_status("running", it, cfg.iterations, "resumed" if self.resume else "starting")
+                self._started = True
                 code = self._loop()
                 if code:
                     return code
@@ -386,6 +393,8 @@ class Trainer:
                 rd.write_status("succeeded", it, cfg.iterations, "done")
                 return 0
             except BaseException as exc:
+                if isinstance(exc, TrainingError) and not self._started:
+                    raise  # the run could not start (bad --resume/--from): its record stays as it was
                 status = rd.read_status() or {}
                 done = int(status.get("iteration", it))
                 msg = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
