@@ -64,6 +64,13 @@ class EventLog(threading.Thread):
             self.response.close()
 
     def run(self) -> None:
+        try:
+            self._read()
+        except Exception:
+            if not self.stop.is_set():  # closing the stream from the test ends the read with an error
+                raise
+
+    def _read(self) -> None:
         with httpx.stream("GET", self.url, headers=self.headers, timeout=None) as r:
             self.response = r
             ev: dict[str, str] = {}
