@@ -307,3 +307,24 @@ def test_service_commands_refuse_bad_flags_in_one_line(argv, tmp_path):
     )
     assert out.returncode == 2, out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    ("patch", "field"),
+    [
+        ({"methods": ["mhit", "teleport"]}, "methods"),
+        ({"methods": []}, "methods"),
+        ({"methods": ["dt", "dt"]}, "methods"),
+        ({"seeds": 0}, "seeds"),
+        ({"srb_iterations": -1}, "srb_iterations"),
+        ({"overrides": {"schedule.lam_end": 2.0}}, "overrides"),
+        ({"motion": "cartwheel"}, "motion"),
+    ],
+)
+def test_invalid_experiment_is_422_and_writes_nothing(client, patch, field):
+    body = {"name": "e", "motion": "backflip", "methods": ["mhit", "dt"], "seeds": 2, **patch}
+    r = client.post("/api/experiments", json=body)
+    assert r.status_code == 422, r.text
+    assert any(field in e["loc"] for e in r.json()["detail"])
+    assert client.get("/api/experiments").json()["total"] == 0
+    assert client.get("/api/jobs").json()["total"] == 0

@@ -153,3 +153,17 @@ def test_stale_lease_token_is_refused(tmp_path):
         else:
             raise AssertionError("a requeued attempt's token must not renew the lease")
     db.dispose()
+
+
+def test_a_cancelling_job_whose_worker_vanished_ends_cancelled(tmp_path):
+    db = _db(tmp_path / "q.db")
+    (job_id,) = _submit(db, 1)
+    with db.write() as s:
+        job = queue.claim(s, "w", "local", lease_s=60)
+        queue.request_cancel(s, job)
+        assert job.state == "cancelling"
+        job.lease_expires_at = utcnow() - timedelta(seconds=1)
+    with db.write() as s:
+        (job,) = queue.reap(s)
+        assert job.state == "cancelled" and job.attempt == 1  # never requeued
+    db.dispose()
