@@ -40,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _rate(fn, seconds: float, warmup_s: float = 0.0) -> float:
+def _rate(fn, seconds: float, warmup_s: float = 0.0, settle=None) -> float:
+    """Calls per second of `fn`; `settle()` (counted in the time) waits for work `fn` left to other threads."""
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < warmup_s:
         fn()
@@ -50,6 +51,8 @@ def _rate(fn, seconds: float, warmup_s: float = 0.0) -> float:
         n += 1
         if time.perf_counter() - t0 >= seconds:
             break
+    if settle is not None:
+        settle()
     return n / (time.perf_counter() - t0)
 
 
@@ -96,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
             for _ in range(args.rounds):
                 bare_rates.append(_rate(bare, args.seconds / args.rounds))
                 app.reset()
-                update_rates.append(_rate(update, args.seconds / args.rounds))
+                # viser sends from its own thread: the round ends when the client has received everything.
+                update_rates.append(_rate(update, args.seconds / args.rounds, settle=drain.settle))
         finally:
             drain.close()
         bare_rate, update_rate = float(np.median(bare_rates)), float(np.median(update_rates))
@@ -164,6 +168,14 @@ class _DrainClient:
         self._t0 = time.perf_counter()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
+
+    def settle(self, quiet_s: float = 0.05, timeout_s: float = 10.0) -> None:
+        """Wait until no message has arrived for `quiet_s` (the server's queue is flushed)."""
+        t_end = time.perf_counter() + timeout_s
+        last = -1
+        while time.perf_counter() < t_end and last != self.bytes:
+            last = self.bytes
+            time.sleep(quiet_s)
 
     def _run(self) -> None:
         try:

@@ -9,6 +9,7 @@ be mistaken for the user scrubbing.
 from __future__ import annotations
 
 import threading
+import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -26,6 +27,7 @@ class Panel:
         self.app = app
         gui = app.server.gui
         self._syncing = False
+        self._compare_t = 0.0
         self._sweep_thread: threading.Thread | None = None
         self.title = gui.add_markdown(f"**{app.title}**")
         self.status = gui.add_markdown("")
@@ -261,6 +263,11 @@ class Panel:
             f"t **{live.t:.2f} s** · phase **{live.phase:.2f}** · λ **{lam_txt}** · step {self.app.playback.index}"
             + (f" · {ended}/{len(snaps)} lanes ended" if ended else "")
         )
+        # The comparison table is a large message: refresh it a few times a second, and always at an end.
+        now = time.perf_counter()
+        if now - self._compare_t < 0.25 and not ended:
+            return
+        self._compare_t = now
         rows = ["| lane | kind | return | success | peak CoM z |", "|---|---|---|---|---|"]
         for lane, s in zip(lanes, snaps, strict=True):
             ok = "—" if s.success is None else ("yes" if s.success else "no")
