@@ -578,6 +578,20 @@ def _check_experiment_page(service: Service, page, methods: list[str]) -> None:
             assert mean == pytest.approx([sum(v) / len(v) for v in by_it])
     _shot(page, f"experiment-page-{len(methods)}")
 
+    # A seed's run page overlays the other seed for comparison (the run ids kept in the URL).
+    first, second = summary["methods"][methods[0]]["runs"][:2]
+    page.goto(f"{service.url}/#/runs/{first['run_id']}?compare={second['run_id']}")
+    page.wait_for_function(
+        "() => (document.querySelector('.curve-group .chart')?.data || []).some((t) => t.meta === 'other')"
+    )
+    overlay = page.evaluate(
+        "() => document.querySelector('.curve-group .chart').data.map((t) => [t.name, t.meta, t.x.length])"
+    )
+    assert [o for o in overlay if o[1] == "other"] == [
+        [f"run #{second['run_id']} {methods[0]} s{second['seed']}", "other", 6]
+    ]
+    assert [o[2] for o in overlay if o[1] == "main"] == [6]
+
 
 @pytest.mark.slow
 def test_experiment_page_shows_bars_boxes_and_band(service, page, tmp_path):

@@ -76,13 +76,32 @@ async function draw(el, data, layout) {
   const Plotly = await whenPlotly();
   await Plotly.react(el, data, layout, CONFIG);
   // The longest trace's length: what tests and users mean by "points on the curve".
-  el.dataset.points = String(data.reduce((n, t) => Math.max(n, t.x ? t.x.length : 0), 0));
+  // (of this chart's own run when other runs are overlaid for comparison).
+  const own = data.filter((t) => t.meta === "main");
+  el.dataset.points = String((own.length ? own : data).reduce((n, t) => Math.max(n, t.x ? t.x.length : 0), 0));
 }
 
-/** One metric over iterations: the raw curve faint, its debiased EMA on top. */
-export function lineChart(el, { x, y, title, smoothing = 0, color = "#d62728", yTitle }) {
+const COMPARE_COLORS = ["#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#7f7f7f"];
+
+/**
+ * One metric over iterations: the raw curve faint, its debiased EMA on top; `others` ([{name, x, y}]) are
+ * other runs overlaid for comparison, smoothed alike.
+ */
+export function lineChart(el, { x, y, title, smoothing = 0, color = "#d62728", yTitle, others = [] }) {
   const smoothed = debiasedEma(y, smoothing);
   const traces = [];
+  others.forEach((o, i) => {
+    traces.push({
+      x: o.x,
+      y: debiasedEma(o.y, smoothing),
+      type: "scatter",
+      mode: o.x.length < 3 ? "lines+markers" : "lines",
+      name: o.name,
+      line: { color: COMPARE_COLORS[i % COMPARE_COLORS.length], width: 1.5, dash: "dot" },
+      hovertemplate: `${o.name}: %{y:.4g}<extra></extra>`,
+      meta: "other",
+    });
+  });
   if (smoothing > 0) {
     traces.push({
       x,
@@ -99,14 +118,22 @@ export function lineChart(el, { x, y, title, smoothing = 0, color = "#d62728", y
     y: smoothed,
     type: "scatter",
     mode: x.length < 3 ? "lines+markers" : "lines",
-    name: smoothing > 0 ? "smoothed" : title,
+    name: others.length ? "this run" : smoothing > 0 ? "smoothed" : title,
     line: { color, width: 2 },
-    hovertemplate: "%{y:.4g}<extra></extra>",
+    hovertemplate: others.length ? "this run: %{y:.4g}<extra></extra>" : "%{y:.4g}<extra></extra>",
+    meta: "main",
   });
+  if (smoothing > 0) traces[others.length].showlegend = false; // the faint raw curve
   return draw(
     el,
     traces,
-    baseLayout({ title, xaxis: { title: { text: "iteration" } }, yaxis: { title: yTitle ? { text: yTitle } : undefined } }),
+    baseLayout({
+      title,
+      showlegend: others.length > 0,
+      legend: { orientation: "h", y: 1.18, x: 0, font: { size: 10 } },
+      xaxis: { title: { text: "iteration" } },
+      yaxis: { title: yTitle ? { text: yTitle } : undefined },
+    }),
   );
 }
 

@@ -24,6 +24,10 @@ const SMOOTH_KEY = "mhit.smoothing";
 const MAX_POINTS = 500;
 const GROUP_COLORS = { Headline: "#d62728", "Reward terms": "#1f77b4" };
 
+function parseIds(text) {
+  return [...new Set(String(text).split(/[\s,;#]+/).filter((t) => /^\d+$/.test(t)).map(Number))].slice(0, 8);
+}
+
 /** Seconds left at the mean pace so far, or null before the first iteration. */
 function eta(job) {
   const elapsed = jobDuration(job);
@@ -32,7 +36,7 @@ function eta(job) {
   return (elapsed / done) * Math.max(0, job.iterations - done);
 }
 
-export async function render(root, { jobId, runId }) {
+export async function render(root, { jobId, runId, query }) {
   const page = h("section.page");
   root.append(page);
   let job = null;
@@ -93,12 +97,49 @@ export async function render(root, { jobId, runId }) {
       layoutCharts();
     },
   });
+  // Other runs overlaid on every chart (W&B-style comparison), kept in the URL: #/jobs/5?compare=3,8
+  const compared = new Map(); // run_id -> {name, iterations, series}
+  let compareIds = parseIds(query?.get("compare") || "");
+  const compareInput = h("input#compare-runs", {
+    type: "text",
+    placeholder: "compare with runs, e.g. 3, 8",
+    value: compareIds.join(", "),
+    onchange: (ev) => {
+      compareIds = parseIds(ev.target.value);
+      ev.target.value = compareIds.join(", ");
+      const q = new URLSearchParams(location.hash.split("?")[1] || "");
+      if (compareIds.length) q.set("compare", compareIds.join(","));
+      else q.delete("compare");
+      history.replaceState(null, "", `${location.hash.split("?")[0]}${q.toString() ? `?${q}` : ""}`);
+      loadCompared();
+    },
+  });
   const toolbar = h(
     "div.card.toolbar",
     h("label.slider", h("span", "Smoothing"), smoothInput, smoothValue),
     h("label.filter.grow", filterInput),
+    h("label.filter.compare", compareInput),
     h("span.muted.points-info"),
   );
+
+  async function loadCompared() {
+    const wanted = compareIds.filter((id) => id !== run?.id);
+    for (const id of [...compared.keys()]) if (!wanted.includes(id)) compared.delete(id);
+    await Promise.all(
+      wanted.map(async (id) => {
+        try {
+          const [r, m] = await Promise.all([get(`/api/runs/${id}`), get(withQuery(`/api/runs/${id}/metrics`, { max_points: MAX_POINTS }))]);
+          compared.set(id, { name: `run #${id} ${r.method} s${r.seed}`, iterations: m.iterations || [], series: m.series || {} });
+        } catch {
+          compared.delete(id);
+        }
+      }),
+    );
+    compareInput.classList.toggle("invalid", compared.size < wanted.length);
+    for (const c of charts.values()) c.dirty = true;
+    drawSoon();
+  }
+  const comparedSoon = throttle(loadCompared, 5000);
 
   page.append(
     head,
@@ -298,11 +339,15 @@ export async function render(root, { jobId, runId }) {
     for (const [k, c] of charts) {
       if (!c.dirty || !c.visible) continue;
       c.dirty = false;
+      const others = [...compared.values()]
+        .filter((o) => o.series[k])
+        .map((o) => ({ name: o.name, x: o.iterations, y: o.series[k] }));
       lineChart(c.el, {
         x: iterations,
         y: series[k] || [],
         smoothing,
         color: GROUP_COLORS[c.group] || "#ff7f0e",
+        others,
       }).catch((err) => {
         c.el.textContent = err.message;
       });
@@ -426,6 +471,7 @@ export async function render(root, { jobId, runId }) {
     if (job && j.id === job.id) setJob(j);
   });
   const offMetrics = on("metrics", (ev) => {
+    if (compared.has(ev.run_id)) comparedSoon();
     if (!run || ev.run_id !== run.id) return;
     if (appendPoint(ev.iteration, ev.metrics || {})) {
       renderStats();
@@ -450,6 +496,7 @@ export async function render(root, { jobId, runId }) {
   loadEval();
   loadLog();
   layoutCharts();
+  if (compareIds.length) loadCompared();
   await loadMetrics();
 
   return () => {
