@@ -408,6 +408,8 @@ class JobRunner:
             time.sleep(0.25)
         self._post_metrics(tail)
         self._upload_run_files()
+        if log_path.is_file():  # the trainer's output, for the run page and for post-mortems
+            self._upload(f"logs/attempt{spec['attempt']}.log", log_path)
         status = self._status()
         if rc == 0:
             self._finish("succeeded", rc, status.get("message") or "succeeded")

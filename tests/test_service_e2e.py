@@ -141,6 +141,7 @@ def test_submit_runs_to_success_with_every_iteration_stored_once(api_with_token,
                 "eval.json",
                 "checkpoints/latest.pt",
             } <= names
+            assert "logs/attempt1.log" in names
             assert (
                 run["config"]["motion"] == "trot" and run["config"]["iterations"] == 4
             )  # the trainer's config
