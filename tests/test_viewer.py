@@ -168,6 +168,37 @@ def test_save_rollout_writes_npz_and_json(app, tmp_path):
     assert info["lanes"][k]["steps"] == 6
 
 
+def test_video_of_the_rollout_or_a_clean_skip(tmp_path):
+    """A GIF where an offscreen GL backend exists (EGL here when present); otherwise VideoUnavailable, no crash."""
+    script = f"""
+import os, sys
+os.environ.setdefault("MUJOCO_GL", "egl")
+from PIL import Image
+from mhit_core.viewer.app import LaneSpec, ViewerApp, ViewerConfig
+from mhit_core.viewer.sources import StandingLane
+from mhit_core.viewer.video import VideoUnavailable, save_video
+app = ViewerApp([LaneSpec("stand", StandingLane())], port=0, config=ViewerConfig(autoplay=False))
+try:
+    for _ in range(9):
+        app.step()
+    try:
+        path = save_video(app, __import__("pathlib").Path({str(tmp_path)!r}) / "v.gif", every=1)
+    except VideoUnavailable as exc:
+        print("SKIP", exc)
+        sys.exit(0)
+    img = Image.open(path)
+    print("FRAMES", img.n_frames, img.size)
+finally:
+    app.stop()
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    if "SKIP" in out.stdout:
+        pytest.skip(out.stdout.split("SKIP", 1)[1].strip())
+    frames = [ln for ln in out.stdout.splitlines() if ln.startswith("FRAMES")]
+    assert frames and frames[0].startswith("FRAMES 10 "), out.stdout
+
+
 def test_cli_rejects_missing_run_with_one_line():
     out = subprocess.run([*MHIT, "view", "/no/such/run"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 2

@@ -285,6 +285,8 @@ class ViewerApp:
             if draw:
                 last_draw = now
             if not advanced:
+                with self.lock:
+                    self._draw()  # the end state, which the draw-rate cap may have skipped
                 if self.config.loop:
                     time.sleep(0.5)
                     self.reset()
