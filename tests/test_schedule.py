@@ -88,3 +88,75 @@ def test_cli_bad_override_is_one_line_exit_2():
     out = _mhit("schedule", "--set", "schedule.nope=3")
     assert out.returncode == 2
     assert len(out.stderr.strip().splitlines()) == 1 and "schedule.nope" in out.stderr
+
+
+# --- lambda in real training runs (full-body MHIT, tiny) -----------------------------------------------------
+
+TINY = ["--envs", "2", "--set", "rollout_s=0.06", "--threads", "1", "--no-progress", "--no-eval"]
+FAST_SCHEDULE = ["--set", "schedule.continuation_iterations=6", "--set", "schedule.segments=[[1.0,0.25]]"]
+
+
+def _train(*args):
+    import os
+
+    env = {**os.environ, "GIT_PYTHON_REFRESH": "quiet"}
+    out = subprocess.run([sys.executable, "-m", "jobs.cli", "train", *args], capture_output=True, text=True,
+                         timeout=300, env=env)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+
+
+def _lams(run):
+    return [json.loads(line)["metrics"]["lam"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def srb_checkpoint(tmp_path_factory):
+    run = tmp_path_factory.mktemp("srb")
+    _train("--motion", "backflip", "--iterations", "1", *TINY, "--out", str(run))
+    return str(run / "checkpoints" / "latest.pt")
+
+
+def test_resumed_run_has_the_same_lambda_sequence(tmp_path, srb_checkpoint):
+    common = ["--motion", "backflip", "--method", "mhit", "--from", srb_checkpoint, *TINY, *FAST_SCHEDULE]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    _train(*common, "--iterations", "8", "--out", str(whole))
+    _train(*common, "--iterations", "3", "--out", str(part))  # stops after iteration 2 with a checkpoint
+    _train("--resume", str(part), "--iterations", "8", "--threads", "1", "--no-progress", "--no-eval")
+    planned = [0.01, 0.01, 0.26, 0.51, 0.51, 0.76, 1.0, 1.0]
+    assert _lams(whole) == planned
+    assert _lams(part) == planned
+    dts = [json.loads(x)["metrics"]["dt"] for x in (part / "metrics.jsonl").read_text().splitlines()]
+    assert dts[0] < dts[-1]  # finer physics steps at small lambda
+
+
+def test_lambda_change_changes_the_model_and_keeps_ppo_state(tmp_path, srb_checkpoint):
+    from mhit_core.training.runner import Trainer
+
+    cfg = apply_overrides(
+        TrainConfig(),
+        {"motion": "backflip", "method": "mhit", "init_checkpoint": srb_checkpoint, "num_envs": 2,
+         "rollout_s": 0.06, "threads": 1, "iterations": 3,
+         "schedule": {"continuation_iterations": 4, "segments": [[1.0, 0.33]]}},
+    )  # fmt: skip
+    tr = Trainer(cfg, tmp_path, progress=False, evaluate=False)
+    tr._setup()
+    tr._init_from(srb_checkpoint)
+    tr.alg.train_mode()
+    backend = tr.env.backend
+    calf = backend.model.body("FR_calf").id
+
+    def calf_mass():
+        return float(backend.batch.expand("body_mass")[0, calf])
+
+    alg, opt = tr.alg, tr.alg.optimizer
+    n_init = int(alg.get_policy().obs_normalizer.count)  # the SRB checkpoint's normaliser statistics
+    tr.iteration(0)
+    m0, n0 = calf_mass(), int(alg.get_policy().obs_normalizer.count)
+    steps0 = max(int(s["step"]) for s in opt.state.values())
+    tr.iteration(1)  # still lambda 0.01
+    tr.iteration(2)  # lambda 0.34
+    assert tr.lam == pytest.approx(0.34)
+    assert calf_mass() == pytest.approx(m0 * 34.0, rel=1e-6)  # Eq. 2: leg mass = lambda * full leg mass
+    assert tr.alg is alg and tr.alg.optimizer is opt  # PPO, optimizer and normalisers are kept, not rebuilt
+    assert max(int(s["step"]) for s in opt.state.values()) == 3 * steps0
+    assert int(alg.get_policy().obs_normalizer.count) == n_init + 3 * (n0 - n_init)

@@ -5,6 +5,9 @@ how lambda evolves (none for the SRB, the Sec. IV-A schedule for MHIT, fixed at 
 the rsl-rl-lib `class_name` hooks of its algorithm and models. The concurrent estimator of Sec. IV-C plugs in
 here as a PPO subclass (`algorithm_class`) plus an actor model subclass (`actor_class`); imitation (IT) as a
 different reward set selected by `env_overrides`. The runner never branches on a method's name.
+
+Status: `srb`, `mhit`, `dt` and `vanilla` train (the full-body ones with privileged velocity and contact
+inputs until the estimator lands); `it` waits for its imitation reward.
 """
 
 from __future__ import annotations
@@ -42,11 +45,8 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         True,
         "schedule",
         "fine-tune the SRB policy along the lambda path, then at lambda = 1 (Sec. IV)",
-        implemented=False,
     ),
-    "dt": MethodSpec(
-        "dt", "fullbody", True, "one", "fine-tune the SRB policy directly at lambda = 1", implemented=False
-    ),
+    "dt": MethodSpec("dt", "fullbody", True, "one", "fine-tune the SRB policy directly at lambda = 1"),
     "it": MethodSpec(
         "it",
         "fullbody",
@@ -73,6 +73,6 @@ def get_method(name: str) -> MethodSpec:
     spec = METHOD_SPECS[name]
     if not spec.implemented:
         raise MethodNotImplemented(
-            f"method {name!r} is not implemented yet (needs the full-body transfer of issue 4); use --method srb"
+            f"method {name!r} is not implemented yet (its imitation reward belongs to issue 4)"
         )
     return spec

@@ -311,7 +311,8 @@ class Trainer:
         if lam != self.lam:
             apply_lambda(self.env, lam)
             self.lam = lam
-            self.dt = dt_for_lambda(lam, self.cfg.env.get("timestep"))
+            dt = getattr(getattr(self.env, "backend", None), "dt", None)  # what the backend now uses
+            self.dt = float(dt) if dt is not None else dt_for_lambda(lam, self.cfg.env.get("timestep"))
 
     def iteration(self, it: int) -> dict[str, float]:
         alg, venv = self.alg, self.venv
