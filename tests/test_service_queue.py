@@ -167,3 +167,47 @@ def test_a_cancelling_job_whose_worker_vanished_ends_cancelled(tmp_path):
         (job,) = queue.reap(s)
         assert job.state == "cancelled" and job.attempt == 1  # never requeued
     db.dispose()
+
+
+def _http_claimer(url: str, name: str, out: mp.Queue) -> None:
+    import httpx
+
+    got = []
+    with httpx.Client(base_url=url, timeout=60) as c:
+        while True:
+            r = c.post("/api/worker/claim", json={"worker_id": name})
+            if r.status_code == 204:
+                break
+            r.raise_for_status()
+            got.append(r.json()["job_id"])
+    out.put((name, got))
+
+
+def test_four_worker_processes_claim_200_jobs_over_http_exactly_once(tmp_path):
+    """The same through the API: 4 processes posting claims concurrently to a real `mhit serve`."""
+    import httpx
+
+    from tests.test_service_support import ApiProcess
+
+    api = ApiProcess(tmp_path / "data").start()
+    try:
+        with httpx.Client(base_url=api.url, timeout=60) as c:
+            ids = [
+                c.post(
+                    "/api/jobs", json={"motion": "trot", "method": "srb", "seed": i, "iterations": 2}
+                ).json()["id"]
+                for i in range(200)
+            ]
+        ctx = mp.get_context("spawn")
+        out: mp.Queue = ctx.Queue()
+        procs = [ctx.Process(target=_http_claimer, args=(api.url, f"h{i}", out)) for i in range(4)]
+        for p in procs:
+            p.start()
+        results = dict(out.get(timeout=120) for _ in procs)
+        for p in procs:
+            p.join(timeout=30)
+        claimed = [j for got in results.values() for j in got]
+        assert sorted(claimed) == sorted(ids) and len(set(claimed)) == 200
+        assert sum(1 for got in results.values() if got) >= 2  # they really competed
+    finally:
+        api.stop()
