@@ -199,10 +199,16 @@ finally:
     assert frames and frames[0].startswith("FRAMES 10 "), out.stdout
 
 
-def test_cli_rejects_missing_run_with_one_line():
-    out = subprocess.run([*MHIT, "view", "/no/such/run"], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2
-    assert len(out.stderr.strip().splitlines()) == 1 and "/no/such/run" in out.stderr
+@pytest.mark.parametrize("what", ["missing", "junk"])
+def test_cli_rejects_a_bad_run_with_one_line(tmp_path, what):
+    run = tmp_path / "run"
+    if what == "junk":  # a run directory whose checkpoint is not one
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "checkpoints" / "latest.pt").write_bytes(b"not a checkpoint")
+        (run / "config.json").write_text(json.dumps({"motion": "trot", "method": "srb"}))
+    out = subprocess.run([*MHIT, "view", str(run)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2, out.stderr[-1500:]
+    assert len(out.stderr.strip().splitlines()) == 1 and str(run) in out.stderr
 
 
 def test_cli_reads_the_real_port_back_when_busy():

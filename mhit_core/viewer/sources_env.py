@@ -287,8 +287,13 @@ def build_motion_lanes(runs: list, motion: str, scene: SceneConfig, show_srb: bo
     from mhit_core.viewer.lanes import BuiltLanes
 
     policies: list[tuple[str, Policy | None, dict, dict]] = []
+    from mhit_core.viewer.lanes import LaneError
+
     for ref in runs:
-        actor, config = load_actor(ref.checkpoint)
+        try:
+            actor, config = load_actor(ref.checkpoint)
+        except Exception as exc:  # unpickling a foreign file can raise anything; the user gets one line
+            raise LaneError(f"{ref.arg}: cannot load its policy ({type(exc).__name__}: {exc})") from exc
         policies.append((ref.title, actor, ref.meta(), dict(config.get("env") or {})))
     if not policies:
         policies.append(("zero policy", None, {"policy": "zero (action offsets)"}, {}))
