@@ -170,3 +170,18 @@ def test_nonfinite_state_is_reset_and_reported():
     assert abs(after.pos[1, 2].item() - sim.home_height) < 1e-6  # back to the standing pose
     sim.step(_cmd(3, torch.ones(3, 4, dtype=torch.bool), grf.nan_to_num(0.0), after.feet.clone()))
     assert not sim.state().nonfinite.any()
+
+
+def test_component_cone_equals_the_shared_projection():
+    """The simulator's inlined cone is `control.project_friction_cone`, for the floor and for any normal."""
+    from mhit_core.control import project_friction_cone
+
+    g = torch.Generator().manual_seed(0)
+    f = torch.randn(64, 4, 3, generator=g) * 120.0
+    n = torch.nn.functional.normalize(torch.randn(64, 4, 3, generator=g), dim=-1)
+    for scene, normal in ((SceneConfig(kind="flat"), torch.tensor([0.0, 0.0, 1.0]).expand(64, 4, 3)),
+                          (SceneConfig(kind="wall"), n)):  # fmt: skip
+        sim = SRBSim(64, SRBConfig(scene=scene, mu=0.7, f_max=150.0))
+        comp = sim._cone([f[..., i] for i in range(3)], [normal[..., i].contiguous() for i in range(3)])
+        ref = project_friction_cone(f, normal, 0.7, 150.0)
+        assert torch.allclose(torch.stack(comp, -1), ref, atol=1e-4)

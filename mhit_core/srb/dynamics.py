@@ -27,13 +27,27 @@ GRAVITY: tuple[float, float, float] = (0.0, 0.0, -9.81)
 # --- 3x3 algebra in components (batched, environment index first) ----------------------------------------
 
 
+def _rotate_many(r: torch.Tensor, v: torch.Tensor, transpose: bool) -> torch.Tensor:
+    """R v (or R^T v) for one (N, 3, 3) per environment and points (N, K, 3): transposed to component-first
+    contiguous tensors, where it is 9 fast elementwise ops, and back (3x faster than broadcasting views)."""
+    n, k = v.shape[0], v.shape[1]
+    vt = v.permute(2, 1, 0).contiguous()  # (3, K, N)
+    rt = (r.permute(1, 2, 0) if transpose else r.permute(2, 1, 0)).contiguous()  # rt[j, i] = M[i, j]
+    out = [torch.addcmul(torch.addcmul(rt[0, i] * vt[0], rt[1, i], vt[1]), rt[2, i], vt[2]) for i in range(3)]
+    return torch.stack(out, 0).permute(2, 1, 0).reshape(n, k, 3)
+
+
 def mv(r: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """R v for (..., 3, 3) and (..., 3)."""
+    """R v for (..., 3, 3) and (..., 3); R of shape (N, 1, 3, 3) against points (N, K, 3) takes a fast path."""
+    if r.dim() == 4 and r.shape[1] == 1 and v.dim() == 3 and v.shape[0] == r.shape[0]:
+        return _rotate_many(r[:, 0], v, transpose=False)
     return r[..., :, 0] * v[..., 0:1] + r[..., :, 1] * v[..., 1:2] + r[..., :, 2] * v[..., 2:3]
 
 
 def mtv(r: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """R^T v for (..., 3, 3) and (..., 3)."""
+    """R^T v for (..., 3, 3) and (..., 3); the same fast path as `mv`."""
+    if r.dim() == 4 and r.shape[1] == 1 and v.dim() == 3 and v.shape[0] == r.shape[0]:
+        return _rotate_many(r[:, 0], v, transpose=True)
     return r[..., 0, :] * v[..., 0:1] + r[..., 1, :] * v[..., 1:2] + r[..., 2, :] * v[..., 2:3]
 
 
@@ -73,6 +87,138 @@ def orthonormalize(rot: torch.Tensor) -> torch.Tensor:
     R <- R (3 I - R^T R) / 2, which squares the orthogonality error (~1e-7 after an exponential-map step)."""
     rtr = mm(rot.transpose(-1, -2), rot)
     return 1.5 * rot - 0.5 * mm(rot, rtr)
+
+
+# --- component ("structure of arrays") kernels: the hot path -------------------------------------------
+#
+# A vector is a list of 3 tensors (its x, y, z components), a matrix a 3 x 3 nested list, each entry a
+# contiguous tensor over environments (N,) or feet x environments (4, N). On a CPU, torch spends ~4 us per
+# elementwise op on 4,096 contiguous floats but 100+ us on a batched 3x3 matmul or a broadcast over strided
+# views, so the simulator's inner loop is written in these terms (srb/sim.py). Constant matrices (the inertia)
+# are nested lists of Python floats.
+
+Vec = list  # [x, y, z] tensors
+Mat = list  # [[r00, r01, r02], [r10, ...], ...] tensors
+
+
+def c_mv(r: Mat, v: Vec) -> Vec:
+    """R v."""
+    return [torch.addcmul(torch.addcmul(r[i][0] * v[0], r[i][1], v[1]), r[i][2], v[2]) for i in range(3)]
+
+
+def c_mtv(r: Mat, v: Vec) -> Vec:
+    """R^T v."""
+    return [torch.addcmul(torch.addcmul(r[0][i] * v[0], r[1][i], v[1]), r[2][i], v[2]) for i in range(3)]
+
+
+def c_const_mv(k: list[list[float]], v: Vec) -> Vec:
+    """K v for a constant 3 x 3 K of Python floats."""
+    return [torch.add(torch.add(v[0] * k[i][0], v[1], alpha=k[i][1]), v[2], alpha=k[i][2]) for i in range(3)]
+
+
+def c_cross(a: Vec, b: Vec) -> Vec:
+    return [
+        torch.addcmul(a[1] * b[2], a[2], b[1], value=-1.0),
+        torch.addcmul(a[2] * b[0], a[0], b[2], value=-1.0),
+        torch.addcmul(a[0] * b[1], a[1], b[0], value=-1.0),
+    ]
+
+
+def c_angular_velocity(r: Mat, ang_mom: Vec, inertia_inv: list[list[float]]) -> Vec:
+    """w = R I_b^-1 R^T L."""
+    return c_mv(r, c_const_mv(inertia_inv, c_mtv(r, ang_mom)))
+
+
+def c_exp_times(phi: Vec, r: Mat) -> Mat:
+    """exp([phi]x) R by Rodrigues, E = I + A [phi]x + B [phi]x^2 with A = sin t / t, B = (1 - cos t) / t^2.
+
+    A and B come from their Taylor series up to t^6 when every angle is below 0.5 rad (truncation < 1e-8,
+    below float32 resolution; a 10 ms step at 50 rad/s is 0.5 rad), from sin and cos otherwise."""
+    x, y, z = phi
+    xx, yy, zz = x * x, y * y, z * z
+    t2 = xx + yy + zz
+    if bool((t2 > 0.25).any()):
+        small = t2 < 1e-8
+        t2s = torch.where(small, torch.ones_like(t2), t2)
+        t = t2s.sqrt()
+        a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
+        b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
+    else:
+        a = 1.0 + t2 * (-1.0 / 6.0 + t2 * (1.0 / 120.0 - t2 / 5040.0))
+        b = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
+    ax, ay, az = a * x, a * y, a * z
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    e = [
+        [1.0 - b * (yy + zz), bxy - az, bxz + ay],
+        [bxy + az, 1.0 - b * (xx + zz), byz - ax],
+        [bxz - ay, byz + ax, 1.0 - b * (xx + yy)],
+    ]
+    return [
+        [
+            torch.addcmul(torch.addcmul(e[i][0] * r[0][j], e[i][1], r[1][j]), e[i][2], r[2][j])
+            for j in range(3)
+        ]
+        for i in range(3)
+    ]
+
+
+def c_orthonormalize(r: Mat) -> Mat:
+    """Gram-Schmidt on the columns (x, then y, z = x cross y): exactly orthonormal to float precision."""
+    c0 = [r[0][0], r[1][0], r[2][0]]
+    c1 = [r[0][1], r[1][1], r[2][1]]
+    inv0 = torch.rsqrt(torch.addcmul(torch.addcmul(c0[0] * c0[0], c0[1], c0[1]), c0[2], c0[2]))
+    c0 = [c * inv0 for c in c0]
+    d = torch.addcmul(torch.addcmul(c0[0] * c1[0], c0[1], c1[1]), c0[2], c1[2])
+    c1 = [torch.addcmul(c1[i], d, c0[i], value=-1.0) for i in range(3)]
+    inv1 = torch.rsqrt(torch.addcmul(torch.addcmul(c1[0] * c1[0], c1[1], c1[1]), c1[2], c1[2]))
+    c1 = [c * inv1 for c in c1]
+    c2 = c_cross(c0, c1)
+    return [[c0[i], c1[i], c2[i]] for i in range(3)]
+
+
+def c_rigid_body_step(
+    p: Vec,
+    v: Vec,
+    r: Mat,
+    ang_mom: Vec,
+    force: Vec,
+    torque: Vec,
+    mass: float,
+    inertia_inv: list[list[float]],
+    gravity: tuple[float, float, float],
+    dt: float,
+    orthonormalize: bool = True,
+) -> tuple[Vec, Vec, Mat, Vec]:
+    """Eq. 1, one step (see the module docstring): semi-implicit Euler for (v, p), L += tau dt, and
+    R <- exp([w_half dt]x) R with w_half the angular velocity at R_half = exp([w0 dt / 2]x) R."""
+    inv_m = 1.0 / mass
+    v = [torch.add(v[i], force[i], alpha=inv_m * dt) + gravity[i] * dt for i in range(3)]
+    p = [torch.add(p[i], v[i], alpha=dt) for i in range(3)]
+    ang_mom = [torch.add(ang_mom[i], torque[i], alpha=dt) for i in range(3)]
+    w0 = c_angular_velocity(r, ang_mom, inertia_inv)
+    r_half = c_exp_times([w * (0.5 * dt) for w in w0], r)
+    w_half = c_angular_velocity(r_half, ang_mom, inertia_inv)
+    r = c_exp_times([w * dt for w in w_half], r)
+    if orthonormalize:
+        r = c_orthonormalize(r)
+    return p, v, r, ang_mom
+
+
+def to_vec(x: torch.Tensor) -> Vec:
+    """(..., 3) -> components, each made contiguous."""
+    return [x[..., i].contiguous() for i in range(3)]
+
+
+def to_mat(x: torch.Tensor) -> Mat:
+    return [[x[..., i, j].contiguous() for j in range(3)] for i in range(3)]
+
+
+def from_vec(v: Vec) -> torch.Tensor:
+    return torch.stack(v, dim=-1)
+
+
+def from_mat(m: Mat) -> torch.Tensor:
+    return torch.stack([torch.stack(row, dim=-1) for row in m], dim=-2)
 
 
 # --- the body ---------------------------------------------------------------------------------------------
@@ -136,15 +282,14 @@ def rigid_body_step(
     dt: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of Eq. 1 under a total contact force (N, 3) and torque about the CoM (N, 3), world frame, held
-    constant over the step; gravity is added here. Returns the new (com_pos, com_vel, rot, ang_mom)."""
-    com_vel = com_vel + (force / mass + gravity) * dt
-    com_pos = com_pos + com_vel * dt
-    ang_mom = ang_mom + torque * dt
-    w0 = angular_velocity(rot, ang_mom, inertia_inv)
-    r_half = mm(so3_exp(w0 * (0.5 * dt)), rot)
-    w_half = angular_velocity(r_half, ang_mom, inertia_inv)
-    rot = orthonormalize(mm(so3_exp(w_half * dt), rot))
-    return com_pos, com_vel, rot, ang_mom
+    constant over the step; gravity is added here. Returns the new (com_pos, com_vel, rot, ang_mom).
+
+    The (N, 3)-shaped front of `c_rigid_body_step`, the kernel the simulator runs (one implementation)."""
+    p, v, r, lm = c_rigid_body_step(
+        to_vec(com_pos), to_vec(com_vel), to_mat(rot), to_vec(ang_mom), to_vec(force), to_vec(torque),
+        float(mass), torch.as_tensor(inertia_inv).tolist(), tuple(float(g) for g in torch.as_tensor(gravity)), dt,
+    )  # fmt: skip
+    return from_vec(p), from_vec(v), from_mat(r), from_vec(lm)
 
 
 def contact_wrench(

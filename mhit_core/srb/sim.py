@@ -29,19 +29,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from mhit_core.control import project_friction_cone
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig
 from mhit_core.srb.dynamics import (
     GRAVITY,
     RigidBodyParams,
     angular_momentum,
-    angular_velocity,
-    contact_wrench,
+    c_angular_velocity,
+    c_cross,
+    c_rigid_body_step,
     cross,
-    mtv,
     mv,
-    rigid_body_step,
 )
 from mhit_core.state import BodyInit, BodyState, LegCommand
 
@@ -53,7 +51,7 @@ class SRBConfig:
     """Choices of the SRB simulator the paper leaves open (JSON-serialisable; documented in docs/srb.md)."""
 
     control_dt: float = 0.02  # s, policy period (50 Hz)
-    substeps: int = 4  # physics steps per control period (5 ms each)
+    substeps: int = 2  # physics steps per control period (10 ms each; second-order rotation, docs/srb.md)
     mu: float | None = None  # friction coefficient of the cone; None = the scene's friction
     f_max: float = 250.0  # N, bound on the norm of one foot's GRF (about 2 x body weight)
     foot_radius: float = go1.FOOT_RADIUS  # m
@@ -171,7 +169,12 @@ def project_onto_sphere_ball(points: torch.Tensor, centres: torch.Tensor, radius
 
 
 class SRBSim:
-    """N single rigid bodies with four virtual feet each; implements `mhit_core.state.Backend`."""
+    """N single rigid bodies with four virtual feet each; implements `mhit_core.state.Backend`.
+
+    Internally the state is stored component-first ("structure of arrays": `_p` (3, N), `_rot` (3, 3, N),
+    `_feet` (3, 4, N), ...) and the control period runs on contiguous per-component tensors (see the note in
+    srb/dynamics.py); `state()` returns the architecture's environment-first tensors.
+    """
 
     def __init__(
         self,
@@ -193,19 +196,26 @@ class SRBSim:
         self.com_b = self.params.com
         self.inertia = self.params.inertia
         self.inertia_inv = torch.linalg.inv(self.inertia)
+        self._com_b = [float(c) for c in self.com_b]
+        self._iinv = self.inertia_inv.double().tolist()
         self.gravity = torch.tensor(self.cfg.gravity, dtype=dt, device=dev)
         self.mu = self.cfg.friction
-        boxes = torch.as_tensor(scene_boxes(self.cfg.scene), dtype=dt, device=dev)
-        self.box_lo, self.box_hi = boxes[:, 0].contiguous(), boxes[:, 1].contiguous()
+        boxes = scene_boxes(self.cfg.scene)
+        self.flat = boxes.shape[0] == 1
+        self._boxes = [(b[0].tolist(), b[1].tolist()) for b in boxes[1:]]  # boxes besides the floor
+        bt = torch.as_tensor(boxes, dtype=dt, device=dev)
+        self.box_lo, self.box_hi = bt[:, 0].contiguous(), bt[:, 1].contiguous()
         self.face_normals = torch.tensor(_FACE_NORMALS, dtype=dt, device=dev)
         hx, hy, hz = self.cfg.trunk_half_extents
         corners = [[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
         self.trunk_corners_b = torch.tensor(corners, dtype=dt, device=dev)  # (8, 3)
+        self._corners = [self.trunk_corners_b[:, i].reshape(8, 1).contiguous() for i in range(3)]
         self.shoulders_b = torch.as_tensor(
             go1.HIP_OFFSETS + np.stack([np.zeros(4), go1.LEG_SIDE * go1.THIGH_OFFSET, np.zeros(4)], 1),
             dtype=dt,
             device=dev,
         )  # (4, 3) thigh joints in the home pose: the centre of each leg's workspace
+        self._sh = [self.shoulders_b[:, i].reshape(4, 1).contiguous() for i in range(3)]
         # Home stance centred under the composite CoM (a 2 mm shift of go1.NOMINAL_FEET), so that four equal
         # vertical forces m g / 4 balance the body exactly (tests/test_srb_sim.py).
         shift = torch.zeros(3, dtype=dt, device=dev)
@@ -213,34 +223,55 @@ class SRBSim:
         self.nominal_feet_b = torch.as_tensor(go1.NOMINAL_FEET, dtype=dt, device=dev) + shift  # (4, 3)
         self.home_height = float(go1.HOME_HEIGHT)
 
-        z3 = torch.zeros(n, 3, dtype=dt, device=dev)
-        self.com_pos = z3.clone()
-        self.com_vel = z3.clone()
-        self.rot = torch.eye(3, dtype=dt, device=dev).repeat(n, 1, 1)
-        self.ang_mom = z3.clone()
-        self.feet = torch.zeros(n, 4, 3, dtype=dt, device=dev)
-        self.feet_b_hold = self.nominal_feet_b.expand(
-            n, 4, 3
-        ).clone()  # base-frame pose of unpinned stance feet
-        self.pinned = torch.zeros(n, 4, dtype=torch.bool, device=dev)
-        self.contact = torch.zeros(n, 4, dtype=torch.bool, device=dev)
-        self.foot_normal = torch.zeros(n, 4, 3, dtype=dt, device=dev)
-        self.grf = torch.zeros(n, 4, 3, dtype=dt, device=dev)
+        self._p = torch.zeros(3, n, dtype=dt, device=dev)  # CoM
+        self._v = torch.zeros(3, n, dtype=dt, device=dev)
+        self._rot = torch.eye(3, dtype=dt, device=dev).unsqueeze(-1).repeat(1, 1, n)
+        self._mom = torch.zeros(3, n, dtype=dt, device=dev)
+        self._feet = torch.zeros(3, 4, n, dtype=dt, device=dev)
+        self._hold = torch.zeros(3, 4, n, dtype=dt, device=dev)  # base-frame pose of unpinned stance feet
+        self._pinned = torch.zeros(4, n, dtype=torch.bool, device=dev)
+        self._contact = torch.zeros(4, n, dtype=torch.bool, device=dev)
+        self._grf = torch.zeros(3, 4, n, dtype=dt, device=dev)
         self.trunk_contact = torch.zeros(n, dtype=torch.bool, device=dev)
         self.nonfinite = torch.zeros(n, dtype=torch.bool, device=dev)
         self.nonfinite_total = 0
-        self._substeps_fn = self._substeps
+        self._state: BodyState | None = None
+        self._control_fn = self._control_period
         if self.cfg.compile:
-            self._substeps_fn = torch.compile(self._substeps, dynamic=False)
+            self._control_fn = torch.compile(self._control_period, dynamic=False)
         self.reset(torch.arange(n, device=dev), self.standing_init(n))
+
+    # -- writable views in the architecture's layout (environment first; for tests and tools) -------------
+
+    @property
+    def com_pos(self) -> torch.Tensor:
+        self._state = None  # a writable view: the cached state may go stale
+        return self._p.T
+
+    @property
+    def com_vel(self) -> torch.Tensor:
+        self._state = None  # a writable view: the cached state may go stale
+        return self._v.T
+
+    @property
+    def rot(self) -> torch.Tensor:
+        self._state = None  # a writable view: the cached state may go stale
+        return self._rot.permute(2, 0, 1)
+
+    @property
+    def feet(self) -> torch.Tensor:
+        self._state = None  # a writable view: the cached state may go stale
+        return self._feet.permute(2, 1, 0)
+
+    @property
+    def pinned(self) -> torch.Tensor:
+        self._state = None  # a writable view: the cached state may go stale
+        return self._pinned.T
 
     # -- geometry helpers ---------------------------------------------------------------------------------
 
-    def base_pos(self) -> torch.Tensor:
-        return self.com_pos - mv(self.rot, self.com_b.expand_as(self.com_pos))
-
     def surface(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Signed distance and normal of the nearest surface for points (..., 3)."""
+        """Signed distance and normal of the nearest surface for points (..., 3) (environment-first form)."""
         return surface_distance(points, self.box_lo, self.box_hi, self.face_normals)
 
     def push_out(self, points: torch.Tensor, clearance: float) -> torch.Tensor:
@@ -273,125 +304,245 @@ class SRBSim:
         pos, rot = init.pos.to(dt), init.rot.to(dt)
         lin_vel, ang_vel = init.lin_vel.to(dt), init.ang_vel.to(dt)
         com_off = mv(rot, self.com_b.expand_as(pos))
-        self.com_pos[ids] = pos + com_off
-        self.com_vel[ids] = lin_vel + cross(ang_vel, com_off)  # v_com = v_base + w x (R c)
-        self.rot[ids] = rot
-        self.ang_mom[ids] = angular_momentum(rot, ang_vel, self.inertia)
+        self._p[:, ids] = (pos + com_off).T
+        self._v[:, ids] = (lin_vel + cross(ang_vel, com_off)).T  # v_com = v_base + w x (R c)
+        self._rot[:, :, ids] = rot.permute(1, 2, 0)
+        self._mom[:, ids] = angular_momentum(rot, ang_vel, self.inertia).T
         feet = pos.unsqueeze(1) + mv(rot.unsqueeze(1), self.nominal_feet_b.expand(len(ids), 4, 3))
         feet = self.push_out(feet, self.cfg.foot_radius)
-        d, n = self.surface(feet)
-        self.feet[ids] = feet
-        self.feet_b_hold[ids] = self.nominal_feet_b.expand(len(ids), 4, 3)
+        d, _ = self.surface(feet)
+        self._feet[:, :, ids] = feet.permute(2, 1, 0)
+        self._hold[:, :, ids] = self.nominal_feet_b.T.unsqueeze(-1)
         touching = d < self.cfg.foot_radius + self.cfg.contact_margin
-        self.pinned[ids] = touching
-        self.contact[ids] = touching
-        self.foot_normal[ids] = n
-        self.grf[ids] = 0.0
+        self._pinned[:, ids] = touching.T
+        self._contact[:, ids] = touching.T
+        self._grf[:, :, ids] = 0.0
         self.trunk_contact[ids] = False
+        self._state = None
 
     def step(self, cmd: LegCommand) -> None:
         """Advance every environment by one control period under `cmd` (world-frame GRFs and swing targets)."""
-        cfg = self.cfg
-        stance = cmd.stance.to(torch.bool)
-        grf_cmd = cmd.grf.to(self.dtype)
-        target = cmd.foot_target.to(self.dtype)
-        base = self.base_pos()
-        # 1. Swing feet go to their clipped targets; they are no longer pinned.
-        shoulders = base.unsqueeze(1) + mv(self.rot.unsqueeze(1), self.shoulders_b.expand_as(target))
-        clipped = project_onto_sphere_ball(target, shoulders, cfg.workspace_radius)
-        clipped = self.push_out(clipped, cfg.foot_radius)
-        swing = ~stance
-        self.feet = torch.where(swing.unsqueeze(-1), clipped, self.feet)
-        self.pinned = self.pinned & stance
-        # Stance feet not yet pinned hold their current pose in the base frame.
-        self.feet_b_hold = mtv(self.rot.unsqueeze(1), self.feet - base.unsqueeze(1))
-        out = self._substeps_fn(
-            self.com_pos, self.com_vel, self.rot, self.ang_mom, self.feet, self.pinned, stance, grf_cmd,
-            self.feet_b_hold,
-        )  # fmt: skip
-        self.com_pos, self.com_vel, self.rot, self.ang_mom, self.feet, self.pinned = out[:6]
-        self.contact, self.foot_normal, self.grf, self.trunk_contact = out[6:]
+        stance = cmd.stance.to(torch.bool).T.contiguous()  # (4, N)
+        grf = cmd.grf.to(self.dtype).permute(2, 1, 0).contiguous()  # (3, 4, N)
+        target = cmd.foot_target.to(self.dtype).permute(2, 1, 0).contiguous()
+        out = self._control_fn(
+            self._p, self._v, self._rot, self._mom, self._feet, self._hold, self._pinned, stance, grf, target
+        )
+        self._p, self._v, self._rot, self._mom, self._feet, self._hold, self._pinned = out[:7]
+        self._contact, self._grf, self.trunk_contact = out[7:]
+        self._state = None
         self._guard_nonfinite()
 
     def state(self) -> BodyState:
-        base = self.base_pos()
-        w = angular_velocity(self.rot, self.ang_mom, self.inertia_inv)
-        lin_vel = self.com_vel - cross(w, mv(self.rot, self.com_b.expand_as(base)))  # base-origin velocity
-        return BodyState(
+        if self._state is not None:
+            return self._state
+        rot = self._rot.permute(2, 0, 1).contiguous()
+        r = [[self._rot[i, j] for j in range(3)] for i in range(3)]
+        p = list(self._p.unbind(0))
+        off = [sum(r[i][j] * self._com_b[j] for j in range(3)) for i in range(3)]
+        base = torch.stack([p[i] - off[i] for i in range(3)], dim=-1)
+        w = c_angular_velocity(r, list(self._mom.unbind(0)), self._iinv)
+        # base-origin velocity: v_base = v_com - w x (R c)
+        wxo = c_cross(w, off)
+        lin_vel = torch.stack([self._v[i] - wxo[i] for i in range(3)], dim=-1)
+        self._state = BodyState(
             pos=base,
-            rot=self.rot,
+            rot=rot,
             lin_vel=lin_vel,
-            ang_vel=w,
-            feet=self.feet,
-            contact=self.contact,
-            grf=self.grf,
+            ang_vel=torch.stack(w, dim=-1),
+            feet=self._feet.permute(2, 1, 0).contiguous(),
+            contact=self._contact.T.contiguous(),
+            grf=self._grf.permute(2, 1, 0).contiguous(),
             trunk_contact=self.trunk_contact,
             nonfinite=self.nonfinite,
         )
+        return self._state
 
-    # -- internals ----------------------------------------------------------------------------------------
+    # -- the control period (component form) --------------------------------------------------------------
 
-    def _substeps(
+    def _base(self, p: list, r: list) -> list:
+        c = self._com_b
+        return [p[i] - (r[i][0] * c[0] + r[i][1] * c[1] + r[i][2] * c[2]) for i in range(3)]
+
+    def _attached(self, base: list, r: list, local: list) -> list:
+        """World points of base-frame points `local` ((4, 1) or (4, N) components): base + R local."""
+        return [base[i] + r[i][0] * local[0] + r[i][1] * local[1] + r[i][2] * local[2] for i in range(3)]
+
+    def _surface_c(self, f: list) -> tuple[torch.Tensor, list]:
+        """Signed distance and normal of the nearest surface, component form; the floor is the plane z = 0."""
+        d = f[2]
+        if self.flat:
+            return d, [0.0, 0.0, 1.0]
+        one, zero = torch.ones_like(d), torch.zeros_like(d)
+        n = [zero, zero, one]
+        for lo, hi in self._boxes:
+            q = [f[i].clamp(lo[i], hi[i]) for i in range(3)]
+            diff = [f[i] - q[i] for i in range(3)]
+            d_out = torch.sqrt(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2])
+            outside = d_out > 0
+            inv = 1.0 / d_out.clamp_min(1e-9)
+            # inside: the face of least depth
+            depth, nb = f[0] - lo[0], [-one, zero, zero]
+            for axis, sign, cand in (
+                (1, -1.0, f[1] - lo[1]), (2, -1.0, f[2] - lo[2]),
+                (0, 1.0, hi[0] - f[0]), (1, 1.0, hi[1] - f[1]), (2, 1.0, hi[2] - f[2]),
+            ):  # fmt: skip
+                better = cand < depth
+                depth = torch.where(better, cand, depth)
+                for k in range(3):
+                    val = sign if k == axis else 0.0
+                    nb[k] = torch.where(better, val, nb[k])
+            db = torch.where(outside, d_out, -depth)
+            nb = [torch.where(outside, diff[k] * inv, nb[k]) for k in range(3)]
+            closer = db < d
+            d = torch.where(closer, db, d)
+            n = [torch.where(closer, nb[k], n[k]) for k in range(3)]
+        return d, n
+
+    def _cone(self, f: list, n: list) -> list:
+        """`control.project_friction_cone` in component form (same projection; tests compare the two)."""
+        mu, fmax = self.mu, self.cfg.f_max
+        if self.flat:
+            fn = f[2]
+            ft_vec = [f[0], f[1], torch.zeros_like(fn)]
+        else:
+            fn = f[0] * n[0] + f[1] * n[1] + f[2] * n[2]
+            ft_vec = [f[i] - fn * n[i] for i in range(3)]
+        ft = torch.sqrt(ft_vec[0] * ft_vec[0] + ft_vec[1] * ft_vec[1] + ft_vec[2] * ft_vec[2])
+        inside = ft <= mu * fn
+        polar = mu * ft <= -fn
+        a = (mu * ft + fn) * (1.0 / (1.0 + mu * mu))
+        t = mu * a / ft.clamp_min(1e-12)
+        keep = torch.where(inside, 1.0, 0.0)
+        out = []
+        for i in range(3):
+            surf = a * n[i] + t * ft_vec[i]
+            out.append(torch.where(polar, 0.0, torch.where(inside, f[i], surf)))
+        norm = torch.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
+        scale = torch.where(norm > fmax, fmax / norm.clamp_min(1e-12), 1.0)
+        del keep
+        return [o * scale for o in out]
+
+    def _touch_down(self, feet: list, pinned: torch.Tensor, stance: torch.Tensor):
+        """Contact test; a stance foot touching a surface for the first time is placed on it (never inside it)
+        and pinned. Returns (feet, pinned, contact, normal)."""
+        cfg = self.cfg
+        d, n = self._surface_c(feet)
+        contact = d < cfg.foot_radius + cfg.contact_margin
+        touch = stance & ~pinned & contact
+        push = torch.where(touch, (cfg.foot_radius - d).clamp_min(0.0), 0.0)
+        feet = [feet[i] + n[i] * push for i in range(3)]
+        return feet, pinned | touch, contact, n
+
+    def _control_period(
         self,
-        com_pos: torch.Tensor,
-        com_vel: torch.Tensor,
-        rot: torch.Tensor,
-        ang_mom: torch.Tensor,
-        feet: torch.Tensor,
+        p_t: torch.Tensor,
+        v_t: torch.Tensor,
+        rot_t: torch.Tensor,
+        mom_t: torch.Tensor,
+        feet_t: torch.Tensor,
+        hold_t: torch.Tensor,
         pinned: torch.Tensor,
         stance: torch.Tensor,
-        grf_cmd: torch.Tensor,
-        feet_b_hold: torch.Tensor,
+        grf_t: torch.Tensor,
+        target_t: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
-        """The physics steps of one control period, a pure function of tensors (so it can be compiled)."""
+        """One control period on component tensors (a pure function of tensors, so it can be compiled)."""
         cfg = self.cfg
-        r_foot, margin, radius = cfg.foot_radius, cfg.contact_margin, cfg.workspace_radius
-        h = self.sim_dt
-        com_b = self.com_b.expand_as(com_pos)
-        trunk_hit = torch.zeros_like(stance[:, 0])
-        contact = torch.zeros_like(stance)
-        normal = torch.zeros_like(feet)
-        grf = torch.zeros_like(feet)
-        for _ in range(cfg.substeps):
-            d, normal = self.surface(feet)
-            contact = d < r_foot + margin
-            touch = stance & ~pinned & contact
-            # Touch-down: place the foot on the surface it reached, then pin it there.
-            feet = torch.where(
-                touch.unsqueeze(-1), feet + normal * (r_foot - d).clamp_min(0.0).unsqueeze(-1), feet
-            )
-            pinned = pinned | touch
-            active = (stance & contact).unsqueeze(-1)
-            grf = torch.where(active, project_friction_cone(grf_cmd, normal, self.mu, cfg.f_max), 0.0)
-            force, torque = contact_wrench(com_pos, feet, grf)
-            com_pos, com_vel, rot, ang_mom = rigid_body_step(
-                com_pos, com_vel, rot, ang_mom, force, torque, self.mass, self.inertia_inv, self.gravity, h
-            )
-            base = com_pos - mv(rot, com_b)
-            rot4 = rot.unsqueeze(1)
-            # Stance feet that have not touched down move with the body.
-            held = base.unsqueeze(1) + mv(rot4, feet_b_hold)
-            feet = torch.where((stance & ~pinned).unsqueeze(-1), held, feet)
-            # Leg workspace: a pinned foot the body moved away from is released onto the workspace sphere.
-            shoulders = base.unsqueeze(1) + mv(rot4, self.shoulders_b.expand_as(feet))
-            reach = (feet - shoulders).norm(dim=-1)
-            lost = pinned & (reach > radius)
+        r_foot, radius, h = cfg.foot_radius, cfg.workspace_radius, self.sim_dt
+        p, v, mom = list(p_t.unbind(0)), list(v_t.unbind(0)), list(mom_t.unbind(0))
+        r = [list(row.unbind(0)) for row in rot_t.unbind(0)]
+        feet, hold = list(feet_t.unbind(0)), list(hold_t.unbind(0))
+        grf_cmd, target = list(grf_t.unbind(0)), list(target_t.unbind(0))
+        swing = ~stance
+        base = self._base(p, r)
+        # 1. swing feet: to the target, clipped into the workspace sphere, then out of the surfaces
+        sh = self._attached(base, r, self._sh)
+        diff = [target[i] - sh[i] for i in range(3)]
+        dist = torch.sqrt(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2])
+        scale = torch.where(dist > radius, radius / dist.clamp_min(1e-9), 1.0)
+        tgt = [sh[i] + diff[i] * scale for i in range(3)]
+        d, n = self._surface_c(tgt)
+        lift = (r_foot - d).clamp_min(0.0)
+        tgt = [tgt[i] + n[i] * lift for i in range(3)]
+        feet = [torch.where(swing, tgt[i], feet[i]) for i in range(3)]
+        pinned = pinned & stance
+        rel = [feet[i] - base[i] for i in range(3)]
+        hold = [r[0][i] * rel[0] + r[1][i] * rel[1] + r[2][i] * rel[2] for i in range(3)]  # R^T (feet - base)
+        f_flat = self._cone(grf_cmd, [0.0, 0.0, 1.0]) if self.flat else None
+        trunk = torch.zeros_like(stance[0])
+        grf = [torch.zeros_like(feet[0])] * 3
+        feet, pinned, contact, n = self._touch_down(feet, pinned, stance)
+        for k in range(cfg.substeps):
+            active = stance & contact
+            f_proj = f_flat if f_flat is not None else self._cone(grf_cmd, n)
+            grf = [torch.where(active, f_proj[i], 0.0) for i in range(3)]
+            arm = [feet[i] - p[i] for i in range(3)]
+            tq = c_cross(arm, grf)
+            force = [grf[i].sum(0) for i in range(3)]
+            torque = [tq[i].sum(0) for i in range(3)]
+            p, v, r, mom = c_rigid_body_step(
+                p, v, r, mom, force, torque, self.mass, self._iinv, cfg.gravity, h,
+                orthonormalize=k == cfg.substeps - 1,
+            )  # fmt: skip
+            base = self._base(p, r)
+            # stance feet that have not touched down move with the body
+            free = stance & ~pinned
+            held = self._attached(base, r, hold)
+            feet = [torch.where(free, held[i], feet[i]) for i in range(3)]
+            feet, pinned, contact, n = self._touch_down(feet, pinned, stance)
+            # leg workspace: a pinned foot the body moved away from is released onto the sphere
+            sh = self._attached(base, r, self._sh)
+            diff = [feet[i] - sh[i] for i in range(3)]
+            dist = torch.sqrt(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2])
+            lost = pinned & (dist > radius)
             pinned = pinned & ~lost
-            feet = torch.where(lost.unsqueeze(-1), project_onto_sphere_ball(feet, shoulders, radius), feet)
-            feet_b_hold = torch.where(lost.unsqueeze(-1), mtv(rot4, feet - base.unsqueeze(1)), feet_b_hold)
-            corners = base.unsqueeze(1) + mv(rot4, self.trunk_corners_b.expand(com_pos.shape[0], 8, 3))
-            trunk_hit = trunk_hit | inside_any(corners, self.box_lo, self.box_hi).any(-1)
-        d, normal = self.surface(feet)
-        contact = d < r_foot + margin
-        return com_pos, com_vel, rot, ang_mom, feet, pinned, contact, normal, grf, trunk_hit
+            scale = torch.where(lost, radius / dist.clamp_min(1e-9), 1.0)
+            feet = [sh[i] + diff[i] * scale for i in range(3)]
+            rel = [feet[i] - base[i] for i in range(3)]
+            new_hold = [r[0][i] * rel[0] + r[1][i] * rel[1] + r[2][i] * rel[2] for i in range(3)]
+            hold = [torch.where(lost, new_hold[i], hold[i]) for i in range(3)]
+            # trunk: any corner of its box inside a surface
+            cz = (
+                base[2] + r[2][0] * self._corners[0] + r[2][1] * self._corners[1] + r[2][2] * self._corners[2]
+            )
+            hit = cz < 0.0
+            if not self.flat:
+                cx = (
+                    base[0]
+                    + r[0][0] * self._corners[0]
+                    + r[0][1] * self._corners[1]
+                    + r[0][2] * self._corners[2]
+                )
+                cy = (
+                    base[1]
+                    + r[1][0] * self._corners[0]
+                    + r[1][1] * self._corners[1]
+                    + r[1][2] * self._corners[2]
+                )
+                for lo, hi in self._boxes:
+                    hit = hit | (
+                        (cx > lo[0])
+                        & (cx < hi[0])
+                        & (cy > lo[1])
+                        & (cy < hi[1])
+                        & (cz > lo[2])
+                        & (cz < hi[2])
+                    )
+            trunk = trunk | hit.any(0)
+        stack = torch.stack
+        return (
+            stack(p), stack(v), stack([stack(row) for row in r]), stack(mom), stack(feet), stack(hold), pinned,
+            contact, stack(grf), trunk,
+        )  # fmt: skip
 
     def _guard_nonfinite(self) -> None:
         bad = ~(
-            torch.isfinite(self.com_pos).all(-1)
-            & torch.isfinite(self.com_vel).all(-1)
-            & torch.isfinite(self.ang_mom).all(-1)
-            & torch.isfinite(self.rot).flatten(1).all(-1)
-            & torch.isfinite(self.feet).flatten(1).all(-1)
+            torch.isfinite(self._p).all(0)
+            & torch.isfinite(self._v).all(0)
+            & torch.isfinite(self._mom).all(0)
+            & torch.isfinite(self._rot).flatten(0, 1).all(0)
+            & torch.isfinite(self._feet).flatten(0, 1).all(0)
         )
         self.nonfinite = bad
         if bool(bad.any()):
@@ -399,6 +550,7 @@ class SRBSim:
             self.nonfinite_total += int(ids.numel())
             self.reset(ids, self.standing_init(int(ids.numel())))
             self.nonfinite = bad
+        self._state = None
 
 
 def make_srb_backend(
