@@ -156,6 +156,25 @@ def test_lanes_share_the_start_state_and_sweep_plots_return_and_success(app):
     np.testing.assert_allclose(plotted[2], success)
 
 
+def test_hub_reuses_one_server_and_swaps_the_scene(tmp_path):
+    from mhit_core.viewer.hub import ViewerHub
+
+    hub = ViewerHub(port=0, autoplay=False, record_dir=tmp_path)
+    try:
+        try:
+            url = hub.open(motion="backflip")
+        except ImportError as exc:
+            pytest.skip(f"motion environment unavailable: {exc}")
+        assert "/lane0/world/wall" not in _names(hub.app)
+        assert hub.open(motion="wall_jump") == url  # same server, same address
+        names = _names(hub.app)
+        assert "/lane0/world/wall" in names and "/lane0/world/platform" in names
+        assert hub.app.scene_cfg.kind == "wall_platform" and "wall_jump" in hub.app.title
+        assert len(hub.app.playback.tracks) == len(hub.app.lanes) == 2
+    finally:
+        hub.close()
+
+
 def test_save_rollout_writes_npz_and_json(app, tmp_path):
     for _ in range(5):
         app.step()

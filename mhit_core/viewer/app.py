@@ -121,16 +121,29 @@ class ViewerApp:
     def url(self) -> str:
         return f"http://{self.host}:{self.port}"
 
-    def load(self, lanes: Sequence[LaneSpec], sweep: SweepFn | None = None) -> None:
-        """Replace the lanes shown (a service reuses one viewer for different runs)."""
+    def load(
+        self,
+        lanes: Sequence[LaneSpec],
+        sweep: SweepFn | None = None,
+        scene: scenes.SceneConfig | None = None,
+        title: str | None = None,
+    ) -> None:
+        """Replace the lanes shown (a service reuses one viewer for different runs), and the scene if given."""
         with self.lock:
             for lane in self.lanes:
                 self.server.scene.remove_by_name(lane.drawing.root)
+            if scene is not None and scene != self.scene_cfg:
+                self.scene_cfg = scene
+                self._model = scenes.build_model(scene)
+            if title is not None:
+                self.title = title
+                self.panel.title.content = f"**{title}**"
             self.lanes = [
                 Lane(self.server, i, spec, self._model, self.config.style) for i, spec in enumerate(lanes)
             ]
+            speed = self.playback.speed
             self.playback = Playback([lane.track for lane in self.lanes])
-            self.playback.speed = self.config.speed
+            self.playback.speed = speed
             self.sweep_fn = sweep
             self.sweep_result = None
             self.set_layout(self.config.layout)

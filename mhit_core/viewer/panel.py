@@ -202,10 +202,7 @@ class Panel:
                 if event.client is not None:
                     event.client.add_notification("Cannot open run", str(exc), color="red")
                 return
-            app.scene_cfg = built.scene
-            app.title = built.title
-            self.title.content = f"**{built.title}**"
-            app.load(built.lanes, sweep=built.sweep)
+            app.load(built.lanes, sweep=built.sweep, scene=built.scene, title=built.title)
             app.events.append(("open_run", self.runs.value))
 
         @self.runs_refresh.on_click
