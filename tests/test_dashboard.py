@@ -152,20 +152,17 @@ def _needs_trainer(service: Service) -> None:
         pytest.skip("`mhit serve` (API + local workers) is not in the tree yet")
 
 
-def _needs_method(method: str, tmp: Path) -> None:
-    """Skip (naming the method) while `mhit train` refuses it as not implemented yet; a crash is no skip."""
-    cmd = [sys.executable, "-m", "jobs.cli", "train", "--motion", "trot", "--method", method]
-    cmd += ["--iterations", "1", "--envs", "2", "--out", str(tmp / f"probe-{method}"), "--no-progress"]
-    cmd += ["--no-eval", "--threads", "1", "--set", "rollout_s=0.04"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        _, err = proc.communicate(timeout=10)
-    except subprocess.TimeoutExpired:  # it is training: the method exists
-        proc.kill()
-        proc.communicate()
-        return
-    if proc.returncode == 2 and "not implemented" in err:
-        pytest.skip(f"mhit train --method {method}: {err.strip()}")
+def _second_method() -> str | None:
+    """A method besides srb that `mhit train` implements (mhit first: it starts from the sweep's SRB runs)."""
+    from mhit_core.training.methods import MethodNotImplemented, get_method
+
+    for name in ("mhit", "dt", "vanilla"):
+        try:
+            get_method(name)
+        except MethodNotImplemented:
+            continue
+        return name
+    return None
 
 
 # ---------------------------------------------------------------------------------------------- form
@@ -594,23 +591,22 @@ def _check_experiment_page(service: Service, page, methods: list[str]) -> None:
 
 
 @pytest.mark.slow
-def test_experiment_page_shows_bars_boxes_and_band(service, page, tmp_path):
-    """The issue's test: a 2-method x 2-seed experiment (needs a second method that trains)."""
+def test_experiment_page_shows_bars_boxes_and_band(service, page):
+    """The issue's test: a 2-method x 2-seed experiment (srb and a full-body method starting from it)."""
     _needs_trainer(service)
-    _needs_method("vanilla", tmp_path)
-    _check_experiment_page(service, page, ["srb", "vanilla"])
+    second = _second_method()
+    if second is None:
+        pytest.skip("`mhit train` implements no method besides srb yet")
+    _check_experiment_page(service, page, ["srb", second])
 
 
 @pytest.mark.slow
-def test_experiment_page_over_seeds_of_the_one_method_that_trains(service, page, tmp_path):
+def test_experiment_page_over_seeds_of_the_one_method_that_trains(service, page):
     """Until a second method trains, the same page checks over two seeds of SRB pretraining alone."""
     _needs_trainer(service)
-    try:
-        _needs_method("vanilla", tmp_path)
-    except pytest.skip.Exception:
-        _check_experiment_page(service, page, ["srb"])
-        return
-    pytest.skip("covered by the 2-method test")
+    if _second_method() is not None:
+        pytest.skip("covered by the 2-method test")
+    _check_experiment_page(service, page, ["srb"])
 
 
 def test_pages_render_without_errors(service, page):
