@@ -276,3 +276,10 @@ def test_rot_to_quat_round_trip():
     back = rot_to_quat(rot)
     np.testing.assert_allclose(quat_to_rot(back), rot, atol=1e-12)
     assert (back[:, 0] >= 0).all()
+
+
+def test_reset_accepts_a_mask():
+    sim = FullBodySim(FullBodyConfig(num_envs=3, threads=1))
+    sim.reset(torch.tensor([False, True, False]), _init(1, 0.5))
+    z = sim.state().pos[:, 2]
+    assert z.tolist() == pytest.approx([go1.HOME_HEIGHT, 0.5, go1.HOME_HEIGHT], abs=1e-6)

@@ -185,7 +185,8 @@ class FullBodySim:
 
     def reset(self, ids: torch.Tensor, init: BodyInit) -> None:
         """Put copies `ids` at the requested base pose and velocity with the legs at the home joint angles."""
-        idx = ids.detach().cpu().numpy().astype(np.int64).reshape(-1)
+        idx = ids.detach().cpu().numpy().reshape(-1)
+        idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.int64)  # a mask or indices
         if idx.size == 0:
             return
         fields = {
