@@ -294,7 +294,14 @@ class ViewerApp:
             dt = min(lane.source.control_dt for lane in self.lanes) / max(self.playback.speed, 1e-3)
             now = time.perf_counter()
             draw = now - last_draw >= 1.0 / self.config.max_draw_hz
-            advanced = self.step(draw=draw)
+            try:
+                advanced = self.step(draw=draw)
+            except Exception as exc:  # a failing policy or backend pauses the viewer; it never kills the loop
+                self.events.append(("error", f"{type(exc).__name__}: {exc}"))
+                self.play(False)
+                for client in self.server.get_clients().values():
+                    client.add_notification("Rollout stopped", f"{type(exc).__name__}: {exc}", color="red")
+                continue
             if draw:
                 last_draw = now
             if not advanced:
