@@ -283,3 +283,20 @@ def test_reset_accepts_a_mask():
     sim.reset(torch.tensor([False, True, False]), _init(1, 0.5))
     z = sim.state().pos[:, 2]
     assert z.tolist() == pytest.approx([go1.HOME_HEIGHT, 0.5, go1.HOME_HEIGHT], abs=1e-6)
+
+
+def test_bench_fullbody_json_contract():
+    """The benchmark runs and prints one JSON object with the issue's keys (its timings are never asserted)."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "jobs.cli", "bench", "fullbody", "--envs", "4", "--steps", "10", "--repeats", "1",
+         "--threads", "1", "--json"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    doc = json.loads(out.stdout)
+    assert {"env_steps_per_s", "raw_steps_per_s", "ratio"} <= set(doc)
+    assert doc["env_steps_per_s"] > 0 and doc["raw_steps_per_s"] > 0 and doc["results"][0]["nonfinite"] == 0
