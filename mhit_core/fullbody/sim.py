@@ -49,7 +49,8 @@ _FLOOR_NORMAL = np.array([0.0, 0.0, 1.0])
 class FullBodyConfig:
     """Everything that defines a full-body environment batch (JSON-serialisable; docs/physics.md).
 
-    threads: MuJoCo worker threads; 0 means all cores of this machine (os.cpu_count()).
+    threads: MuJoCo worker threads; 0 means the job's share of cores: $MHIT_TORCH_THREADS if the worker set it
+      (architecture.md), else all cores of this machine.
     adaptive_dt: use the dt(lambda) rule of `timestep`; False keeps the nominal step at every lambda.
     max_qvel: a copy whose joint or base speed exceeds this (rad/s or m/s) counts as blown up.
     use_kernel: run the substep conversion as one compiled loop (`fullbody.kernels`, numba) instead of the numpy
@@ -131,7 +132,10 @@ class FullBodySim:
         self.num_envs = n = cfg.num_envs
         self.device = torch.device(cfg.device)
         self.control_dt = cfg.timestep.control_dt
-        self.threads = cfg.threads or os.cpu_count() or 1
+        share = os.environ.get("MHIT_TORCH_THREADS", "")
+        self.threads = (
+            cfg.threads or (int(share) if share.isdigit() and int(share) > 0 else 0) or os.cpu_count() or 1
+        )
         self.model = build_model(cfg.scene)
         self._full = homotopy.full_params(self.model)
         self.batch = mjbatch.Batch(self.model, n, nthread=self.threads, persistent=True)
