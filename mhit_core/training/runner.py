@@ -341,6 +341,8 @@ class Trainer:
         if st.successes:
             m["success_rate"] = sum(st.successes) / len(st.successes)
         m["episodes"] = float(len(st.returns))
+        for key, total in sorted(st.episode_sums.items()):
+            m[f"episode/{key}"] = total / max(len(st.returns), 1)
         for name, total in sorted(st.term_sums.items()):
             m[f"reward/{name}"] = total / max(st.steps, 1)
         m["nonfinite_resets"] = float(st.nonfinite)

@@ -19,6 +19,15 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 _TERM_KEYS = ("reward_terms", "rewards", "terms", "reward")
+# Per-episode motion metrics of MotionEnv's tracker worth a training curve (Sec. V-B; gait tracking errors).
+EPISODE_METRICS = (
+    "total_rotation",
+    "rotation_rate",
+    "cross_axis_error",
+    "orientation_error",
+    "velocity_error",
+    "yaw_rate_error",
+)
 
 
 @dataclass
@@ -30,8 +39,9 @@ class IterationStats:
     successes: list[float] = field(default_factory=list)
     term_sums: dict[str, Any] = field(default_factory=dict)  # name -> sum over steps of the mean over envs
     steps: int = 0
-    nonfinite: int = 0
-    timeouts: int = 0
+    nonfinite: Any = 0  # summed as tensors (no sync per step), ints after pop_stats
+    timeouts: Any = 0
+    episode_sums: dict[str, float] = field(default_factory=dict)  # motion metrics of the episodes that ended
     env_s: float = 0.0  # wall time inside MotionEnv.step (the rest of a rollout is the policy and storage)
 
 
@@ -79,6 +89,7 @@ class MotionVecEnv(VecEnv):
         self.recent_returns: deque[float] = deque(maxlen=100)
         self.recent_success: deque[float] = deque(maxlen=100)
         self.last_info: dict = {}
+        self.episode_metrics = self._defined_episode_metrics()
         self._obs = self._first_observations()
 
     # ------------------------------------------------------------------ VecEnv interface
@@ -137,6 +148,7 @@ class MotionVecEnv(VecEnv):
     def pop_stats(self) -> IterationStats:
         out, self.stats = self.stats, IterationStats()
         out.term_sums = {k: float(v) for k, v in out.term_sums.items()}
+        out.nonfinite, out.timeouts = int(out.nonfinite), int(out.timeouts)
         return out
 
     def _count(self, reward: torch.Tensor, done: torch.Tensor, time_outs: torch.Tensor, info: dict) -> None:
@@ -150,8 +162,8 @@ class MotionVecEnv(VecEnv):
             s.term_sums[name] = s.term_sums.get(name, 0.0) + value.detach().float().mean()
         nonfinite = info.get("nonfinite")
         if isinstance(nonfinite, torch.Tensor):
-            s.nonfinite += int(nonfinite.sum())
-        s.timeouts += int(time_outs.sum())
+            s.nonfinite += nonfinite.sum()
+        s.timeouts += time_outs.sum()
         if bool(done.any()):
             ids = done.nonzero(as_tuple=False).flatten()
             rets = self._ret[ids].tolist()
@@ -163,6 +175,9 @@ class MotionVecEnv(VecEnv):
                 succ = success.reshape(-1)[ids].float().tolist()
                 s.successes += succ
                 self.recent_success.extend(succ)
+            for key, value in (info.get("episode_metrics") or {}).items():
+                if key in self.episode_metrics:
+                    s.episode_sums[key] = s.episode_sums.get(key, 0.0) + float(value.reshape(-1)[ids].sum())
             self._ret[ids] = 0.0
             self._elen[ids] = 0.0
             if self._own_len:
@@ -173,6 +188,17 @@ class MotionVecEnv(VecEnv):
         return log
 
     # ------------------------------------------------------------------ helpers
+    def _defined_episode_metrics(self) -> tuple[str, ...]:
+        """Drop metrics the motion does not define (no rotation axis; no velocity commands)."""
+        keys = list(EPISODE_METRICS)
+        axis = getattr(self.env, "axis", None)
+        if isinstance(axis, torch.Tensor) and float(axis.norm()) == 0.0:
+            keys = [k for k in keys if k not in ("total_rotation", "rotation_rate", "cross_axis_error")]
+        motion = getattr(self.env, "motion", None)
+        if motion is not None and not getattr(motion, "has_commands", False):
+            keys = [k for k in keys if k not in ("velocity_error", "yaw_rate_error")]
+        return tuple(keys)
+
     def _wrap(self, obs: Any) -> TensorDict:
         groups = _as_obs_dict(obs)
         if "critic" not in groups:
