@@ -72,10 +72,10 @@ def test_scene_holds_every_geom_srb_box_feet_and_com_line(app):
         assert f"{root}/fullbody/{g.body_name}/{g.name}" in names
     for body in go1.BODIES:
         assert f"{root}/fullbody/{body}/inertia" in names
+    assert "/world/floor" in names
     for lane in app.lanes:
         assert f"{lane.drawing.root}/com_line" in names
         assert f"{lane.drawing.root}/grf" in names
-        assert f"{lane.drawing.root}/world/floor" in names
     srb = [lane for lane in app.lanes if lane.source.kind == "srb"]
     if not srb:
         pytest.skip("SRB backend not available in this tree")
@@ -165,10 +165,10 @@ def test_hub_reuses_one_server_and_swaps_the_scene(tmp_path):
             url = hub.open(motion="backflip")
         except ImportError as exc:
             pytest.skip(f"motion environment unavailable: {exc}")
-        assert "/lane0/world/wall" not in _names(hub.app)
+        assert "/world/floor" in _names(hub.app) and "/world/wall" not in _names(hub.app)
         assert hub.open(motion="wall_jump") == url  # same server, same address
         names = _names(hub.app)
-        assert "/lane0/world/wall" in names and "/lane0/world/platform" in names
+        assert "/world/wall" in names and "/world/platform" in names
         assert hub.app.scene_cfg.kind == "wall_platform" and "wall_jump" in hub.app.title
         assert len(hub.app.playback.tracks) == len(hub.app.lanes) == 2
     finally:

@@ -26,7 +26,7 @@ from mhit_core import homotopy
 from mhit_core.robot import scenes
 from mhit_core.viewer.panel import Panel
 from mhit_core.viewer.playback import Playback, Snapshot, Track
-from mhit_core.viewer.scene import LaneDrawing, SceneStyle
+from mhit_core.viewer.scene import LaneDrawing, SceneStyle, WorldDrawing
 from mhit_core.viewer.sources import LaneSource
 
 # (lams, on_progress(fraction)) -> (mean return per lambda, success rate per lambda)
@@ -109,6 +109,7 @@ class ViewerApp:
         self.server.scene.add_light_ambient("/ambient", intensity=1.2)
         cam = self.server.initial_camera
         cam.position, cam.look_at = (0.6, -2.2, 0.9), (0.3, 0.0, 0.25)
+        self.world = WorldDrawing(self.server, self._model, "")
         self.panel = Panel(self)
         self.load(lanes, sweep=sweep)
         self._thread = threading.Thread(target=self._loop, name="mhit-viewer", daemon=True)
@@ -135,6 +136,8 @@ class ViewerApp:
             if scene is not None and scene != self.scene_cfg:
                 self.scene_cfg = scene
                 self._model = scenes.build_model(scene)
+                self.server.scene.remove_by_name("/world")
+                self.world = WorldDrawing(self.server, self._model, "")
             if title is not None:
                 self.title = title
                 self.panel.title.content = f"**{title}**"

@@ -1,11 +1,12 @@
 """What the viewer draws: the world, the full-body Go1, the SRB, feet, GRF arrows and CoM trails (paper Fig. 5).
 
 Each robot lives in a *lane*: a root frame `/lane<i>` offset sideways (side by side) or at the origin (overlaid,
-the SRB then drawn as a translucent ghost). Under it everything is in that robot's own world coordinates, so a
-lane can hold its own copy of the motion's scene (floor, wall, platform) and its own trail.
+the SRB then drawn as a translucent ghost). Under it everything is in that robot's own world coordinates. The
+motion's scene (floor, wall, platform) is drawn once at the origin: its walls and platform span `wall_width`
+along y, so every lane stands in front of the same wall (one copy per lane would z-fight where they overlap).
 
 Node names, which tests and users can rely on:
-  /lane<i>/world/<geom>                 static scene geoms of the model (floor, wall, platform)
+  /world/<geom>                         static scene geoms of the model (floor, wall, platform), drawn once
   /lane<i>/fullbody/<body>/<geom>       one mesh per MJCF geom, under a frame posed from MuJoCo's kinematics
   /lane<i>/fullbody/<body>/inertia      the body's inertia ellipsoid (size follows its mass, see meshes.py)
   /lane<i>/srb/base/box                 the SRB box with the composite inertia's proportions
@@ -317,7 +318,6 @@ class LaneDrawing:
         self.root = f"/lane{index}"
         self.color = LANE_COLORS[index % len(LANE_COLORS)]
         self.frame = server.scene.add_frame(self.root, show_axes=False)
-        self.world = WorldDrawing(server, model, self.root)
         self.fullbody: FullBodyDrawing | None = None
         self.srb: SrbDrawing | None = None
         if kind == "fullbody":
@@ -334,9 +334,6 @@ class LaneDrawing:
     def place(self, offset_y: float, ghost: bool) -> None:
         self.frame.position = (0.0, float(offset_y), 0.0)
         self._label_lift = 0.45 + (0.12 * self.index if ghost else 0.0)  # overlaid lanes: stack the labels
-        # The scene is drawn once per visible position: overlaid lanes share lane 0's world.
-        for h in self.world.handles.values():
-            h.visible = (not ghost) or self.index == 0
         body = self.srb or self.fullbody
         if body is not None:
             body.set_opacity(self.style.ghost_opacity if ghost and self.kind == "srb" else None)
