@@ -17,6 +17,7 @@ written into the batch's per-simulation model fields and `set_const` follows, wi
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -43,6 +44,18 @@ from mhit_core.state import BodyInit, BodyState, LegCommand
 from mhit_core.timestep import TimestepConfig, substeps
 
 _FLOOR_NORMAL = np.array([0.0, 0.0, 1.0])
+log = logging.getLogger("mhit.fullbody")
+
+
+def _mujoco_warning(msg: str) -> None:
+    # MuJoCo's own "Nan, Inf or huge value" warnings: the guard counts and resets those copies, so they go to the
+    # log (not stderr and MUJOCO_LOG.TXT once per event, which floods a training run's output).
+    log.debug("mujoco: %s", msg.strip())
+
+
+def _route_mujoco_warnings() -> None:
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_mujoco_warning)
 
 
 @dataclass
@@ -136,6 +149,7 @@ class FullBodySim:
         self.threads = (
             cfg.threads or (int(share) if share.isdigit() and int(share) > 0 else 0) or os.cpu_count() or 1
         )
+        _route_mujoco_warnings()
         self.model = build_model(cfg.scene)
         self._full = homotopy.full_params(self.model)
         self.batch = mjbatch.Batch(self.model, n, nthread=self.threads, persistent=True)
