@@ -24,6 +24,8 @@ const SMOOTH_KEY = "mhit.smoothing";
 const MAX_POINTS = 500;
 const GROUP_COLORS = { Headline: "#d62728", "Reward terms": "#1f77b4" };
 
+const isSchedule = (key) => /^(lam|lambda|dt|sim_dt)$|(^|\/)(lam|lambda|learning_rate|lr|dt)$/i.test(key);
+
 function parseIds(text) {
   return [...new Set(String(text).split(/[\s,;#]+/).filter((t) => /^\d+$/.test(t)).map(Number))].slice(0, 8);
 }
@@ -345,7 +347,8 @@ export async function render(root, { jobId, runId, query }) {
       lineChart(c.el, {
         x: iterations,
         y: series[k] || [],
-        smoothing,
+        // Schedules (λ, dt, learning rate) are set, not measured: smoothing would only blur their steps.
+        smoothing: isSchedule(k) ? 0 : smoothing,
         color: GROUP_COLORS[c.group] || "#ff7f0e",
         others,
       }).catch((err) => {
