@@ -52,7 +52,7 @@ class ActionConverter:
         """Returns (grf (N, 4, 3) world, zero in swing; residual (N, 4, 3) world, zero in stance)."""
         a = actions.reshape(-1, 4, 3).clamp(-self.cfg.clip, self.cfg.clip).to(self.grf_offset.dtype)
         rot4 = rot.unsqueeze(1)
-        st = stance.unsqueeze(-1)
-        grf = torch.where(st, mv(rot4, self.grf_offset + self.grf_scale * a), 0.0)
-        res = torch.where(st, 0.0, mv(rot4, self.residual_scale * a))
+        st = stance.unsqueeze(-1).to(a.dtype)  # 0/1 masks: cheaper than torch.where on a CPU
+        grf = mv(rot4, self.grf_offset + self.grf_scale * a) * st
+        res = mv(rot4, self.residual_scale * a) * (1.0 - st)
         return grf, res

@@ -204,11 +204,11 @@ class MotionEnv:
         s0 = self.backend.state()
         rot0 = s0.rot.float()
         # 2. lift-off bookkeeping
-        lift = (self.prev_stance & ~stance).unsqueeze(-1)
+        lift = (self.prev_stance & ~stance).unsqueeze(-1).float()
         feet0 = s0.feet.float()
-        self.liftoff_world = torch.where(lift, feet0, self.liftoff_world)
+        self.liftoff_world = torch.addcmul(self.liftoff_world, lift, feet0 - self.liftoff_world)
         feet_b = mtv(rot0.unsqueeze(1), feet0 - s0.pos.float().unsqueeze(1))
-        self.liftoff_base = torch.where(lift, feet_b, self.liftoff_base)
+        self.liftoff_base = torch.addcmul(self.liftoff_base, lift, feet_b - self.liftoff_base)
         # 3. actions -> GRF / residual
         grf, residual = self.converter(actions, rot0, stance)
         # 4. nominal swing + residual
@@ -247,7 +247,7 @@ class MotionEnv:
             pos=inp.pos, rot=inp.rot, lin_vel=inp.lin_vel, ang_vel=inp.ang_vel, feet=s1.feet, contact=s1.contact,
             grf=s1.grf, trunk_contact=s1.trunk_contact, nonfinite=nonfinite,
         )  # fmt: skip
-        success = self.motion.success(final, self.tracker) & time_outs
+        success = self.motion.success(final, self.tracker) & time_outs if bool(time_outs.any()) else time_outs
         n_bad = int(nonfinite.sum())
         self.nonfinite_total += n_bad
         info: dict[str, Any] = {

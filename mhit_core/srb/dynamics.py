@@ -137,7 +137,7 @@ def c_exp_times(phi: Vec, r: Mat) -> Mat:
     x, y, z = phi
     xx, yy, zz = x * x, y * y, z * z
     t2 = xx + yy + zz
-    if bool((t2 > 0.25).any()):
+    if bool(t2.max() > 0.25):
         small = t2 < 1e-8
         t2s = torch.where(small, torch.ones_like(t2), t2)
         t = t2s.sqrt()

@@ -165,6 +165,13 @@ def project_onto_sphere_ball(points: torch.Tensor, centres: torch.Tensor, radius
     return centres + d * scale
 
 
+def _positive(x: torch.Tensor, ge: bool = False) -> torch.Tensor:
+    """1.0 where x > 0 (x >= 0 with `ge`), else 0.0, as a float mask (sign is exact and cheaper than a bool mask)."""
+    if ge:
+        return 1.0 - torch.sign(-x).clamp_min(0.0)
+    return torch.sign(x).clamp_min(0.0)
+
+
 # --- the backend -------------------------------------------------------------------------------------------
 
 
@@ -400,39 +407,46 @@ class SRBSim:
         return d, n
 
     def _cone(self, f: list, n: list) -> list:
-        """`control.project_friction_cone` in component form (same projection; tests compare the two)."""
+        """`control.project_friction_cone` in component form with float masks (same projection; tests compare
+        the two). Masks are products of 0/1 floats: on a CPU `torch.where` costs ~20 elementwise ops."""
         mu, fmax = self.mu, self.cfg.f_max
         if self.flat:
             fn = f[2]
-            ft_vec = [f[0], f[1], torch.zeros_like(fn)]
+            ft_vec = [f[0], f[1], None]
         else:
             fn = f[0] * n[0] + f[1] * n[1] + f[2] * n[2]
             ft_vec = [f[i] - fn * n[i] for i in range(3)]
-        ft = torch.sqrt(ft_vec[0] * ft_vec[0] + ft_vec[1] * ft_vec[1] + ft_vec[2] * ft_vec[2])
-        inside = ft <= mu * fn
-        polar = mu * ft <= -fn
+        sq = ft_vec[0] * ft_vec[0] + ft_vec[1] * ft_vec[1]
+        if ft_vec[2] is not None:
+            sq = torch.addcmul(sq, ft_vec[2], ft_vec[2])
+        ft = torch.sqrt(sq + 1e-20)  # (sqrt of exact zeros takes a slow path on some CPUs)
+        inside = _positive(mu * fn - ft, ge=True)  # ft <= mu fn
+        polar = _positive(-fn - mu * ft, ge=True)  # mu ft <= -fn
         a = (mu * ft + fn) * (1.0 / (1.0 + mu * mu))
         t = mu * a / ft.clamp_min(1e-12)
-        keep = torch.where(inside, 1.0, 0.0)
+        keep = 1.0 - polar
         out = []
         for i in range(3):
-            surf = a * n[i] + t * ft_vec[i]
-            out.append(torch.where(polar, 0.0, torch.where(inside, f[i], surf)))
+            surf = t * ft_vec[i] if ft_vec[i] is not None else None
+            if self.flat:
+                surf = a if i == 2 else surf
+            else:
+                surf = torch.addcmul(surf, a, n[i]) if not isinstance(n[i], float) else surf + a * n[i]
+            out.append(keep * torch.addcmul(surf, inside, f[i] - surf))
         norm = torch.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
-        scale = torch.where(norm > fmax, fmax / norm.clamp_min(1e-12), 1.0)
-        del keep
+        scale = fmax / norm.clamp_min(fmax)  # 1 inside the bound, fmax / |f| outside
         return [o * scale for o in out]
 
     def _touch_down(self, feet: list, pinned: torch.Tensor, stance: torch.Tensor):
         """Contact test; a stance foot touching a surface for the first time is placed on it (never inside it)
-        and pinned. Returns (feet, pinned, contact, normal)."""
+        and pinned. Masks are 0/1 floats. Returns (feet, pinned, contact, normal)."""
         cfg = self.cfg
         d, n = self._surface_c(feet)
-        contact = d < cfg.foot_radius + cfg.contact_margin
-        touch = stance & ~pinned & contact
-        push = torch.where(touch, (cfg.foot_radius - d).clamp_min(0.0), 0.0)
+        contact = _positive(cfg.foot_radius + cfg.contact_margin - d)  # d < r + margin
+        touch = stance * (1.0 - pinned) * contact
+        push = touch * (cfg.foot_radius - d).clamp_min(0.0)
         feet = [feet[i] + n[i] * push for i in range(3)]
-        return feet, pinned | touch, contact, n
+        return feet, pinned + touch, contact, n
 
     def _control_period(
         self,
@@ -442,8 +456,8 @@ class SRBSim:
         mom_t: torch.Tensor,
         feet_t: torch.Tensor,
         hold_t: torch.Tensor,
-        pinned: torch.Tensor,
-        stance: torch.Tensor,
+        pinned_b: torch.Tensor,
+        stance_b: torch.Tensor,
         grf_t: torch.Tensor,
         target_t: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
@@ -454,74 +468,65 @@ class SRBSim:
         r = [list(row.unbind(0)) for row in rot_t.unbind(0)]
         feet, hold = list(feet_t.unbind(0)), list(hold_t.unbind(0))
         grf_cmd, target = list(grf_t.unbind(0)), list(target_t.unbind(0))
-        swing = ~stance
+        stance = stance_b.to(feet[0].dtype)  # 0/1 float masks from here on
+        swing = 1.0 - stance
+        pinned = pinned_b.to(feet[0].dtype) * stance
         base = self._base(p, r)
         # 1. swing feet: to the target, clipped into the workspace sphere, then out of the surfaces
         sh = self._attached(base, r, self._sh)
         diff = [target[i] - sh[i] for i in range(3)]
-        dist = torch.sqrt(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2])
-        scale = torch.where(dist > radius, radius / dist.clamp_min(1e-9), 1.0)
+        d2 = torch.addcmul(torch.addcmul(diff[0] * diff[0], diff[1], diff[1]), diff[2], diff[2])
+        scale = radius / torch.sqrt(d2.clamp_min(radius * radius))  # 1 inside the sphere
         tgt = [sh[i] + diff[i] * scale for i in range(3)]
         d, n = self._surface_c(tgt)
         lift = (r_foot - d).clamp_min(0.0)
         tgt = [tgt[i] + n[i] * lift for i in range(3)]
-        feet = [torch.where(swing, tgt[i], feet[i]) for i in range(3)]
-        pinned = pinned & stance
+        feet = [torch.addcmul(feet[i], swing, tgt[i] - feet[i]) for i in range(3)]
         rel = [feet[i] - base[i] for i in range(3)]
         hold = [r[0][i] * rel[0] + r[1][i] * rel[1] + r[2][i] * rel[2] for i in range(3)]  # R^T (feet - base)
         f_flat = self._cone(grf_cmd, [0.0, 0.0, 1.0]) if self.flat else None
-        trunk = torch.zeros_like(stance[0])
+        trunk_min = None
         grf = [torch.zeros_like(feet[0])] * 3
         feet, pinned, contact, n = self._touch_down(feet, pinned, stance)
         for k in range(cfg.substeps):
-            active = stance & contact
+            active = stance * contact
             f_proj = f_flat if f_flat is not None else self._cone(grf_cmd, n)
-            grf = [torch.where(active, f_proj[i], 0.0) for i in range(3)]
+            grf = [f_proj[i] * active for i in range(3)]
             arm = [feet[i] - p[i] for i in range(3)]
             tq = c_cross(arm, grf)
-            force = [grf[i].sum(0) for i in range(3)]
-            torque = [tq[i].sum(0) for i in range(3)]
+            force = [g[0] + g[1] + g[2] + g[3] for g in grf]
+            torque = [t[0] + t[1] + t[2] + t[3] for t in tq]
             p, v, r, mom = c_rigid_body_step(
                 p, v, r, mom, force, torque, self.mass, self._iinv, cfg.gravity, h,
                 orthonormalize=k == cfg.substeps - 1,
             )  # fmt: skip
             base = self._base(p, r)
             # stance feet that have not touched down move with the body
-            free = stance & ~pinned
+            free = stance * (1.0 - pinned)
             held = self._attached(base, r, hold)
-            feet = [torch.where(free, held[i], feet[i]) for i in range(3)]
-            feet, pinned, contact, n = self._touch_down(feet, pinned, stance)
+            feet = [torch.addcmul(feet[i], free, held[i] - feet[i]) for i in range(3)]
             # leg workspace: a pinned foot the body moved away from is released onto the sphere
             sh = self._attached(base, r, self._sh)
             diff = [feet[i] - sh[i] for i in range(3)]
-            dist = torch.sqrt(diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2])
-            lost = pinned & (dist > radius)
-            pinned = pinned & ~lost
-            scale = torch.where(lost, radius / dist.clamp_min(1e-9), 1.0)
-            feet = [sh[i] + diff[i] * scale for i in range(3)]
+            d2 = torch.addcmul(torch.addcmul(diff[0] * diff[0], diff[1], diff[1]), diff[2], diff[2])
+            lost = pinned * _positive(d2 - radius * radius)
+            pinned = pinned - lost
+            scale = radius / torch.sqrt(d2.clamp_min(radius * radius))
+            feet = [torch.addcmul(feet[i], lost, sh[i] + diff[i] * scale - feet[i]) for i in range(3)]
             rel = [feet[i] - base[i] for i in range(3)]
             new_hold = [r[0][i] * rel[0] + r[1][i] * rel[1] + r[2][i] * rel[2] for i in range(3)]
-            hold = [torch.where(lost, new_hold[i], hold[i]) for i in range(3)]
-            # trunk: any corner of its box inside a surface
-            cz = (
-                base[2] + r[2][0] * self._corners[0] + r[2][1] * self._corners[1] + r[2][2] * self._corners[2]
-            )
-            hit = cz < 0.0
+            hold = [torch.addcmul(hold[i], lost, new_hold[i] - hold[i]) for i in range(3)]
+            feet, pinned, contact, n = self._touch_down(feet, pinned, stance)
+            # trunk: any corner of its box inside a surface (the floor: below z = 0)
+            c = self._corners
+            cz = base[2] + r[2][0] * c[0] + r[2][1] * c[1] + r[2][2] * c[2]
+            low = cz.amin(0)
+            trunk_min = low if trunk_min is None else torch.minimum(trunk_min, low)
             if not self.flat:
-                cx = (
-                    base[0]
-                    + r[0][0] * self._corners[0]
-                    + r[0][1] * self._corners[1]
-                    + r[0][2] * self._corners[2]
-                )
-                cy = (
-                    base[1]
-                    + r[1][0] * self._corners[0]
-                    + r[1][1] * self._corners[1]
-                    + r[1][2] * self._corners[2]
-                )
+                cx = base[0] + r[0][0] * c[0] + r[0][1] * c[1] + r[0][2] * c[2]
+                cy = base[1] + r[1][0] * c[0] + r[1][1] * c[1] + r[1][2] * c[2]
                 for lo, hi in self._boxes:
-                    hit = hit | (
+                    inside = (
                         (cx > lo[0])
                         & (cx < hi[0])
                         & (cy > lo[1])
@@ -529,14 +534,21 @@ class SRBSim:
                         & (cz > lo[2])
                         & (cz < hi[2])
                     )
-            trunk = trunk | hit.any(0)
+                    hit = inside.any(0)
+                    trunk_min = torch.where(hit, torch.full_like(trunk_min, -1.0), trunk_min)
+        trunk = trunk_min < 0.0
         stack = torch.stack
         return (
-            stack(p), stack(v), stack([stack(row) for row in r]), stack(mom), stack(feet), stack(hold), pinned,
-            contact, stack(grf), trunk,
+            stack(p), stack(v), stack([stack(row) for row in r]), stack(mom), stack(feet), stack(hold),
+            pinned > 0.5, contact > 0.5, stack(grf), trunk,
         )  # fmt: skip
 
     def _guard_nonfinite(self) -> None:
+        total = self._p.sum() + self._v.sum() + self._mom.sum() + self._rot.sum() + self._feet.sum()
+        if bool(torch.isfinite(total)):  # NaN and inf propagate through the sum: the common case is one check
+            self.nonfinite = torch.zeros_like(self.trunk_contact)
+            self._state = None
+            return
         bad = ~(
             torch.isfinite(self._p).all(0)
             & torch.isfinite(self._v).all(0)
