@@ -179,7 +179,7 @@ export async function render(root, { jobId, runId, query }) {
           job
             ? h(
                 "a.btn.btn-ghost",
-                { href: `#/new?${new URLSearchParams({ motion: job.motion, method: job.method, seed: job.seed, iterations: job.iterations, num_envs: job.num_envs, ...(job.from_run_id ? { from_run_id: job.from_run_id } : {}) })}`, title: "Submit a copy of this job" },
+                { href: `#/new?${new URLSearchParams({ motion: job.motion, method: job.method, seed: job.seed, iterations: job.iterations, num_envs: job.num_envs, ...(job.from_run_id ? { from_run_id: job.from_run_id } : {}), ...(job.overrides && Object.keys(job.overrides).length ? { overrides: JSON.stringify(job.overrides) } : {}), priority: job.priority ?? 0 })}`, title: "Submit a copy of this job" },
                 "Re-run",
               )
             : null,

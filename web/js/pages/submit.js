@@ -60,6 +60,18 @@ function field(name, label, input, help) {
   );
 }
 
+/** A prefilled `overrides` query value (JSON) as the textarea's key = value lines. */
+function overridesText(json) {
+  if (!json) return "";
+  try {
+    return Object.entries(JSON.parse(json))
+      .map(([k, v]) => `${k} = ${typeof v === "string" ? v : JSON.stringify(v)}`)
+      .join("\n");
+  } catch {
+    return "";
+  }
+}
+
 const num = (attrs = {}) => h("input", { type: "number", step: "1", inputmode: "numeric", ...attrs });
 
 export async function render(root, { query }) {
@@ -123,7 +135,7 @@ export async function render(root, { query }) {
     field(
       "overrides",
       "Config overrides",
-      h("textarea", { rows: 3, placeholder: "ppo.learning_rate = 3e-4\nschedule.lam_start = 0.01", spellcheck: false }),
+      h("textarea", { rows: 3, placeholder: "ppo.learning_rate = 3e-4\nschedule.lam_start = 0.01", spellcheck: false, value: overridesText(pre("overrides", "")) }),
       "one key = value per line, or a JSON object; unknown keys are refused by the API",
     ),
     h("div.field-error.form-error", { dataset: { errorFor: "" }, role: "alert" }),
@@ -142,7 +154,6 @@ export async function render(root, { query }) {
       ),
     ),
   );
-  methodBoxes.name = "methods";
   const sweepForm = h(
     "form.card.form#sweep-form",
     { novalidate: true },
