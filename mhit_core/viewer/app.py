@@ -218,9 +218,9 @@ class ViewerApp:
         """A wrench on every full-body trunk (xfrc_applied) for `duration` seconds, starting at the next step."""
         n = 0
         with self.lock:
-            # Pushing into the past makes no sense: continue live from the step shown.
-            for lane in self.lanes:
-                lane.track.truncate(self.playback.index + 1)
+            # The simulations are at the newest recorded step: a push acts from there, so a scrubbed-back
+            # view jumps to the live edge first.
+            self.playback.seek(self.playback.length - 1)
             for lane in self.fullbody_lanes():
                 steps = max(1, round(duration / lane.source.control_dt))
                 lane.source.push(np.asarray(force, float), np.asarray(torque, float), steps)
