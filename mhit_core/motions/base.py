@@ -355,6 +355,7 @@ class MotionTracker:
             "rotation_rate": self.mean("rot_rate"),
             "cross_axis_error": self.mean("cross_axis"),
             "orientation_error": self.mean("ori_err"),
+            "orientation_steps": self.ori_steps.clone(),  # steps with an orientation target (0: error undefined)
             "velocity_error": self.mean("vel_err"),
             "yaw_rate_error": self.mean("yaw_err"),
             "episode_return": self.sums["return"].clone(),
