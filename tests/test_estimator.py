@@ -1,0 +1,194 @@
+"""The concurrent estimator (paper Sec. IV-C): history groups, privileged switch, export, and that it learns."""
+
+import contextlib
+import io
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mhit_core.env import make_env
+from mhit_core.observations import POLICY_SLICES
+from mhit_core.training.estimator import (
+    EstimatorActor,
+    EstimatorConfig,
+    EstimatorPPO,
+    ProprioHistory,
+    estimator_train_cfg,
+    wrap_env,
+)
+from mhit_core.training.vecenv import MotionVecEnv
+
+ACTOR = {
+    "class_name": "MLPModel",
+    "hidden_dims": [64, 64],
+    "activation": "elu",
+    "obs_normalization": True,
+    "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": 1.0, "std_type": "scalar"},
+}
+
+
+def _train_cfg(steps: int, est: dict) -> dict:
+    base = {
+        "num_steps_per_env": steps,
+        "save_interval": 1000,
+        "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
+        "actor": dict(ACTOR),
+        "critic": {
+            "class_name": "MLPModel",
+            "hidden_dims": [64, 64],
+            "activation": "elu",
+            "obs_normalization": True,
+        },
+        "algorithm": {
+            "class_name": "PPO",
+            "num_learning_epochs": 4,
+            "num_mini_batches": 4,
+            "learning_rate": 1e-3,
+        },
+    }
+    return estimator_train_cfg(base, est)
+
+
+def _runner(num_envs: int, steps: int, est: dict, motion: str = "trot"):
+    from rsl_rl.runners import OnPolicyRunner
+
+    env = wrap_env(make_env(motion, backend="fullbody", num_envs=num_envs, threads=1, seed=0), est)
+    venv = MotionVecEnv(env)
+    with contextlib.redirect_stdout(io.StringIO()):
+        runner = OnPolicyRunner(venv, _train_cfg(steps, est), log_dir=None, device="cpu")
+    return env, venv, runner
+
+
+def _iteration(venv, alg, steps: int) -> dict[str, float]:
+    obs = venv.get_observations()
+    with torch.inference_mode():
+        for _ in range(steps):
+            obs, rew, done, extras = venv.step(alg.act(obs))
+            alg.process_env_step(obs, rew, done, extras)
+        alg.compute_returns(obs)
+    losses = alg.update()
+    return {**losses, **alg.extra_metrics()}
+
+
+def test_ring_buffer_order_and_reset():
+    h = ProprioHistory(num_envs=3, length=4, dim=2)
+    h.reset(torch.zeros(3, 2))
+    for t in range(1, 7):
+        done = torch.tensor([False, t == 5, False])
+        h.push(torch.full((3, 2), float(t)) + torch.arange(3.0).unsqueeze(1) * 100, done)
+    w = h.window().reshape(3, 4, 2)[..., 0]
+    assert w[0].tolist() == [6.0, 5.0, 4.0, 3.0]  # newest first
+    assert w[2].tolist() == [206.0, 205.0, 204.0, 203.0]
+    assert w[1].tolist() == [106.0, 105.0, 105.0, 105.0]  # refilled with its first proprio at the reset (t=5)
+
+
+def test_estimator_learns_on_fullbody_rollouts():
+    """The loss on each new rollout (held-out: measured before training on it) falls >= 3x in 10 iterations."""
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    steps = 50
+    env, venv, runner = _runner(16, steps, {"history": 5})
+    alg = runner.alg
+    assert isinstance(alg, EstimatorPPO) and isinstance(alg.get_policy(), EstimatorActor)
+    alg.train_mode()
+    hist = [_iteration(venv, alg, steps) for _ in range(10)]
+    first, last = hist[0]["estimator/loss"], min(h["estimator/loss"] for h in hist[-3:])
+    rmse = [h["estimator/vel_rmse"] for h in hist]
+    print(f"estimator loss {first:.3f} -> {last:.3f}; vel RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m/s; "
+          f"contact acc {hist[-1]['estimator/contact_accuracy']:.3f}")  # fmt: skip
+    assert all(np.isfinite(h["estimator/loss"]) and np.isfinite(h["value"]) for h in hist)
+    assert first / last >= 3.0, (first, last)
+    assert rmse[-1] < rmse[0] and rmse[-1] > 0.0
+    assert hist[-1]["estimator/contact_accuracy"] > 0.8
+    # the policy's estimated inputs: contacts are 0/1, velocity is the estimate (not the truth)
+    obs = venv.get_observations()
+    pin = alg.get_policy().policy_input(obs)
+    c = pin[:, POLICY_SLICES["contact"]]
+    assert torch.all((c == 0) | (c == 1))
+    assert not torch.equal(pin[:, POLICY_SLICES["lin_vel_b"]], obs["policy"][:, POLICY_SLICES["lin_vel_b"]])
+    # checkpoint round trip keeps the estimator and its optimizer
+    state = alg.save()
+    assert "estimator_optimizer_state_dict" in state
+    assert any(k.startswith("estimator.") for k in state["actor_state_dict"])
+    alg.load(state, None, strict=True)
+
+
+def _small_actor(privileged: bool, history: int = 3, n: int = 6) -> tuple[EstimatorActor, TensorDict]:
+    torch.manual_seed(1)
+    cfg = EstimatorConfig(history=history, privileged=privileged)
+    obs = TensorDict(
+        {
+            "policy": torch.randn(n, 30),
+            "critic": torch.randn(n, 49),
+            "estimator": torch.randn(n, 36 * history),
+        },
+        batch_size=[n],
+    )
+    kw = {k: v for k, v in ACTOR.items() if k != "class_name"}
+    actor = EstimatorActor(obs, {"actor": ["policy", "estimator"]}, "actor", 12, estimator=cfg, **kw)
+    actor.update_normalization(obs)  # non-trivial normaliser statistics
+    return actor, obs
+
+
+def test_privileged_switch_passes_true_values_bit_for_bit():
+    actor, obs = _small_actor(privileged=True)
+    assert torch.equal(actor.policy_input(obs), obs["policy"])
+    ref = actor.mlp(actor.obs_normalizer(obs["policy"]))
+    assert torch.equal(actor(obs), ref)
+    # and without the switch the velocity and contact slices are the estimator's
+    est, _ = _small_actor(privileged=False)
+    pin = est.policy_input(obs)
+    v, p = est.estimate(obs)
+    assert torch.equal(pin[:, POLICY_SLICES["lin_vel_b"]], v)
+    assert torch.equal(pin[:, POLICY_SLICES["contact"]], (p > 0.5).float())
+    keep = [i for i in range(30) if i not in range(3, 6) and i not in range(21, 25)]
+    assert torch.equal(pin[:, keep], obs["policy"][:, keep])
+
+
+@pytest.mark.parametrize("privileged", [False, True])
+def test_export_matches_tensordict_call(privileged, tmp_path):
+    actor, obs = _small_actor(privileged=privileged)
+    actor.eval()
+    ref = actor(obs).detach()
+    flat = torch.cat([obs["policy"], obs["estimator"]], dim=-1)
+    jit = torch.jit.script(actor.as_jit())
+    assert torch.allclose(jit(flat), ref, atol=1e-6)
+    est = torch.jit.script(actor.estimator_module())
+    v, p = actor.estimate(obs)
+    assert torch.allclose(est(flat), torch.cat([v, p], -1).detach(), atol=1e-6)
+    import onnxruntime as ort
+
+    m = actor.as_onnx(verbose=False)
+    path = tmp_path / "actor.onnx"
+    torch.onnx.export(m, m.get_dummy_inputs(), str(path), input_names=m.input_names, output_names=m.output_names,
+                      dynamic_axes={"obs": {0: "batch"}}, dynamo=False)  # fmt: skip
+    sess = ort.InferenceSession(str(path))
+    out = sess.run(None, {"obs": flat.numpy()})[0]
+    assert np.allclose(out, ref.numpy(), atol=1e-5)
+
+
+def test_loads_a_plain_srb_actor_and_rejects_a_misfit():
+    actor, obs = _small_actor(privileged=False)
+    kw = {k: v for k, v in ACTOR.items() if k != "class_name"}
+    from rsl_rl.models import MLPModel
+
+    plain = MLPModel(obs, {"actor": ["policy"]}, "actor", 12, **kw)
+    est_before = {k: v.clone() for k, v in actor.estimator.state_dict().items()}
+    actor.load_state_dict(plain.state_dict())
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(actor.mlp.state_dict().values(), plain.mlp.state_dict().values(), strict=True)
+    )
+    assert all(torch.equal(v, actor.estimator.state_dict()[k]) for k, v in est_before.items())
+    bad = {k: v for k, v in plain.state_dict().items() if not k.startswith("mlp.0")}
+    with pytest.raises(RuntimeError):
+        actor.load_state_dict(bad)
+
+
+def test_needs_proprio_and_history_group():
+    with pytest.raises(ValueError, match="proprio"):
+        wrap_env(make_env("trot", backend="srb", num_envs=2))
+    with pytest.raises(ValueError, match="history"):
+        EstimatorConfig(history=0)
