@@ -1,0 +1,129 @@
+"""Comparison metrics (mhit_core.evaluation.comparison) on hand-built return sequences with known answers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mhit_core.evaluation import comparison as cmp
+from mhit_core.evaluation.comparison import ComparisonConfig, RunSeries
+
+
+def test_final_window_and_mean():
+    cfg = ComparisonConfig(final_window_fraction=0.05, final_window_min=10)
+    assert cmp.final_window(5, cfg) == 5  # shorter than the minimum: all of it
+    assert cmp.final_window(100, cfg) == 10
+    assert cmp.final_window(1000, cfg) == 50
+    vals = list(range(100))  # last 10 are 90..99 -> mean 94.5
+    assert cmp.final_mean(vals, cfg) == pytest.approx(94.5)
+    assert cmp.final_mean([], cfg) is None
+    assert cmp.final_mean([1.0, float("nan"), 3.0], cfg) == pytest.approx(2.0)
+
+
+def test_converged_iteration_positive_ramp():
+    # ramp 0..49 then flat at 50 for 50 iterations: final = 50, threshold 49.5 -> first value >= 49.5 is 50 at it 50
+    vals = [float(i) for i in range(50)] + [50.0] * 50
+    its = list(range(100))
+    cfg = ComparisonConfig(final_window_min=10)
+    assert cmp.final_mean(vals, cfg) == 50.0
+    assert cmp.converged_iteration(its, vals, cfg) == 50
+    # iterations need not start at 0 or be contiguous: the answer is the stored iteration, not the index
+    assert cmp.converged_iteration([i * 2 + 7 for i in its], vals, cfg) == 107
+
+
+def test_converged_iteration_negative_and_zero_returns():
+    cfg = ComparisonConfig(final_window_min=5)
+    # negative final -10: threshold -10.1; -10.05 at index 3 qualifies, -10.2 does not
+    vals = [-40.0, -20.0, -10.2, -10.05, -10.0, -10.0, -10.0, -10.0, -10.0]
+    assert cmp.converged_iteration(range(len(vals)), vals, cfg) == 3
+    # zero final: threshold 0
+    vals = [-3.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert cmp.converged_iteration(range(len(vals)), vals, cfg) == 2
+    assert cmp.converged_iteration([], [], cfg) is None
+
+
+def test_converged_smoothing_and_stays_mode():
+    # a spike at iteration 2 reaches the final mean by noise; the run converges for real at iteration 10
+    vals = [0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] + [10.0] * 20
+    its = range(len(vals))
+    raw = ComparisonConfig(final_window_min=10)
+    assert cmp.converged_iteration(its, vals, raw) == 2  # the paper's literal "first reaches"
+    stays = ComparisonConfig(final_window_min=10, converged_mode="stays")
+    assert cmp.converged_iteration(its, vals, stays) == 10
+    # a 3-iteration trailing mean damps the spike (10/3 < 9.9) and reaches 9.9 once 3 values are 10: it 12
+    sm = ComparisonConfig(final_window_min=10, smoothing=3)
+    assert cmp.converged_iteration(its, vals, sm) == 12
+    np.testing.assert_allclose(cmp.smooth([3.0, 6.0, 9.0, 0.0], 2), [3.0, 4.5, 7.5, 4.5])
+
+
+def test_normalized_returns_and_max_min():
+    finals = {"mhit": [100.0, 80.0], "dt": [40.0, 60.0], "it": [None, 90.0]}
+    norm, best = cmp.normalized_returns(finals)
+    assert best == 90.0  # method means: 90, 50, 90 (the run without a return is skipped)
+    assert norm["mhit"] == pytest.approx([100 / 90, 80 / 90])
+    assert norm["dt"] == pytest.approx([40 / 90, 60 / 90])
+    assert norm["it"][0] is None and norm["it"][1] == pytest.approx(1.0)
+    s = cmp.stats(norm["dt"])
+    assert s["max_min"] == pytest.approx(20 / 90) and s["mean"] == pytest.approx(50 / 90) and s["n"] == 2
+    # a non-positive best mean makes the ratio meaningless: None, not a sign-flipped number
+    norm, best = cmp.normalized_returns({"a": [-1.0, -3.0], "b": [-5.0]})
+    assert best == -2.0 and norm == {"a": [None, None], "b": [None]}
+
+
+def test_learning_curve_band_on_common_grid():
+    a = ([0, 1, 2, 3], [0.0, 1.0, 2.0, 3.0])
+    b = ([0, 2, 4], [2.0, 4.0, 6.0])  # interpolated at 1 and 3: 3.0, 5.0
+    c = cmp.learning_curve([a, b])
+    assert c["iterations"] == [0, 1, 2, 3, 4]
+    assert c["count"] == [2, 2, 2, 2, 1]  # a does not reach iteration 4: never extrapolated
+    np.testing.assert_allclose(c["mean"], [1.0, 2.0, 3.0, 4.0, 6.0])
+    np.testing.assert_allclose(c["min"], [0.0, 1.0, 2.0, 3.0, 6.0])
+    np.testing.assert_allclose(c["max"], [2.0, 3.0, 4.0, 5.0, 6.0])
+    d = cmp.learning_curve([(range(100), np.arange(100.0))], max_points=10)
+    assert len(d["iterations"]) == 10 and d["iterations"][0] == 0 and d["iterations"][-1] == 99
+
+
+def test_compare_picks_best_seed_and_normalizes_over_compared_methods():
+    runs = [
+        RunSeries("srb", 0, range(20), [1000.0] * 20),  # pretraining: not compared
+        RunSeries("mhit", 0, range(20), [10.0] * 20, eval={"success_rate": 0.9, "total_rotation": 6.2}),
+        RunSeries("mhit", 1, range(20), [12.0] * 20, eval={"success_rate": 0.9, "total_rotation": 6.0}),
+        RunSeries("dt", 0, range(20), [5.0] * 20, eval={"success_rate": 0.95, "total_rotation": 5.0}),
+    ]
+    out = cmp.compare(runs, methods=["mhit", "dt"], cfg=ComparisonConfig(final_window_min=10))
+    assert set(out["methods"]) == {"mhit", "dt"}
+    assert out["best_method_mean_final_return"] == 11.0
+    m = out["methods"]["mhit"]
+    assert [r["normalized_return"] for r in m["runs"]] == pytest.approx([10 / 11, 12 / 11])
+    assert m["normalized_return"]["max_min"] == pytest.approx(2 / 11)
+    assert m["best_seed"] == 1  # same success rate, higher final return
+    assert m["best_seed_metrics"]["total_rotation"] == 6.0
+    assert out["methods"]["dt"]["best_seed"] == 0
+    assert m["converged_iteration"]["mean"] == 0.0
+
+
+def test_load_run_reads_metrics_jsonl(tmp_path):
+    run = tmp_path / "mhit" / "seed_3"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(
+        json.dumps(
+            {"method": "mhit", "seed": 3, "motion": "trot", "schedule": {"continuation_iterations": 7}}
+        )
+    )
+    lines = [
+        {"iteration": i, "time": 0, "metrics": ({"return": float(i)} if i != 2 else {})} for i in range(5)
+    ]
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + '\n{"iteration": 5, "met')
+    r = cmp.load_run(run)
+    assert (r.method, r.seed, r.motion, r.continuation_iterations) == ("mhit", 3, "trot", 7)
+    assert list(r.iterations) == [0, 1, 3, 4] and list(r.returns) == [0.0, 1.0, 3.0, 4.0]
+
+
+def test_comparison_imports_without_torch():
+    code = "import sys, mhit_core.evaluation.comparison; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
