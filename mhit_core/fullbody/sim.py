@@ -38,6 +38,7 @@ from mhit_core.control import (
     quat_to_rot,
 )
 from mhit_core.fullbody import kernels
+from mhit_core.fullbody import sim2real as s2r
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig, build_model, environment_geom_names
 from mhit_core.state import BodyInit, BodyState, LegCommand
@@ -68,6 +69,8 @@ class FullBodyConfig:
     max_qvel: a copy whose joint or base speed exceeds this (rad/s or m/s) counts as blown up.
     use_kernel: run the substep conversion as one compiled loop (`fullbody.kernels`, numba) instead of the numpy
       reference of `control`; identical results, about 10x less time per substep at N = 256.
+    sim2real: the Sec. V-C options (rotor inertia, latency, torque-speed limits, domain randomisation, sensor noise),
+      all off by default (`fullbody.sim2real`, docs/sim2real.md).
     """
 
     num_envs: int = 64
@@ -81,8 +84,11 @@ class FullBodyConfig:
     max_qvel: float = 1.0e3
     use_kernel: bool = True
     device: str = "cpu"
+    sim2real: s2r.Sim2RealConfig = field(default_factory=s2r.Sim2RealConfig)
 
     def __post_init__(self) -> None:
+        if isinstance(self.sim2real, dict):
+            self.sim2real = s2r.Sim2RealConfig.from_dict(self.sim2real)
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
         homotopy.check_lam(self.lam)
@@ -100,6 +106,7 @@ class FullBodyConfig:
             "timestep": TimestepConfig,
             "control": ControlConfig,
             "homotopy": homotopy.HomotopyConfig,
+            "sim2real": s2r.Sim2RealConfig,
         }
         for key, typ in nested.items():
             if isinstance(d.get(key), dict):
@@ -174,8 +181,90 @@ class FullBodySim:
         self.substeps = cfg.timestep.nominal_substeps
         self.dt = cfg.timestep.nominal_dt
         self._init = self._default_init(np.arange(n))
+        self._setup_sim2real()
         self.set_lambda(cfg.lam)
         self._reset_np(np.arange(n), self._init)
+
+    # ------------------------------------------------------------------------------------- sim-to-real set-up
+    def _setup_sim2real(self) -> None:
+        """State of the Sec. V-C options and of the external wrench; nothing here changes a default run."""
+        c, n = self.cfg.sim2real, self.num_envs
+        self._trunk_id = self.model.body(go1.TRUNK_BODY).id
+        self._xfrc = self.batch.bind("xfrc_applied")
+        self._wrench = np.zeros((n, 6))
+        self._wrench_on = False
+        if c.rotor.enabled:  # reflected rotor inertia replaces the MJCF armature; Eq. 2 then writes it
+            self._full.armature[:] = c.rotor.armature()
+        self._sensor_k, self._cmd_k = c.latency.steps(self.control_dt)
+        self._ts_on = c.torque_speed.enabled
+        self._qd_max = np.tile(np.asarray(c.torque_speed.velocity_limits, float), 4)
+        self._rand = s2r.Randomizer(c.randomize, n)
+        r = c.randomize
+        self._dr_on = c.any_randomization
+        self._dr_trunk = r.trunk_mass.enabled or r.trunk_inertia.enabled
+        self._strength_on = r.motor_strength.enabled
+        self._post_on = self._ts_on or self._strength_on  # torques pass through the drive model
+        self._world_geoms = np.array(
+            [self.model.geom(g).id for g in environment_geom_names(self.cfg.scene)], dtype=np.int64
+        )
+        self._lam_params: homotopy.HomotopyParams | None = None
+        if self._dr_on:
+            self._rand.draw(np.arange(n))
+            if r.friction.enabled:
+                self._apply_friction(np.arange(n))
+        self._noise_on = c.noise.enabled
+        self._noise_rng = np.random.default_rng(c.noise.seed)
+        self._sense_on = self._sensor_k > 0 or self._noise_on
+        self._sense_rings: dict[str, s2r.RingBuffer] = {}
+        if self._sense_on:
+            like = self._state_np()
+            self._sense_rings = {k: s2r.RingBuffer(self._sensor_k, v) for k, v in like.items()}
+        self._cmd_rings: list[s2r.RingBuffer] = []
+        self._cmd_fresh = np.ones(n, dtype=bool)
+        if self._cmd_k > 0:
+            self._cmd_rings = [
+                s2r.RingBuffer(self._cmd_k, np.ones((n, 4), dtype=bool)),
+                s2r.RingBuffer(self._cmd_k, np.zeros((n, 4, 3))),
+                s2r.RingBuffer(self._cmd_k, np.zeros((n, 4, 3))),
+            ]
+
+    def _apply_friction(self, idx: np.ndarray) -> None:
+        gf = self.batch.expand("geom_friction")
+        gf[np.ix_(idx, self._world_geoms, [0])] = self._rand.friction[idx, None, None]
+
+    def _apply_trunk(self, idx: np.ndarray) -> None:
+        """The trunk's mass and inertia at this lambda times each copy's factors; set_const keeps the states."""
+        if self._lam_params is None:
+            return
+        p = self._lam_params.bodies[go1.TRUNK_BODY]
+        t = self._trunk_id
+        mass = self.batch.expand("body_mass")
+        inertia = self.batch.expand("body_inertia")
+        sm, si = self._rand.trunk_mass[idx], self._rand.trunk_inertia[idx]
+        mass[idx, t] = p.mass * sm
+        inertia[idx, t] = p.inertia[None, :] * (sm * si)[:, None]  # the mass factor scales the inertia too
+        names = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
+        saved = {k: self.batch.bind(k)[idx].copy() for k in names}
+        self.batch.set_const(idx)
+        for k, v in saved.items():
+            self.batch.bind(k)[idx] = v
+
+    def set_external_wrench(
+        self, force: np.ndarray | torch.Tensor, torque: np.ndarray | torch.Tensor | None = None
+    ) -> None:
+        """A world-frame force (N, 3) and torque (N, 3) on every copy's trunk (at its CoM, MuJoCo's
+        `xfrc_applied`), held until changed, kept through resets (the disturbance grid of Sec. V-B)."""
+
+        def arr(x: Any) -> np.ndarray:
+            if x is None:
+                return np.zeros((self.num_envs, 3))
+            a = x.detach().cpu().double().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, float)
+            return np.broadcast_to(a, (self.num_envs, 3))
+
+        self._wrench[:, :3] = arr(force)
+        self._wrench[:, 3:] = arr(torque)
+        self._wrench_on = bool(np.any(self._wrench))
+        self._xfrc[:, self._trunk_id, :] = self._wrench
 
     # ----------------------------------------------------------------------------------------------- lambda
     def set_lambda(self, lam: float) -> None:
@@ -187,6 +276,9 @@ class FullBodySim:
         )
         self.batch.expand("opt.timestep")[:] = self.control_dt / n_sub
         homotopy.apply_to_batch(self.batch, self.model, params)
+        self._lam_params = params
+        if self._dr_trunk:
+            self._apply_trunk(np.arange(self.num_envs))
         self.batch.forward(stage=self._stage_vel)
         self.lam, self.substeps, self.dt = lam, n_sub, self.control_dt / n_sub
 
@@ -212,22 +304,41 @@ class FullBodySim:
         }
         for k, v in fields.items():
             self._init[k][idx] = v
+        if self._dr_on:  # a new episode: new friction, trunk inertia, motor strength, initial joints
+            r = self.cfg.sim2real.randomize
+            self._rand.draw(idx)
+            if r.friction.enabled:
+                self._apply_friction(idx)
+            if self._dr_trunk:
+                self._apply_trunk(idx)
         self._reset_np(idx, fields)
 
     def _reset_np(self, idx: np.ndarray, init: dict[str, np.ndarray]) -> None:
         """Reset copies `idx` to `init` (arrays aligned with idx): home joints, base pose and velocity."""
         self.batch.reset(idx, keyframe=self._home_key, stage=int(mujoco.mjtStage.mjSTAGE_NONE))
         rot = init["rot"]
-        self._qpos[idx, 0:3] = init["pos"]
+        if self.cfg.sim2real.randomize.init_joints.enabled:
+            joints = go1.HOME_JOINTS + self._rand.joint_offset[idx]
+            self._qpos[idx, 0:3] = s2r.lift_to_clear_floor(init["pos"], rot, joints)
+            self._qpos[idx, 7:] = joints
+        else:
+            self._qpos[idx, 0:3] = init["pos"]
+            self._qpos[idx, 7:] = go1.HOME_JOINTS
         self._qpos[idx, 3:7] = rot_to_quat(rot)
-        self._qpos[idx, 7:] = go1.HOME_JOINTS
         self._qvel[idx, 0:3] = init["lin_vel"]
         self._qvel[idx, 3:6] = np.einsum("nji,nj->ni", rot, init["ang_vel"])  # free joint: body-frame omega
         self._qvel[idx, 6:] = 0.0
         self._ctrl[idx] = 0.0
         self._tau[idx] = 0.0
         self._grf_applied[idx] = 0.0
+        if self._wrench_on:  # mj_resetData clears xfrc_applied
+            self._xfrc[idx, self._trunk_id, :] = self._wrench[idx]
         self.batch.forward(idx, stage=self._stage_vel)
+        self._cmd_fresh[idx] = True
+        if self._sense_on and self._sense_rings:  # the delayed observation starts at the reset state
+            now = self._sensed_now()
+            for k, ring in self._sense_rings.items():
+                ring.fill(idx, now[k][idx])
 
     # ------------------------------------------------------------------------------------------------- step
     def _contacts(self) -> tuple[np.ndarray, np.ndarray]:
@@ -249,6 +360,8 @@ class FullBodySim:
         stance = cmd.stance.detach().cpu().numpy().astype(bool)
         grf_cmd = np.nan_to_num(cmd.grf.detach().cpu().double().numpy(), nan=0.0, posinf=0.0, neginf=0.0)
         target = cmd.foot_target.detach().cpu().double().numpy()
+        if self._cmd_k > 0:
+            stance, grf_cmd, target = self._delay_command(stance, grf_cmd, target)
         bad_target = ~np.isfinite(target).all(-1)  # a non-finite swing target falls back to holding the foot
         t_start = self._time.copy()
         _, normal = self._contacts()
@@ -258,6 +371,33 @@ class FullBodySim:
         with np.errstate(invalid="ignore", over="ignore"):  # a corrupted copy is caught by the guard below
             self._substeps(stance, grf_cmd, grf, normal, np.nan_to_num(target), stance | bad_target, hold_b)
         self._guard(t_start)
+        self._record_sensed()
+
+    def _delay_command(
+        self, stance: np.ndarray, grf: np.ndarray, target: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Command latency: this period executes the command given `command_steps` periods ago (a copy reset
+        since then replays its first new command instead of one from its previous episode)."""
+        cur = (stance, grf, target)
+        if self._cmd_fresh.any():
+            ids = np.flatnonzero(self._cmd_fresh)
+            for ring, x in zip(self._cmd_rings, cur, strict=True):
+                ring.fill(ids, x[ids])
+            self._cmd_fresh[:] = False
+        out = [ring.push(x).copy() for ring, x in zip(self._cmd_rings, cur, strict=True)]
+        return out[0], out[1], out[2]
+
+    def _drive(self, tau: np.ndarray) -> np.ndarray:
+        """What the motors deliver for commanded torques (N, 12): the torque-speed envelope, then the strength."""
+        if not self._post_on:
+            return tau
+        out = tau
+        if self._ts_on:
+            lo, hi = s2r.torque_speed_bounds(self._qvel[:, 6:], go1.TORQUE_LIMITS, self._qd_max)
+            out = np.clip(out, lo, hi)
+        if self._strength_on:
+            out = out * self._rand.motor_strength
+        return out
 
     def _substeps(
         self,
@@ -304,7 +444,7 @@ class FullBodySim:
             if c.stance_no_contact == "zero":
                 tau[stance & ~found] = 0.0
             tau = np.nan_to_num(clip_torques(tau), nan=0.0, copy=False).reshape(n, 12)
-            self._ctrl[:] = tau
+            self._ctrl[:] = self._drive(tau)
             self.batch.step(stage=self._stage_vel)
         self._tau[:] = tau
         self._grf_applied[:] = np.where(in_contact[..., None], grf, 0.0)
@@ -341,7 +481,7 @@ class FullBodySim:
                 grf[moved] = self._project(grf_cmd[moved], normal[moved])
                 used_normal[moved] = normal[moved]
                 kernels.substep_torques(*args, *rest)
-            self._ctrl[:] = tau
+            self._ctrl[:] = self._drive(tau)
             self.batch.step(stage=self._stage_vel)
         self._grf_applied[:] = np.where(in_contact[..., None], grf, 0.0)
 
@@ -354,9 +494,15 @@ class FullBodySim:
         t_start = self._time.copy()
         self._ctrl[:] = np.nan_to_num(clip_torques(np.broadcast_to(tau_np, (self.num_envs, 12))), nan=0.0)
         self._tau[:] = self._ctrl
-        self.batch.step(nstep=self.substeps, stage=self._stage_vel)
+        if self._post_on:  # the drive's envelope follows the joint speed substep by substep
+            for _ in range(self.substeps):
+                self._ctrl[:] = self._drive(self._tau)
+                self.batch.step(stage=self._stage_vel)
+        else:
+            self.batch.step(nstep=self.substeps, stage=self._stage_vel)
         self._grf_applied[:] = 0.0
         self._guard(t_start)
+        self._record_sensed()
 
     def _guard(self, t_start: np.ndarray) -> None:
         """Find copies whose state is non-finite, ran away, or was reset by MuJoCo itself; reset and count them."""
@@ -371,31 +517,89 @@ class FullBodySim:
             self._reset_np(idx, {k: val[idx] for k, val in self._init.items()})
 
     # ------------------------------------------------------------------------------------------------ state
-    def state(self) -> BodyState:
+    def _state_np(self) -> dict[str, np.ndarray]:
+        """The kinematic part of the state in numpy (what a robot's sensors could measure, and the truth)."""
         n = self.num_envs
         qpos, qvel = self._qpos, self._qvel
         rot = quat_to_rot(qpos[:, 3:7])
         p_b, _ = leg_kinematics(qpos[:, 7:].reshape(n, 4, 3))
-        feet = qpos[:, None, 0:3] + np.einsum("nij,nlj->nli", rot, p_b)
         found, _ = self._contacts()
+        return {
+            "pos": qpos[:, 0:3].copy(),
+            "rot": rot,
+            "lin_vel": qvel[:, 0:3].copy(),
+            "ang_vel": np.einsum("nij,nj->ni", rot, qvel[:, 3:6]),
+            "feet": qpos[:, None, 0:3] + np.einsum("nij,nlj->nli", rot, p_b),
+            "contact": found,
+            "proprio": np.concatenate([qpos[:, 7:], qvel[:, 6:], self._tau], axis=1),
+        }
+
+    def _t(self, a: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        return torch.as_tensor(np.ascontiguousarray(a)).to(device=self.device, dtype=dtype)
+
+    def state(self) -> BodyState:
+        """The true state (rewards, termination, success, the critic)."""
+        s = self._state_np()
+        found = s["contact"]
         robot_env = self._sens[:, 16 : 16 + self._n_env_geoms].sum(1)
         trunk_contact = robot_env > found.sum(1) + 0.5
-        proprio = np.concatenate([qpos[:, 7:], qvel[:, 6:], self._tau], axis=1)
-
-        def t(a: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-            return torch.as_tensor(np.ascontiguousarray(a)).to(device=self.device, dtype=dtype)
-
+        t = self._t
         return BodyState(
-            pos=t(qpos[:, 0:3]),
-            rot=t(rot),
-            lin_vel=t(qvel[:, 0:3]),
-            ang_vel=t(np.einsum("nij,nj->ni", rot, qvel[:, 3:6])),
-            feet=t(feet),
+            pos=t(s["pos"]),
+            rot=t(s["rot"]),
+            lin_vel=t(s["lin_vel"]),
+            ang_vel=t(s["ang_vel"]),
+            feet=t(s["feet"]),
             contact=t(found, torch.bool),
             grf=t(self._grf_applied),
             trunk_contact=t(trunk_contact, torch.bool),
             nonfinite=t(self._nonfinite, torch.bool),
-            proprio=t(proprio),
+            proprio=t(s["proprio"]),
+        )
+
+    # --------------------------------------------------------------------------------------- sensed state
+    def _sensed_now(self) -> dict[str, np.ndarray]:
+        """This step's state as the sensors report it: the truth plus uniform noise (`Sim2RealConfig.noise`)."""
+        s = self._state_np()
+        if not self._noise_on:
+            return s
+        c, g, n = self.cfg.sim2real.noise, self._noise_rng, self.num_envs
+        rot = s["rot"]
+        s["rot"] = rot @ s2r.small_rotations(g, c.gravity, n)  # a tilted orientation estimate
+        s["ang_vel"] = s["ang_vel"] + np.einsum("nij,nj->ni", rot, s2r.uniform_noise(g, c.ang_vel, (n, 3)))
+        s["lin_vel"] = s["lin_vel"] + np.einsum("nij,nj->ni", rot, s2r.uniform_noise(g, c.lin_vel, (n, 3)))
+        s["feet"] = s["feet"] + s2r.uniform_noise(g, c.feet, (n, 4, 3))
+        p = s["proprio"]
+        p[:, :12] += s2r.uniform_noise(g, c.joint_pos, (n, 12))
+        p[:, 12:24] += s2r.uniform_noise(g, c.joint_vel, (n, 12))
+        return s
+
+    def _record_sensed(self) -> None:
+        if self._sense_on:
+            now = self._sensed_now()
+            for k, ring in self._sense_rings.items():
+                ring.push(now[k])
+
+    def sensed_state(self) -> BodyState | None:
+        """What the robot's sensors report to the policy: the state of `latency.sensor_steps` control steps ago,
+        with sensor noise. None when neither is on (then the policy observes `state()`, as before). `grf`,
+        `trunk_contact` and `nonfinite` are the current true values (no sensor measures them)."""
+        if not self._sense_on:
+            return None
+        s = {k: ring.latest_delayed() for k, ring in self._sense_rings.items()}
+        true = self.state()
+        t = self._t
+        return BodyState(
+            pos=t(s["pos"]),
+            rot=t(s["rot"]),
+            lin_vel=t(s["lin_vel"]),
+            ang_vel=t(s["ang_vel"]),
+            feet=t(s["feet"]),
+            contact=t(s["contact"], torch.bool),
+            grf=true.grf,
+            trunk_contact=true.trunk_contact,
+            nonfinite=true.nonfinite,
+            proprio=t(s["proprio"]),
         )
 
     # ---------------------------------------------------------------------------------------------- helpers

@@ -1,0 +1,331 @@
+"""Sim-to-real options of the full-body backend (paper Sec. V-C): everything the hardware adds to the ideal model.
+
+The paper deploys its policies on a real Go1 after training with actuator and sensing effects the plain MuJoCo
+model lacks. mhit offers each of them as a typed switch of `Sim2RealConfig` (nested in `FullBodyConfig.sim2real`),
+**all off by default**; with every switch off the backend runs exactly the code it ran before (bit for bit,
+tests/test_sim2real.py). docs/sim2real.md gives every value and its source.
+
+- `rotor`: reflected rotor inertia as the leg joints' armature, I_rotor * gear_ratio^2 (replaces the MJCF's 0.01);
+- `latency`: sensor latency (the policy sees the state of k control steps ago) and command latency (the drive
+  executes the command of k control steps ago), ring buffers over all environments at once;
+- `torque_speed`: the DC-motor torque-speed envelope, the torque limit falling linearly to zero at the no-load speed
+  in the direction of motion (full braking torque the other way);
+- `randomize`: per-environment domain randomisation of the initial joint pose, the ground friction, the trunk's
+  mass and inertia (per-simulation model fields + `Batch.set_const`) and the motor strength, redrawn for an
+  environment each time it is reset, from a seeded generator;
+- `noise`: uniform sensor noise on what the policy observes (angular velocity, gravity direction, linear velocity,
+  foot positions, joint positions and velocities).
+
+This module holds the configuration and the vectorised pieces (ring buffers, the torque-speed envelope, the
+randomisation draws); `fullbody.sim.FullBodySim` calls them at fixed points of its step (docs/sim2real.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from typing import Any
+
+import numpy as np
+
+from mhit_core.robot import go1
+
+
+@dataclass
+class Uniform:
+    """One randomised quantity: a switch and the range [low, high] it is drawn from, uniformly, per environment."""
+
+    enabled: bool = False
+    low: float = 1.0
+    high: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.low) and np.isfinite(self.high) and self.low <= self.high):
+            raise ValueError(f"a randomisation range needs finite low <= high, got [{self.low}, {self.high}]")
+
+    def draw(self, rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+        return rng.uniform(self.low, self.high, size=shape)
+
+
+@dataclass
+class RotorInertiaConfig:
+    """Reflected rotor inertia: armature = rotor_inertia * gear_ratio^2 per leg joint (hip, thigh, calf).
+
+    rotor_inertia: kg m^2 about the spin axis, the Unitree URDF's rotor link (go1.md: 1.11842e-4).
+    gear_ratio: mjlab's Go1 constants (6 for hip and thigh, 9 = 6 x 1.5 for the knee; go1.md) -> 0.00403, 0.00403,
+      0.00906 kg m^2 instead of the MJCF's 0.01 on every joint.
+    """
+
+    enabled: bool = False
+    rotor_inertia: float = 1.11842e-4
+    gear_ratio: tuple[float, float, float] = (6.0, 6.0, 9.0)
+
+    def __post_init__(self) -> None:
+        self.gear_ratio = tuple(float(g) for g in self.gear_ratio)  # type: ignore[assignment]
+        if len(self.gear_ratio) != 3 or self.rotor_inertia < 0 or min(self.gear_ratio) <= 0:
+            raise ValueError("rotor: rotor_inertia >= 0 and three positive gear ratios (hip, thigh, calf)")
+
+    def armature(self) -> np.ndarray:
+        """(12,) armature of the leg joints, FR FL RR RL x hip thigh calf."""
+        return np.tile(self.rotor_inertia * np.square(self.gear_ratio), 4)
+
+
+@dataclass
+class LatencyConfig:
+    """Delays in whole control periods (0.02 s at 50 Hz).
+
+    sensor_steps: the policy observes the state of this many control steps ago.
+    command_steps: the drive executes the policy's command of this many control steps ago.
+    sensor_s / command_s: the same in seconds (rounded to whole control steps; they win over *_steps when set).
+    """
+
+    sensor_steps: int = 0
+    command_steps: int = 0
+    sensor_s: float | None = None
+    command_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("sensor_steps", "command_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 50):
+                raise ValueError(f"latency.{name} must be an integer in [0, 50], got {v!r}")
+        for name in ("sensor_s", "command_s"):
+            v = getattr(self, name)
+            if v is not None and not (np.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f"latency.{name} must be in [0, 1] s, got {v!r}")
+
+    def steps(self, control_dt: float) -> tuple[int, int]:
+        """(sensor, command) latency in control steps."""
+
+        def conv(s: float | None, k: int) -> int:
+            return k if s is None else int(round(s / control_dt))
+
+        return conv(self.sensor_s, self.sensor_steps), conv(self.command_s, self.command_steps)
+
+
+@dataclass
+class TorqueSpeedConfig:
+    """The DC-motor envelope: tau in [-tau_max (1 + qd / qd_max), tau_max (1 - qd / qd_max)], then +-tau_max.
+
+    velocity_limits: rad/s per leg joint (hip, thigh, calf), the Unitree URDF's 30.1 / 30.1 / 20.06 (go1.md), taken
+    as the no-load speed where the motoring torque reaches zero. The stall torque is the motor limit
+    (23.7 / 23.7 / 35.55 N m).
+    """
+
+    enabled: bool = False
+    velocity_limits: tuple[float, float, float] = (30.1, 30.1, 20.06)
+
+    def __post_init__(self) -> None:
+        self.velocity_limits = tuple(float(v) for v in self.velocity_limits)  # type: ignore[assignment]
+        if len(self.velocity_limits) != 3 or min(self.velocity_limits) <= 0:
+            raise ValueError("torque_speed.velocity_limits: three positive speeds (hip, thigh, calf)")
+
+
+@dataclass
+class RandomizationConfig:
+    """Per-environment domain randomisation, redrawn at every reset of that environment (seeded by `seed`).
+
+    init_joints: half-width (rad) of uniform noise on each home joint angle (the base is lifted so no foot
+      starts below the floor).
+    friction: the ground's (every world geom's) sliding friction, absolute.
+    trunk_mass / trunk_inertia: factors on the trunk body's mass and rotational inertia (at the current lambda).
+    motor_strength: factor on every joint's delivered torque, per environment and joint.
+    """
+
+    init_joints: Uniform = field(default_factory=lambda: Uniform(False, -0.1, 0.1))
+    friction: Uniform = field(default_factory=lambda: Uniform(False, 0.4, 1.2))
+    trunk_mass: Uniform = field(default_factory=lambda: Uniform(False, 0.85, 1.15))
+    trunk_inertia: Uniform = field(default_factory=lambda: Uniform(False, 0.8, 1.2))
+    motor_strength: Uniform = field(default_factory=lambda: Uniform(False, 0.9, 1.1))
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for f in ("friction", "trunk_mass", "trunk_inertia", "motor_strength"):
+            u = getattr(self, f)
+            if isinstance(u, Uniform) and u.low <= 0:
+                raise ValueError(f"randomize.{f}: low must be > 0, got {u.low}")
+
+
+@dataclass
+class SensorNoiseConfig:
+    """Uniform noise, half-widths, on what the policy observes (drawn once per control step and environment).
+
+    Defaults follow the noise scales of legged_gym's Go1/A1 tasks (ang_vel 0.2 rad/s, gravity 0.05, lin_vel 0.1 m/s,
+    joint_pos 0.01 rad, joint_vel 1.5 rad/s) plus 5 mm on the foot positions.
+    """
+
+    enabled: bool = False
+    ang_vel: float = 0.2
+    gravity: float = 0.05  # rad: a small random tilt of the sensed orientation
+    lin_vel: float = 0.1
+    feet: float = 0.005
+    joint_pos: float = 0.01
+    joint_vel: float = 1.5
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        for f in ("ang_vel", "gravity", "lin_vel", "feet", "joint_pos", "joint_vel"):
+            if not getattr(self, f) >= 0:
+                raise ValueError(f"noise.{f} must be >= 0")
+
+
+@dataclass
+class Sim2RealConfig:
+    """Sec. V-C options of the full-body backend; every one off by default (docs/sim2real.md)."""
+
+    rotor: RotorInertiaConfig = field(default_factory=RotorInertiaConfig)
+    latency: LatencyConfig = field(default_factory=LatencyConfig)
+    torque_speed: TorqueSpeedConfig = field(default_factory=TorqueSpeedConfig)
+    randomize: RandomizationConfig = field(default_factory=RandomizationConfig)
+    noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+
+    def __post_init__(self) -> None:
+        _coerce(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | Sim2RealConfig | None) -> Sim2RealConfig:
+        if isinstance(d, Sim2RealConfig):
+            return d
+        return cls(**(d or {}))
+
+    @property
+    def any_randomization(self) -> bool:
+        r = self.randomize
+        return any(
+            u.enabled for u in (r.init_joints, r.friction, r.trunk_mass, r.trunk_inertia, r.motor_strength)
+        )
+
+
+def _coerce(obj: Any) -> None:
+    """Turn nested dicts (from JSON / `--set env.sim2real.x.y=...`) into their dataclasses, recursively."""
+    import typing
+
+    hints = typing.get_type_hints(type(obj))
+    for f in fields(obj):
+        typ = hints[f.name]
+        val = getattr(obj, f.name)
+        if is_dataclass(typ) and isinstance(val, dict):
+            try:
+                val = typ(**val)
+            except TypeError as exc:
+                raise ValueError(f"sim2real.{f.name}: {exc}") from None
+            setattr(obj, f.name, val)
+        if is_dataclass(val):
+            _coerce(val)
+            post = getattr(val, "__post_init__", None)
+            if callable(post) and not isinstance(val, Sim2RealConfig):
+                post()
+
+
+# ------------------------------------------------------------------------------------------------ the pieces
+
+
+def torque_speed_bounds(
+    qvel: np.ndarray, tau_max: np.ndarray, qd_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper torque bounds of the DC-motor envelope at joint speeds `qvel` (..., 12).
+
+    upper = min(tau_max, tau_max (1 - qd / qd_max)), lower = max(-tau_max, -tau_max (1 + qd / qd_max)): the torque
+    along the motion falls linearly from the stall torque at rest to zero at the no-load speed qd_max (and is
+    negative beyond it: the back-EMF brakes); against the motion the full limit stays available.
+    """
+    ratio = qvel / qd_max
+    hi = np.minimum(tau_max, tau_max * (1.0 - ratio))
+    lo = np.maximum(-tau_max, -tau_max * (1.0 + ratio))
+    return lo, hi
+
+
+class RingBuffer:
+    """A fixed delay of k steps for one (N, ...) array: `push(x)` stores this step's value and returns the one pushed
+    k steps ago; `fill(ids, x)` makes environments `ids` look as if x had been pushed for the last k steps (a reset:
+    no value of the previous episode leaks into the new one)."""
+
+    def __init__(self, k: int, like: np.ndarray) -> None:
+        self.k = int(k)
+        self.buf = np.repeat(np.asarray(like)[None], self.k + 1, axis=0)  # (k + 1, N, ...)
+        self.head = 0  # slot of the newest value
+
+    def push(self, x: np.ndarray) -> np.ndarray:
+        self.head = (self.head + 1) % (self.k + 1)
+        self.buf[self.head] = x
+        return self.buf[(self.head + 1) % (self.k + 1)]  # the oldest slot: k pushes ago
+
+    def latest_delayed(self) -> np.ndarray:
+        return self.buf[(self.head + 1) % (self.k + 1)]
+
+    def fill(self, ids: np.ndarray, x: np.ndarray) -> None:
+        self.buf[:, ids] = x
+
+
+class Randomizer:
+    """Per-environment draws of `RandomizationConfig`, seeded; `draw(ids)` redraws those environments."""
+
+    def __init__(self, cfg: RandomizationConfig, n: int) -> None:
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        self.joint_offset = np.zeros((n, 12))
+        self.friction = np.ones(n)
+        self.trunk_mass = np.ones(n)
+        self.trunk_inertia = np.ones(n)
+        self.motor_strength = np.ones((n, 12))
+
+    def draw(self, ids: np.ndarray) -> None:
+        c, k, g = self.cfg, len(ids), self.rng
+        if c.init_joints.enabled:
+            self.joint_offset[ids] = c.init_joints.draw(g, (k, 12))
+        if c.friction.enabled:
+            self.friction[ids] = c.friction.draw(g, (k,))
+        if c.trunk_mass.enabled:
+            self.trunk_mass[ids] = c.trunk_mass.draw(g, (k,))
+        if c.trunk_inertia.enabled:
+            self.trunk_inertia[ids] = c.trunk_inertia.draw(g, (k,))
+        if c.motor_strength.enabled:
+            self.motor_strength[ids] = c.motor_strength.draw(g, (k, 12))
+
+
+def lift_to_clear_floor(pos: np.ndarray, rot: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """Raise base positions (k, 3) so that no foot of the joint configuration (k, 12) starts below the floor."""
+    from mhit_core.control import leg_kinematics
+
+    p_b, _ = leg_kinematics(joints.reshape(-1, 4, 3))
+    feet_z = pos[:, None, 2] + np.einsum("nj,nlj->nl", rot[:, 2, :], p_b)
+    dz = np.maximum(0.0, go1.FOOT_RADIUS + 2e-4 - feet_z.min(1))
+    out = pos.copy()
+    out[:, 2] += dz
+    return out
+
+
+def uniform_noise(rng: np.random.Generator, scale: float, shape: tuple[int, ...]) -> np.ndarray:
+    return rng.uniform(-scale, scale, size=shape) if scale > 0 else np.zeros(shape)
+
+
+def small_rotations(rng: np.random.Generator, scale: float, n: int) -> np.ndarray:
+    """(n, 3, 3) rotations by uniform rotation vectors of half-width `scale` per axis (Rodrigues)."""
+    w = uniform_noise(rng, scale, (n, 3))
+    th = np.linalg.norm(w, axis=1)[:, None, None]
+    k = np.zeros((n, 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    safe = np.where(th > 1e-12, th, 1.0)
+    a = np.where(th > 1e-12, np.sin(safe) / safe, 1.0)
+    b = np.where(th > 1e-12, (1.0 - np.cos(safe)) / safe**2, 0.5)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+__all__ = [
+    "LatencyConfig",
+    "RandomizationConfig",
+    "Randomizer",
+    "RingBuffer",
+    "RotorInertiaConfig",
+    "SensorNoiseConfig",
+    "Sim2RealConfig",
+    "TorqueSpeedConfig",
+    "Uniform",
+    "lift_to_clear_floor",
+    "small_rotations",
+    "torque_speed_bounds",
+    "uniform_noise",
+]

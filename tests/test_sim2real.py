@@ -1,0 +1,257 @@
+"""Sim-to-real options of the full-body backend (paper Sec. V-C): each switch does exactly what it says, and with
+every switch off the backend is bit-for-bit the default one."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mhit_core import homotopy
+from mhit_core.env import make_env
+from mhit_core.fullbody import sim2real as s2r
+from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
+from mhit_core.robot import go1
+from mhit_core.state import LegCommand
+
+torch.set_num_threads(1)
+
+
+def _commands(n: int, steps: int, seed: int = 0) -> list[LegCommand]:
+    """Mild random commands: random stance masks, forces around m g / 4, swing targets near the home feet."""
+    g = torch.Generator().manual_seed(seed)
+    sim = FullBodySim(FullBodyConfig(num_envs=n, threads=1))
+    feet = sim.state().feet
+    out = []
+    for _ in range(steps):
+        stance = torch.rand(n, 4, generator=g) < 0.7
+        grf = torch.tensor([0.0, 0.0, 31.0]) + (torch.rand(n, 4, 3, generator=g) - 0.5) * 20.0
+        target = feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.1
+        out.append(LegCommand(stance, grf, target))
+    return out
+
+
+def _sim(n: int = 3, **s2r_kw) -> FullBodySim:
+    return FullBodySim(FullBodyConfig(num_envs=n, threads=1, sim2real=s2r.Sim2RealConfig(**s2r_kw)))
+
+
+def test_everything_off_is_bit_identical_to_the_default_backend():
+    """Switches off but their parameters changed: nothing of them may leak into the physics or the observations."""
+    off = dict(
+        rotor=s2r.RotorInertiaConfig(enabled=False, gear_ratio=(3.0, 3.0, 3.0)),
+        torque_speed=s2r.TorqueSpeedConfig(enabled=False, velocity_limits=(1.0, 1.0, 1.0)),
+        randomize=s2r.RandomizationConfig(friction=s2r.Uniform(False, 0.1, 0.2), seed=5),
+        noise=s2r.SensorNoiseConfig(enabled=False, ang_vel=5.0),
+    )
+    a, b = FullBodySim(FullBodyConfig(num_envs=3, threads=1)), _sim(3, **off)
+    np.testing.assert_array_equal(a.batch.expand("dof_armature"), b.batch.expand("dof_armature"))
+    for cmd in _commands(3, 40):
+        a.step(cmd)
+        b.step(cmd)
+    np.testing.assert_array_equal(a._qpos, b._qpos)
+    np.testing.assert_array_equal(a._qvel, b._qvel)
+    assert b.sensed_state() is None
+    for k in ("pos", "rot", "lin_vel", "ang_vel", "feet", "contact", "proprio"):
+        assert torch.equal(getattr(a.state(), k), getattr(b.state(), k)), k
+
+
+def test_each_switch_changes_the_physics():
+    """The converse of the bit-for-bit test: a switch that is on is really on."""
+    cmds = _commands(2, 15)
+    ref = _sim(2)
+    for cmd in cmds:
+        ref.step(cmd)
+    for kw in (
+        {"rotor": s2r.RotorInertiaConfig(enabled=True)},
+        {"torque_speed": s2r.TorqueSpeedConfig(enabled=True, velocity_limits=(5.0, 5.0, 5.0))},
+        {"latency": s2r.LatencyConfig(command_steps=1)},
+        {"randomize": s2r.RandomizationConfig(motor_strength=s2r.Uniform(True, 0.5, 0.6))},
+    ):
+        sim = _sim(2, **kw)
+        for cmd in cmds:
+            sim.step(cmd)
+        assert np.abs(sim._qpos - ref._qpos).max() > 1e-6, kw
+
+
+def test_command_latency_delays_the_executed_command_by_exactly_k_steps():
+    k, n = 2, 3
+    cmds = _commands(n, 30, seed=1)
+    late, ref = _sim(n, latency=s2r.LatencyConfig(command_steps=k)), _sim(n)
+    for t, cmd in enumerate(cmds):
+        late.step(cmd)
+        ref.step(cmds[max(t - k, 0)])  # before the first command exists, the first one is held
+        np.testing.assert_array_equal(late._qpos, ref._qpos)
+    assert np.abs(late._qpos - _run(_sim(n), cmds)).max() > 1e-6  # and it is not the undelayed run
+
+
+def _run(sim: FullBodySim, cmds: list[LegCommand]) -> np.ndarray:
+    for cmd in cmds:
+        sim.step(cmd)
+    return sim._qpos.copy()
+
+
+@pytest.mark.parametrize("latency", [s2r.LatencyConfig(sensor_steps=3), s2r.LatencyConfig(sensor_s=0.06)])
+def test_sensor_latency_delays_the_observed_state_by_exactly_k_steps(latency):
+    k, n = 3, 2
+    sim = _sim(n, latency=latency)
+    truth = [sim.state()]
+    for cmd in _commands(n, 12, seed=2):
+        sim.step(cmd)
+        truth.append(sim.state())
+        seen = sim.sensed_state()
+        old = truth[max(len(truth) - 1 - k, 0)]
+        for key in ("pos", "rot", "lin_vel", "ang_vel", "feet", "contact", "proprio"):
+            assert torch.equal(getattr(seen, key), getattr(old, key)), key
+    assert not torch.equal(seen.pos, truth[-1].pos)
+    # a reset: the delayed observation of that copy starts at its new state, not at its previous episode
+    sim.reset(torch.tensor([0]), _home_init(1))
+    assert torch.equal(sim.sensed_state().pos[0], sim.state().pos[0])
+
+
+def _home_init(n: int):
+    from mhit_core.state import BodyInit
+
+    return BodyInit(
+        pos=torch.tensor([[0.0, 0.0, go1.HOME_HEIGHT]]).repeat(n, 1),
+        rot=torch.eye(3).repeat(n, 1, 1),
+        lin_vel=torch.zeros(n, 3),
+        ang_vel=torch.zeros(n, 3),
+    )
+
+
+def test_torque_speed_envelope_is_the_stated_line():
+    tau_max = np.array([23.7, 23.7, 35.55])
+    qd_max = np.array([30.1, 30.1, 20.06])
+    qd = np.array([[0.0, 0.0, 0.0], [15.05, -15.05, 10.03], [30.1, -30.1, 20.06], [60.2, -60.2, 40.12]])
+    lo, hi = s2r.torque_speed_bounds(qd, tau_max, qd_max)
+    np.testing.assert_allclose(hi[0], tau_max)
+    np.testing.assert_allclose(lo[0], -tau_max)
+    np.testing.assert_allclose(hi[1], [23.7 / 2, 23.7, 35.55 / 2])  # half the no-load speed: half the torque
+    np.testing.assert_allclose(lo[1], [-23.7, -23.7 / 2, -35.55])  # braking keeps the full limit
+    np.testing.assert_allclose(hi[2], [0.0, 23.7, 0.0], atol=1e-12)
+    np.testing.assert_allclose(hi[3], [-23.7, 23.7, -35.55])  # past the no-load speed the motor brakes
+    np.testing.assert_allclose(lo[3], [-23.7, 23.7, -35.55])
+
+
+@pytest.mark.parametrize("limited", [True, False])
+def test_full_torque_spins_a_calf_no_faster_than_its_no_load_speed(limited):
+    """A floating robot, no gravity, every calf driven by +35.55 N m from its lower stop: with the envelope the
+    calf's speed saturates below 20.06 rad/s, without it it keeps accelerating past it."""
+    sim = _sim(1, torque_speed=s2r.TorqueSpeedConfig(enabled=limited))
+    sim.batch.expand("opt.gravity")[:] = 0.0
+    sim._qpos[0, 2] = 1.0
+    sim._qpos[0, 7 + 2 :: 3] = -2.75
+    sim.batch.forward(stage=sim._stage_vel)
+    tau = np.tile([0.0, 0.0, 35.55], 4)[None]
+    speeds = []
+    for _ in range(60):  # the backend's substep, one 2 ms physics step at a time: the speed at every step
+        qd = sim._qvel[0, 6 + 2 :: 3].copy()
+        sim._ctrl[:] = sim._drive(tau)
+        if limited:  # the torque that acts is on the envelope of the speed it acts at
+            np.testing.assert_allclose(sim._ctrl[0, 2::3], np.minimum(35.55, 35.55 * (1 - qd / 20.06)))
+        sim.batch.step(stage=sim._stage_vel)
+        speeds.append(sim._qvel[0, 6 + 2 :: 3].max())
+    top = max(speeds)
+    if limited:
+        assert 15.0 < top <= 20.06 + 1e-6, top
+    else:
+        assert top > 25.0, top
+
+
+def test_randomisation_draws_per_env_within_ranges_and_keeps_the_model_consistent():
+    n = 8
+    r = s2r.RandomizationConfig(
+        init_joints=s2r.Uniform(True, -0.1, 0.1),
+        friction=s2r.Uniform(True, 0.4, 1.2),
+        trunk_mass=s2r.Uniform(True, 0.85, 1.15),
+        trunk_inertia=s2r.Uniform(True, 0.8, 1.2),
+        motor_strength=s2r.Uniform(True, 0.9, 1.1),
+        seed=3,
+    )
+    sim = _sim(n, randomize=r)
+    floor = sim.model.geom("floor").id
+    trunk = sim.model.body(go1.TRUNK_BODY).id
+    bodies = [sim.model.body(b).id for b in go1.BODIES]
+    fr = sim.batch.expand("geom_friction")[:, floor, 0].copy()
+    mass = sim.batch.expand("body_mass")
+    inertia = sim.batch.expand("body_inertia")
+    m0, i0 = sim.model.body_mass[trunk], sim.model.body_inertia[trunk]
+    sm = mass[:, trunk] / m0
+    assert ((fr >= 0.4) & (fr <= 1.2)).all() and np.ptp(fr) > 0.1
+    assert ((sm >= 0.85) & (sm <= 1.15)).all() and np.ptp(sm) > 0.05
+    si = inertia[:, trunk] / (i0 * sm[:, None])
+    assert ((si >= 0.8 - 1e-9) & (si <= 1.2 + 1e-9)).all() and np.ptp(si[:, 0]) > 0.05
+    np.testing.assert_allclose(si, si[:, :1].repeat(3, 1))  # one factor on all three moments
+
+    def subtree_ok():
+        for i in range(n):
+            total = mass[i, bodies].sum()
+            assert abs(sim.batch.get_model(i).body_subtreemass[trunk] - total) < 1e-9
+
+    subtree_ok()
+    # initial joints: around home, no foot below the floor
+    q = sim._qpos[:, 7:]
+    dev = q - go1.HOME_JOINTS
+    assert (np.abs(dev) <= 0.1 + 1e-12).all() and np.abs(dev).max() > 0.02
+    assert (sim.state().feet[..., 2] >= go1.FOOT_RADIUS - 1e-4).all()
+    # motor strength: delivered torque = command x the copy's factor
+    sim.step_torque(np.full(12, 5.0))
+    strength = sim._ctrl / 5.0
+    assert ((strength >= 0.9) & (strength <= 1.1)).all() and np.ptp(strength) > 0.05
+    # a reset redraws exactly the reset copies
+    ids = torch.tensor([0, 1])
+    sim.reset(ids, _home_init(2))
+    fr2 = sim.batch.expand("geom_friction")[:, floor, 0]
+    assert (fr2[:2] != fr[:2]).all() and (fr2[2:] == fr[2:]).all()
+    subtree_ok()
+    # lambda keeps the factors: the trunk is lambda's trunk times the copy's factor
+    sm_now = mass[:, trunk] / m0
+    sim.set_lambda(0.5)
+    p = homotopy.params_at(sim._full, 0.5).bodies[go1.TRUNK_BODY]
+    np.testing.assert_allclose(mass[:, trunk], p.mass * sm_now)
+    subtree_ok()
+    # seeded: the same seed draws the same environments
+    twin = _sim(n, randomize=r)
+    np.testing.assert_array_equal(twin.batch.expand("geom_friction")[:, floor, 0], fr)
+
+
+def test_rotor_inertia_is_the_reflected_armature_at_every_lambda():
+    sim = _sim(2, rotor=s2r.RotorInertiaConfig(enabled=True))
+    dofs = [sim.model.jnt_dofadr[sim.model.joint(j).id] for j in go1.JOINT_NAMES]
+    want = np.tile(1.11842e-4 * np.array([36.0, 36.0, 81.0]), 4)
+    for lam in (1.0, 0.1):
+        sim.set_lambda(lam)
+        np.testing.assert_allclose(sim.batch.expand("dof_armature")[:, dofs], np.tile(want, (2, 1)))
+
+
+def test_sensor_noise_is_bounded_seeded_and_leaves_the_truth_alone():
+    noise = s2r.SensorNoiseConfig(enabled=True, seed=4)
+    a, b = _sim(4, noise=noise), _sim(4, noise=noise)
+    ref = _sim(4)
+    for cmd in _commands(4, 5, seed=3):
+        a.step(cmd)
+        b.step(cmd)
+        ref.step(cmd)
+    sa, true = a.sensed_state(), a.state()
+    assert torch.equal(true.pos, ref.state().pos)  # noise is on the sensing only
+    assert torch.equal(sa.ang_vel, b.sensed_state().ang_vel)
+    dw_b = ((sa.ang_vel - true.ang_vel).unsqueeze(1) @ true.rot)[:, 0]  # noise in base axes
+    assert (dw_b.abs() <= 0.2 + 1e-5).all() and dw_b.abs().max() > 0.02
+    dq = (sa.proprio - true.proprio)[:, :12]
+    assert (dq.abs() <= 0.01 + 1e-6).all() and dq.abs().max() > 1e-3
+
+
+def test_config_is_json_serialisable_and_reaches_the_backend_through_make_env():
+    cfg = FullBodyConfig(num_envs=2, sim2real=s2r.Sim2RealConfig(latency=s2r.LatencyConfig(command_steps=2)))
+    back = FullBodyConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg
+    env = make_env(
+        "trot", backend="fullbody", num_envs=2,
+        sim2real={"latency": {"sensor_steps": 1}, "randomize": {"friction": {"enabled": True}}},
+    )  # fmt: skip
+    assert env.backend._sensor_k == 1 and env.backend.cfg.sim2real.randomize.friction.enabled
+    assert env.config()["backend"]["sim2real"]["latency"]["sensor_steps"] == 1
+    with pytest.raises(ValueError):
+        s2r.Sim2RealConfig.from_dict({"latency": {"sensor_steps": -1}})
+    with pytest.raises(ValueError):
+        s2r.Sim2RealConfig.from_dict({"randomize": {"friction": {"enabled": True, "low": 2.0, "high": 1.0}}})
