@@ -1,0 +1,379 @@
+"""Run the paper's comparison protocol (Sec. V-B) on this machine: methods x seeds for one motion.
+
+Examples:
+  mhit sweep --motion backflip --methods mhit,dt,it --seeds 2 --out sweeps/bf --iterations 1200 \\
+      --srb-iterations 500
+  mhit sweep --motion trot --methods srb,dt --seeds 2 --out /tmp/sw --iterations 3 --envs 8 \\
+      --set rollout_s=0.5 --set eval_episodes=8
+
+One SRB pretraining per seed (DIR/srb/seed_S) is shared by every method that starts from it (mhit, dt, it);
+then each method x seed trains in DIR/<method>/seed_S, one run after another (runs share the cores), each as
+its own `mhit train` process, so SIGTERM and resume behave as for a single run. Re-running the same command
+skips finished runs, resumes interrupted ones from their checkpoint and extends runs to a larger
+--iterations. DIR/sweep.json records the plan and every run's state; a method the trainer cannot run yet is
+recorded with the trainer's one-line message and the other runs go on. Logs: DIR/logs/<method>_seed_S.log.
+Then `mhit report DIR` writes the comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from jobs.cli import UsageError
+
+FORMAT = "mhit-sweep/1"
+POLL_S = 0.5
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--motion", required=True, help="motion of every run (trot, backflip, ...)")
+    parser.add_argument(
+        "--methods", default="mhit,dt,it,vanilla", help="comma-separated methods (default mhit,dt,it,vanilla)"
+    )
+    parser.add_argument(
+        "--seeds",
+        default="5",
+        help="number of seeds (0..N-1) or a comma-separated list, e.g. 0,3 (default 5)",
+    )
+    parser.add_argument("--out", required=True, help="sweep directory (created; re-use it to resume)")
+    parser.add_argument("--iterations", type=int, help="PPO iterations of each method run")
+    parser.add_argument("--srb-iterations", type=int, help="iterations of each SRB pretraining")
+    parser.add_argument("--envs", type=int, help="parallel environments per run (default 100)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override passed to every run (repeatable), e.g. rollout_s=2.0",
+    )
+    parser.add_argument("--threads", type=int, help="torch threads of each run (default: the trainer's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
+
+
+# ------------------------------------------------------------------------------------------------ the plan
+
+
+def _parse_list(text: str, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",")]
+    if not items or any(not x for x in items):
+        raise UsageError(f"--{what}: expected a comma-separated list, got {text!r}")
+    if len(set(items)) != len(items):
+        raise UsageError(f"--{what}: {text!r} names an entry twice")
+    return items
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        if "," not in text:
+            n = int(text)
+            if n <= 0:
+                raise UsageError(f"--seeds must be a positive number of seeds, got {n}")
+            return list(range(n))
+        seeds = [int(x) for x in _parse_list(text, "seeds")]
+    except ValueError:
+        raise UsageError(
+            f"--seeds: expected a count or a comma-separated list of integers, got {text!r}"
+        ) from None
+    if any(s < 0 for s in seeds):
+        raise UsageError(f"--seeds: seeds must be >= 0, got {text!r}")
+    return seeds
+
+
+def build_plan(args: argparse.Namespace) -> dict[str, Any]:
+    """The sweep's plan from its flags, validated without torch (UsageError on bad input)."""
+    from mhit_core.names import METHODS, METHODS_FROM_SRB, MOTIONS
+    from mhit_core.training.config import ConfigError, TrainConfig, apply_overrides
+
+    if args.motion not in MOTIONS:
+        raise UsageError(f"unknown motion {args.motion!r} (choose from {', '.join(MOTIONS)})")
+    methods = _parse_list(args.methods, "methods")
+    for m in methods:
+        if m not in METHODS:
+            raise UsageError(f"--methods: unknown method {m!r} (choose from {', '.join(METHODS)})")
+    seeds = _seeds(str(args.seeds))
+    for flag in ("iterations", "srb_iterations", "envs", "threads"):
+        v = getattr(args, flag)
+        if v is not None and v <= 0:
+            raise UsageError(f"--{flag.replace('_', '-')} must be a positive integer, got {v}")
+    for key in ("motion=", "method=", "seed=", "init_checkpoint=", "iterations=", "num_envs="):
+        for o in args.overrides:
+            if o.startswith(key):
+                raise UsageError(f"--set {o}: the sweep sets {key[:-1]} itself (use its own flag)")
+    try:
+        apply_overrides(TrainConfig(motion=args.motion), args.overrides)
+    except ConfigError as exc:
+        raise UsageError(f"--set: {exc}") from None
+
+    need_srb = "srb" in methods or any(m in METHODS_FROM_SRB for m in methods)
+    srb_its = args.srb_iterations if args.srb_iterations is not None else args.iterations
+    runs: list[dict[str, Any]] = []
+    # Seed-major: every method of seed 0 finishes before seed 1 starts, so a cut-short sweep is a complete
+    # comparison over fewer seeds rather than a comparison missing methods.
+    for s in seeds:
+        if need_srb:
+            runs.append(_run_entry("srb", s, srb_its, None))
+        for m in methods:
+            if m == "srb":
+                continue
+            src = f"srb/seed_{s}" if m in METHODS_FROM_SRB else None
+            runs.append(_run_entry(m, s, args.iterations, src))
+    return {
+        "format": FORMAT,
+        "motion": args.motion,
+        "methods": methods,
+        "seeds": seeds,
+        "iterations": args.iterations,
+        "srb_iterations": srb_its if need_srb else None,
+        "envs": args.envs,
+        "overrides": list(args.overrides),
+        "runs": runs,
+    }
+
+
+def _run_entry(method: str, seed: int, iterations: int | None, src: str | None) -> dict[str, Any]:
+    return {
+        "method": method,
+        "seed": seed,
+        "path": f"{method}/seed_{seed}",
+        "iterations": iterations,
+        "from": src,
+        "state": "pending",
+        "message": "",
+        "returncode": None,
+        "wall_s": 0.0,
+    }
+
+
+def _merge(plan: dict[str, Any], old: dict[str, Any] | None) -> dict[str, Any]:
+    """Keep the recorded state of runs the new plan shares with an earlier invocation; refuse a changed setup."""
+    if old is None:
+        return plan
+    for key in ("motion", "envs", "overrides"):
+        if old.get(key) != plan[key]:
+            raise UsageError(
+                f"--out holds a sweep with {key} {old.get(key)!r}, not {plan[key]!r}; use another --out"
+            )
+    prev = {r["path"]: r for r in old.get("runs", [])}
+    for r in plan["runs"]:
+        if r["path"] in prev:
+            for k in ("state", "message", "returncode", "wall_s"):
+                r[k] = prev[r["path"]].get(k, r[k])
+    plan["created"] = old.get("created")
+    return plan
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+# ------------------------------------------------------------------------------------------------ running
+
+
+class _Sweep:
+    def __init__(self, root: Path, plan: dict[str, Any], threads: int | None, progress: bool) -> None:
+        self.root = root
+        self.plan = plan
+        self.threads = threads
+        self.progress = progress
+        self.child: subprocess.Popen | None = None
+        self.stop_signal: int | None = None
+
+    def save(self) -> None:
+        self.plan["updated"] = time.time()
+        _write_json(self.root / "sweep.json", self.plan)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        # Forward to the running trainer: it finishes its iteration, checkpoints and exits; then we stop.
+        self.stop_signal = signum
+        if self.child is not None and self.child.poll() is None:
+            self.child.send_signal(signum)
+
+    def command(self, r: dict[str, Any]) -> tuple[list[str] | None, str]:
+        """The `mhit train` command of a run and what it does (start/resume), or None when it is finished."""
+        run_dir = self.root / r["path"]
+        status = _read_json(run_dir / "status.json") or {}
+        latest = run_dir / "checkpoints" / "latest.pt"
+        base = [sys.executable, "-m", "jobs.cli", "train", "--no-progress"]
+        if self.threads is not None:
+            base += ["--threads", str(self.threads)]
+        its = ["--iterations", str(r["iterations"])] if r["iterations"] is not None else []
+        if (run_dir / "config.json").is_file() and latest.is_file():
+            want = r["iterations"] if r["iterations"] is not None else status.get("iterations")
+            if status.get("state") == "succeeded" and int(status.get("iteration", -1)) >= int(want or 0):
+                return None, "done"
+            return [*base, "--resume", str(run_dir), *its], "resume"
+        if run_dir.exists():
+            # killed before its first checkpoint: nothing to resume from; start it again
+            shutil.rmtree(run_dir)
+        cmd = [*base, "--motion", self.plan["motion"], "--method", r["method"], "--seed", str(r["seed"])]
+        cmd += ["--out", str(run_dir), *its]
+        if self.plan["envs"] is not None:
+            cmd += ["--envs", str(self.plan["envs"])]
+        if r["from"]:
+            cmd += ["--from", str(self.root / r["from"] / "checkpoints" / "latest.pt")]
+        for o in self.plan["overrides"]:
+            cmd += ["--set", o]
+        return cmd, "start"
+
+    def run(self) -> int:
+        runs = self.plan["runs"]
+        total = sum(_planned_iterations(r) for r in runs)
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(
+                total=total, file=sys.stderr, unit="it", dynamic_ncols=True, desc="sweep", mininterval=0.5
+            )
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        failures = 0
+        try:
+            for k, r in enumerate(runs):
+                if self.stop_signal is not None:
+                    break
+                tag = f"[{k + 1}/{len(runs)}] {r['method']} seed {r['seed']}"
+                if r["from"]:
+                    src = next(x for x in runs if x["path"] == r["from"])
+                    if src["state"] != "succeeded":
+                        r.update(state="skipped", message=f"its SRB pretraining {r['from']} did not succeed")
+                        self.save()
+                        failures += 1
+                        self._advance(bar, r, tag)
+                        continue
+                cmd, what = self.command(r)
+                if cmd is None:
+                    r.update(state="succeeded", message=r.get("message") or "done")
+                    self.save()
+                    self._advance(bar, r, tag)
+                    continue
+                code = self._train(r, cmd, what, bar, tag)
+                if code == 0:
+                    r.update(state="succeeded", message="done")
+                elif code in (130, 143) or self.stop_signal is not None:
+                    r.update(state="cancelled", message=f"stopped by signal (exit code {code})")
+                else:
+                    failures += 1
+                    status = _read_json(self.root / r["path"] / "status.json") or {}
+                    r.update(
+                        state="failed", message=self._error_line(r) or status.get("message") or f"exit {code}"
+                    )
+                r["returncode"] = code
+                self.save()
+                self._advance(bar, r, tag)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            if bar is not None:
+                bar.close()
+        self.save()
+        if self.stop_signal is not None:
+            return 130 if self.stop_signal == signal.SIGINT else 143
+        done = sum(r["state"] == "succeeded" for r in runs)
+        sys.stderr.write(
+            f"mhit sweep: {done}/{len(runs)} runs succeeded, {failures} failed; see {self.root}/sweep.json\n"
+        )
+        return 0 if failures == 0 else 1
+
+    def _log(self, r: dict[str, Any]) -> Path:
+        return self.root / "logs" / f"{r['method']}_seed_{r['seed']}.log"
+
+    def _error_line(self, r: dict[str, Any]) -> str:
+        """The trainer's own one-line error (`mhit train: error: ...`), the last one in the run's log."""
+        try:
+            lines = self._log(r).read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        errs = [ln for ln in lines if ln.startswith("mhit train: error:")]
+        return errs[-1].removeprefix("mhit train: error: ").strip() if errs else ""
+
+    def _train(self, r: dict[str, Any], cmd: list[str], what: str, bar: Any, tag: str) -> int:
+        log = self._log(r)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        r.update(state="running", message=what)
+        self.save()
+        t0 = time.monotonic()
+        status_path = self.root / r["path"] / "status.json"
+        with log.open("a") as fh:
+            fh.write(f"$ {' '.join(cmd)}\n")
+            fh.flush()
+            self.child = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=_repo_root())
+            try:
+                while self.child.poll() is None:
+                    time.sleep(POLL_S)
+                    self._show(bar, r, tag, _read_json(status_path) or {})
+            finally:
+                code = self.child.wait()
+                self.child = None
+        r["wall_s"] = float(r.get("wall_s") or 0.0) + time.monotonic() - t0
+        return code
+
+    def _show(self, bar: Any, r: dict[str, Any], tag: str, status: dict[str, Any]) -> None:
+        if bar is None:
+            return
+        it = int(status.get("iteration", 0) or 0)
+        n = status.get("iterations") or r["iterations"] or "?"
+        msg = " evaluating" if status.get("message") == "evaluating" else ""
+        bar.set_description_str(f"{tag} it {it}/{n}{msg}", refresh=False)
+        done = self._done_before(r) + min(it, _planned_iterations(r))
+        bar.update(max(0, done - bar.n))
+
+    def _done_before(self, r: dict[str, Any]) -> int:
+        total = 0
+        for x in self.plan["runs"]:
+            if x is r:
+                break
+            total += _planned_iterations(x)
+        return total
+
+    def _advance(self, bar: Any, r: dict[str, Any], tag: str) -> None:
+        if bar is None:
+            return
+        done = self._done_before(r) + _planned_iterations(r)
+        bar.set_description_str(f"{tag} {r['state']}", refresh=False)
+        bar.update(max(0, done - bar.n))
+        if r["state"] not in ("succeeded", "pending"):
+            bar.write(f"{tag}: {r['state']}: {r['message']}", file=sys.stderr)
+
+
+def _planned_iterations(r: dict[str, Any]) -> int:
+    return int(r["iterations"]) if r["iterations"] is not None else 500  # the trainer's default
+
+
+def _repo_root() -> str:
+    return str(Path(__file__).resolve().parents[2])
+
+
+def run(args: argparse.Namespace) -> int:
+    plan = build_plan(args)
+    root = Path(args.out)
+    if root.exists() and not root.is_dir():
+        raise UsageError(f"--out {root} is a file, not a directory")
+    old = _read_json(root / "sweep.json") if root.is_dir() else None
+    if root.is_dir() and old is None and any(root.iterdir()):
+        raise UsageError(f"--out {root} is not empty and holds no sweep.json; choose another directory")
+    plan = _merge(plan, old)
+    root.mkdir(parents=True, exist_ok=True)
+    plan.setdefault("created", None)
+    plan["created"] = plan["created"] or time.time()
+    sweep = _Sweep(root.resolve(), plan, args.threads, progress=not args.no_progress)
+    sweep.save()
+    return sweep.run()
