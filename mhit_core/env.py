@@ -184,6 +184,13 @@ class MotionEnv:
         obs = {"policy": pol, "critic": critic_obs(pol, s, self.tables.stance[row], target).float()}
         if s.proprio is not None:
             obs["proprio"] = s.proprio.float()
+        # Sim-to-real sensing (full body, docs/sim2real.md): the policy and proprio groups see the delayed, noisy
+        # state; the critic keeps the truth. `sensed_state()` is None unless latency or noise is switched on.
+        sensed_fn = getattr(self.backend, "sensed_state", None)
+        sensed = sensed_fn() if callable(sensed_fn) else None
+        if sensed is not None:
+            obs["policy"] = policy_obs(sensed, self.phase, self.commands).float()
+            obs["proprio"] = sensed.proprio.float()
         return obs
 
     def get_observations(self) -> dict[str, torch.Tensor]:

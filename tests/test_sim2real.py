@@ -255,3 +255,15 @@ def test_config_is_json_serialisable_and_reaches_the_backend_through_make_env():
         s2r.Sim2RealConfig.from_dict({"latency": {"sensor_steps": -1}})
     with pytest.raises(ValueError):
         s2r.Sim2RealConfig.from_dict({"randomize": {"friction": {"enabled": True, "low": 2.0, "high": 1.0}}})
+
+
+def test_the_policy_sees_the_sensed_state_and_the_critic_the_truth():
+    env = make_env("trot", backend="fullbody", num_envs=2, sim2real={"latency": {"sensor_steps": 2}})
+    from mhit_core.observations import POLICY_DIM, policy_obs
+
+    for _ in range(4):
+        obs, *_ = env.step(torch.zeros(2, 12))
+    true_pol = policy_obs(env.backend.state(), env.phase, env.commands).float()
+    sensed_pol = policy_obs(env.backend.sensed_state(), env.phase, env.commands).float()
+    assert torch.equal(obs["critic"][:, :POLICY_DIM], true_pol)
+    assert torch.equal(obs["policy"], sensed_pol) and not torch.equal(obs["policy"], true_pol)
