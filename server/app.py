@@ -21,9 +21,10 @@ from server import migrate, queue
 from server.db import connect
 from server.events import EventBus
 from server.reaper import reaper_loop
-from server.routers import events, experiments, jobs, meta, runs, worker
+from server.routers import events, experiments, jobs, meta, runs, viewer, worker
 from server.routers.common import Service
 from server.settings import Settings
+from server.viewer import ViewerProcess, ViewerUnavailable
 
 log = logging.getLogger("mhit.server")
 
@@ -48,19 +49,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if n:
             log.info("start-up: %d running job(s) get %.0f s to reconnect", n, settings.lease_s)
         svc = Service(settings=settings, db=db, bus=EventBus())
+        if settings.viewer != "off" and not settings.viewer_url:
+            svc.viewer = ViewerProcess(settings)
         app.state.service = svc
         task = asyncio.create_task(reaper_loop(svc))
+        eager = None
+        if svc.viewer is not None and settings.viewer == "eager":
+            eager = asyncio.create_task(asyncio.to_thread(_start_viewer, svc.viewer))
         try:
             yield
         finally:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+            if svc.viewer is not None:
+                await asyncio.to_thread(svc.viewer.stop)
+            if eager is not None:
+                with contextlib.suppress(Exception):
+                    await eager
             svc.bus.close()
             db.dispose()
 
     app = FastAPI(title="mhit", version="0.1.0", description=API_DESCRIPTION, lifespan=lifespan)
-    for module in (meta, jobs, experiments, runs, events, worker):
+    for module in (meta, jobs, experiments, runs, viewer, events, worker):
         app.include_router(module.router)
     # The dashboard's third-party JavaScript from installed packages (written with the dashboard).
     with contextlib.suppress(ImportError):
@@ -68,6 +79,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.web_dir.is_dir():
         app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")
     return app
+
+
+def _start_viewer(proc: ViewerProcess) -> None:
+    """`MHIT_VIEWER=eager`: start the viewer at start-up on the bare model, so the first run opens fast."""
+    try:
+        proc.request("open")
+    except ViewerUnavailable as exc:
+        log.warning("viewer did not start: %s (the first request will try again)", exc)
 
 
 def __getattr__(name: str):  # `uvicorn server.app:app` builds the app from the environment on demand

@@ -10,6 +10,7 @@ import ipaddress
 import os
 from functools import cached_property
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -63,8 +64,26 @@ class Settings(BaseSettings):
     )
 
     web_dir: Path = Field(default=REPO_ROOT / "web", description="static dashboard folder served at /")
+    viewer: Literal["on_demand", "eager", "off"] = Field(
+        default="on_demand",
+        description="the built-in 3D viewer process: started by the first 'open in viewer', at start-up, or never",
+    )
+    viewer_port: int | None = Field(
+        default=None,
+        ge=0,
+        le=65535,
+        description="viewer port; None = the API's port + 1 (viser moves on if busy)",
+    )
+    viewer_threads: int = Field(default=1, ge=1, description="torch threads of the viewer process")
+    viewer_start_s: float = Field(
+        default=120.0, gt=0, description="time the viewer process may take to start"
+    )
+    viewer_timeout_s: float = Field(
+        default=180.0, gt=0, description="time loading runs into the viewer may take"
+    )
     viewer_url: str | None = Field(
-        default=None, description="viewer hook: a template like http://host:8080/?run={run_id}"
+        default=None,
+        description="an external viewer instead of the built-in one: a template like http://host:8080/?run={run_id}",
     )
     return_key: str | None = Field(default=None, description="metric key of the episode return (auto)")
 

@@ -1,4 +1,4 @@
-"""Start the service: the API, the dashboard (at /) and local workers, on a SQLite file under --data.
+"""Start the service: the API, the dashboard (at /), local workers and the 3D viewer, on SQLite under --data.
 
 Examples:
   mhit serve                                   # http://127.0.0.1:8000, data in ./data
@@ -6,8 +6,10 @@ Examples:
   mhit serve --db postgresql+psycopg://u:p@db/mhit --workers 0
 
 Every flag has an `MHIT_` environment variable (MHIT_HOST, MHIT_PORT, MHIT_DB, MHIT_DATA, MHIT_WORKERS,
-MHIT_TOKEN, ...). Ctrl-C stops the local workers first: their trainers checkpoint and the jobs go back to
-the queue, to resume at the next start.
+MHIT_TOKEN, MHIT_VIEWER, MHIT_VIEWER_PORT, ...). The 3D viewer runs in a process of its own, started the first
+time a run is opened in it (`--viewer eager`: at start-up; `off`: never) and reused. Ctrl-C stops the local
+workers first: their trainers checkpoint and the jobs go back to the queue, to resume at the next start; the
+viewer process stops with the API.
 """
 
 from __future__ import annotations
@@ -34,6 +36,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, help="local worker slots (default: cores // threads; 0: none)")
     parser.add_argument("--threads", type=int, help="torch threads per job")
     parser.add_argument("--token", help="bearer token for mutations and workers ($MHIT_TOKEN)")
+    parser.add_argument(
+        "--viewer",
+        choices=("on_demand", "eager", "off"),
+        help="the 3D viewer process: started when a run is first opened in it (default), at start-up, or never",
+    )
+    parser.add_argument(
+        "--viewer-port", type=int, help="viewer port (default: --port + 1; busy -> the next free)"
+    )
     parser.add_argument("--log-level", default=os.environ.get("MHIT_LOG_LEVEL", "info"))
 
 
@@ -50,6 +60,8 @@ def _settings(args: argparse.Namespace):
         "workers": args.workers,
         "torch_threads": args.threads,
         "token": args.token,
+        "viewer": getattr(args, "viewer", None),
+        "viewer_port": getattr(args, "viewer_port", None),
     }
     try:
         settings = Settings(**{k: v for k, v in given.items() if v is not None})
@@ -157,6 +169,12 @@ def run(args: argparse.Namespace) -> int:
         worker[0] = _start_worker(settings, settings.port)
         url = f"http://{settings.host}:{settings.port}/"
         print(f"mhit serve: dashboard {url}  api {url}docs  data {Path(settings.data).resolve()}", flush=True)
+        if settings.viewer_url:
+            print(f"mhit serve: 3D viewer external ({settings.viewer_url})", flush=True)
+        elif settings.viewer != "off":
+            port = settings.viewer_port or settings.port + 1
+            when = "starting now" if settings.viewer == "eager" else "started when a run is opened in it"
+            print(f"mhit serve: 3D viewer on port {port} or the next free one ({when})", flush=True)
         # PR_SET_PDEATHSIG fires when the *thread* that forked the worker exits, not the process: this
         # thread must outlive the worker, or the worker gets SIGTERM as soon as it starts.
         if worker[0] is not None:

@@ -20,6 +20,7 @@ from server.models import Job, Run
 from server.queue import dependencies
 from server.schemas import JobOut
 from server.settings import Settings
+from server.viewer import ViewerProcess
 
 
 class ResponseCache:
@@ -61,6 +62,7 @@ class Service:
     db: Database
     bus: EventBus
     cache: ResponseCache = field(default_factory=ResponseCache)
+    viewer: ViewerProcess | None = None  # the 3D viewer process (server/viewer.py); None when off
 
 
 def json_response(model: BaseModel) -> Response:
@@ -109,10 +111,19 @@ def field_error(field_name: str, message: str, where: str = "body") -> RequestVa
 
 
 def viewer_url(settings: Settings, run_id: int | None) -> str | None:
-    """The viewer hook: `MHIT_VIEWER_URL` is a template with {run_id}; None while no viewer is configured."""
-    if not settings.viewer_url or run_id is None:
+    """Where the run opens in the 3D viewer.
+
+    The built-in viewer (`MHIT_VIEWER` on_demand or eager): the API path `/api/runs/{id}/viewer`, which a
+    client POSTs to load the run and get the viewer's page back. An external viewer (`MHIT_VIEWER_URL`, a
+    template with {run_id}): its address, a plain link. None when the viewer is off or there is no run yet.
+    """
+    if run_id is None:
         return None
-    return settings.viewer_url.format(run_id=run_id)
+    if settings.viewer_url:
+        return settings.viewer_url.format(run_id=run_id)
+    if settings.viewer == "off":
+        return None
+    return f"/api/runs/{run_id}/viewer"
 
 
 def progress_of(job: Job) -> float:

@@ -1,0 +1,155 @@
+"""The 3D viewer: load a run (or several, side by side) into the service's viewer process and get its address.
+
+`POST /api/runs/{id}/viewer` and `POST /api/viewer {"run_ids": [...]}` start the viewer process on demand
+(`server/viewer.py`), load the runs' latest checkpoints and answer `{"url": ...}`: the page to open. Loading
+takes seconds (torch, MuJoCo, the policy), so it runs in a worker thread, never on the event loop.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+from urllib.parse import urlsplit
+
+from fastapi import APIRouter, HTTPException, Request, status
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
+
+from server.models import Run
+from server.routers.common import MAX_ID, Authorized, RunId, ServiceDep, field_error, run_or_404
+from server.viewer import ViewerRefused, ViewerUnavailable
+
+router = APIRouter(tags=["viewer"])
+
+MAX_COMPARED = 8
+
+
+class ViewerOpenIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    run_ids: list[Annotated[int, Field(ge=1, le=MAX_ID)]] = Field(
+        min_length=1, max_length=MAX_COMPARED, description="runs of one motion, shown side by side"
+    )
+
+
+class ViewerLane(BaseModel):
+    title: str
+    kind: str
+    meta: dict[str, Any] = Field(default_factory=dict)
+    nodes: int = Field(0, description="scene nodes drawn for this lane")
+
+
+class ViewerOut(BaseModel):
+    url: str | None = Field(description="the viewer page to open (the viser client)")
+    run_ids: list[int] = Field(default_factory=list, description="the runs the service loaded last")
+    port: int | None = None
+    pid: int | None = None
+    title: str | None = None
+    lanes: list[ViewerLane] = Field(default_factory=list)
+
+
+class ViewerState(ViewerOut):
+    mode: str
+    running: bool
+    busy: bool = Field(False, description="a load is in progress; the rest is the last known state")
+    starts: int = Field(0, description="viewer processes started by this API (restarts included)")
+
+
+def checkpoint_of(run_dir: Path) -> Path | None:
+    """The checkpoint the viewer will load: `checkpoints/latest.pt`, else the newest `model_*.pt`."""
+    latest = run_dir / "checkpoints" / "latest.pt"
+    if latest.is_file():
+        return latest
+    models = (
+        sorted((run_dir / "checkpoints").glob("model_*.pt")) if (run_dir / "checkpoints").is_dir() else []
+    )
+    return models[-1] if models else None
+
+
+def _browser_url(url: str | None, request: Request) -> str | None:
+    """The viewer's address as the browser can reach it: a wildcard bind becomes the host the API was called on."""
+    if not url:
+        return None
+    parts = urlsplit(url)
+    host = parts.hostname or ""
+    if host in ("0.0.0.0", "::", "") and request.url.hostname:
+        name = request.url.hostname
+        name = f"[{name}]" if ":" in name else name
+        return f"{parts.scheme}://{name}:{parts.port}"
+    return url
+
+
+def _out(
+    reply: dict[str, Any], request: Request, cls: type[ViewerOut] = ViewerOut, **extra: Any
+) -> ViewerOut:
+    data = {k: v for k, v in reply.items() if k in cls.model_fields}
+    data.update(extra)
+    data["url"] = _browser_url(reply.get("url"), request)
+    return cls(**data)
+
+
+def _runs_for(svc, run_ids: list[int], body: bool) -> tuple[list[Path], str]:
+    dirs: list[Path] = []
+    motions: dict[int, str] = {}
+    with svc.db.read() as s:
+        for rid in run_ids:
+            run = s.get(Run, rid) if body else run_or_404(s, rid)
+            if run is None:
+                raise field_error("run_ids", f"run {rid} not found")
+            state = run.job.state if run.job else "unknown"
+            run_dir = Path(run.run_dir)
+            if checkpoint_of(run_dir) is None:
+                raise HTTPException(
+                    status.HTTP_409_CONFLICT,
+                    detail=f"run {rid} has no checkpoint yet (its job is {state}); "
+                    "the viewer can show it once the worker uploads the first checkpoint",
+                )
+            dirs.append(run_dir)
+            motions[rid] = run.motion
+    if len(set(motions.values())) > 1:
+        names = ", ".join(f"run {r}: {m}" for r, m in motions.items())
+        raise field_error("run_ids", f"runs shown side by side must share one motion ({names})")
+    return dirs, next(iter(motions.values()))
+
+
+async def _open(svc, request: Request, run_ids: list[int], body: bool) -> ViewerOut:
+    if svc.viewer is None or svc.settings.viewer == "off":
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            detail="the 3D viewer is off on this server (MHIT_VIEWER=off)",
+        )
+    run_ids = list(dict.fromkeys(run_ids))
+    dirs, motion = await run_in_threadpool(_runs_for, svc, run_ids, body)
+    try:
+        reply = await run_in_threadpool(svc.viewer.open, dirs, motion, run_ids)
+    except ViewerRefused as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=f"the viewer cannot show it: {exc}") from None
+    except ViewerUnavailable as exc:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE, detail=f"{exc}; the next request starts a new viewer"
+        ) from None
+    return _out(reply, request, run_ids=run_ids)
+
+
+@router.post("/api/runs/{run_id}/viewer", dependencies=Authorized, responses={409: {}, 503: {}})
+async def open_run(run_id: RunId, request: Request, svc: ServiceDep) -> ViewerOut:
+    """Load this run's latest checkpoint into the viewer (SRB and full body side by side) and return its URL.
+
+    The first call starts the viewer process; later calls reuse it (same address). 409: no checkpoint yet;
+    503: the viewer is off or failed (the next call starts a new one)."""
+    return await _open(svc, request, [run_id], body=False)
+
+
+@router.post("/api/viewer", dependencies=Authorized, responses={409: {}, 503: {}})
+async def open_runs(body: ViewerOpenIn, request: Request, svc: ServiceDep) -> ViewerOut:
+    """Compare runs of one motion (for example MHIT, DT and IT of one seed) side by side from the same start."""
+    return await _open(svc, request, body.run_ids, body=True)
+
+
+@router.get("/api/viewer")
+async def viewer_state(request: Request, svc: ServiceDep) -> ViewerState:
+    """Whether the viewer process runs, its address and pid, and what it shows (lanes and their runs)."""
+    if svc.viewer is None:
+        return ViewerState(mode=svc.settings.viewer, running=False, url=None)
+    state = await run_in_threadpool(svc.viewer.state)
+    return _out(state, request, ViewerState)  # type: ignore[return-value]

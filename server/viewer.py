@@ -1,0 +1,218 @@
+"""The service's 3D viewer: one child process, started on demand (or at start-up), reused, restarted if it died.
+
+The viewer imports torch and MuJoCo and runs rollouts in real time, so it lives in its own process
+(`python -m mhit_core.viewer.control`), bound to the API's host on `MHIT_VIEWER_PORT` (default: the API's
+port + 1; viser moves on when that port is busy, so the port is read back from the child's replies). The API
+speaks to it over the child's stdin/stdout (JSON lines, protocol in `mhit_core/viewer/control.py`); the pipe
+is private to this process and closing it ends the child, so a killed API never leaves a viewer behind.
+
+`ViewerProcess.request` blocks (a load takes seconds): the routers call it in a worker thread, never on the
+event loop. Requests are serialised by one lock: the viewer shows one set of runs at a time.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import select
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from server.settings import REPO_ROOT, Settings
+
+log = logging.getLogger("mhit.viewer")
+
+
+class ViewerUnavailable(RuntimeError):
+    """The viewer is off, would not start, died or did not answer (HTTP 503)."""
+
+
+class ViewerRefused(ValueError):
+    """The viewer could not show these runs (HTTP 409, one line)."""
+
+
+class ViewerProcess:
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.mode = settings.viewer
+        self.proc: subprocess.Popen | None = None
+        self.starts = 0  # how many processes this API has started (a restart after a crash counts)
+        self.last_state: dict[str, Any] = {}
+        self.run_ids: list[int] = []  # the runs the service asked it to show last
+        self._lock = threading.Lock()
+        self._buf = b""
+        self._next_id = 0
+        self._log_path = settings.data / "viewer.log"
+
+    # ---------------------------------------------------------------------------------------------- process
+
+    @property
+    def port(self) -> int:
+        if self.settings.viewer_port is not None:
+            return self.settings.viewer_port
+        return self.settings.port + 1 if self.settings.port < 65535 else 0
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def _start(self) -> None:
+        self.settings.data.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ)
+        threads = str(self.settings.viewer_threads)
+        env.update(MHIT_TORCH_THREADS=threads, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p)
+        cmd = [
+            sys.executable, "-m", "mhit_core.viewer.control", "--host", self.settings.host,
+            "--port", str(self.port), "--runs-root", str(self.settings.runs_dir.resolve()), "--threads", threads,
+        ]  # fmt: skip
+        with open(self._log_path, "ab") as err:
+            self.proc = subprocess.Popen(
+                cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env, cwd=REPO_ROOT
+            )
+        self._buf = b""
+        self.starts += 1
+        self.run_ids = []
+        try:
+            first = self._read(self.settings.viewer_start_s)
+        except ViewerUnavailable:
+            self._kill()
+            raise
+        if not first.get("ready"):
+            self._kill()
+            raise ViewerUnavailable(f"the viewer process said {first!r} instead of ready")
+        log.info("viewer process %d started (port %d requested)", self.proc.pid, self.port)
+
+    def _kill(self) -> None:
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+        for pipe in (proc.stdin, proc.stdout):
+            if pipe is not None:
+                pipe.close()
+
+    def _log_tail(self) -> str:
+        try:
+            lines = [ln for ln in self._log_path.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1][:300] if lines else ""
+
+    def _read(self, timeout: float) -> dict[str, Any]:
+        """One reply line from the child, or ViewerUnavailable when it exits or stays silent."""
+        assert self.proc is not None and self.proc.stdout is not None
+        fd = self.proc.stdout.fileno()
+        deadline = time.monotonic() + timeout
+        while b"\n" not in self._buf:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ViewerUnavailable(f"the viewer did not answer within {timeout:.0f} s")
+            ready, _, _ = select.select([fd], [], [], min(left, 1.0))
+            if not ready:
+                continue
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                code = self.proc.wait(timeout=10)
+                tail = self._log_tail()
+                raise ViewerUnavailable(
+                    f"the viewer process exited (code {code})" + (f": {tail}" if tail else "")
+                )
+            self._buf += chunk
+        line, self._buf = self._buf.split(b"\n", 1)
+        return json.loads(line)
+
+    # --------------------------------------------------------------------------------------------- requests
+
+    def request(self, op: str, timeout: float | None = None, **fields: Any) -> dict[str, Any]:
+        """Send one request (starting the process if it is not running) and return its reply."""
+        if self.mode == "off":
+            raise ViewerUnavailable("the 3D viewer is off on this server (MHIT_VIEWER=off)")
+        with self._lock:
+            if not self.alive():
+                if self.proc is not None:
+                    log.warning("viewer process %d had exited (code %s): restarting", self.proc.pid,
+                                self.proc.returncode)  # fmt: skip
+                    self._kill()
+                self._start()
+            assert self.proc is not None and self.proc.stdin is not None
+            self._next_id += 1
+            rid = self._next_id
+            try:
+                self.proc.stdin.write((json.dumps({"id": rid, "op": op, **fields}) + "\n").encode())
+                self.proc.stdin.flush()
+                while True:
+                    reply = self._read(timeout or self.settings.viewer_timeout_s)
+                    if reply.get("id") == rid:
+                        break
+            except (BrokenPipeError, ViewerUnavailable, ValueError) as exc:
+                # A viewer that died or hangs is replaced at the next request.
+                self._kill()
+                if isinstance(exc, ViewerUnavailable):
+                    raise
+                raise ViewerUnavailable(f"the viewer process failed: {type(exc).__name__}: {exc}") from exc
+            if not reply.get("ok"):
+                if reply.get("kind") == "lane":
+                    raise ViewerRefused(reply.get("error") or "the viewer cannot show this run")
+                raise ViewerUnavailable(f"the viewer failed: {reply.get('error')}")
+            self.last_state = reply
+            return reply
+
+    def open(self, run_dirs: list[Path], motion: str, run_ids: list[int]) -> dict[str, Any]:
+        reply = self.request("open", runs=[str(p) for p in run_dirs], motion=motion, show_srb=True)
+        self.run_ids = list(run_ids)
+        return reply
+
+    def state(self, wait_s: float = 0.5) -> dict[str, Any]:
+        """The viewer's state without starting it; the last known state while a load holds the process."""
+        out: dict[str, Any] = {"mode": self.mode, "running": self.alive(), "starts": self.starts}
+        out["pid"] = self.proc.pid if self.alive() else None
+        if not self.alive():
+            return out | {"busy": False, "run_ids": [], "lanes": [], "port": None, "url": None}
+        if not self._lock.acquire(timeout=wait_s):
+            return out | {"busy": True, **_public(self.last_state), "run_ids": self.run_ids}
+        self._lock.release()
+        try:
+            reply = self.request("state", timeout=10)
+        except (ViewerUnavailable, ViewerRefused):
+            return out | {
+                "running": False,
+                "busy": False,
+                "run_ids": [],
+                "lanes": [],
+                "port": None,
+                "url": None,
+            }
+        return out | {"busy": False, **_public(reply), "run_ids": self.run_ids}
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Close the pipe (the child closes its server and exits); SIGTERM, then SIGKILL if it lingers."""
+        with self._lock:
+            proc = self.proc
+            if proc is None:
+                return
+            if proc.poll() is None:
+                try:
+                    assert proc.stdin is not None
+                    proc.stdin.close()
+                except OSError:
+                    pass
+                try:
+                    proc.wait(timeout=timeout)
+                except subprocess.TimeoutExpired:
+                    proc.terminate()
+                    try:
+                        proc.wait(timeout=timeout)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+            self._kill()
+
+
+def _public(reply: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in reply.items() if k not in ("id", "ok")}
