@@ -1,0 +1,90 @@
+"""Write the comparison of a sweep (paper Fig. 4): PNG figures and summary.json, in DIR/report/ by default.
+
+Examples:
+  mhit report sweeps/bf                    # figures + sweeps/bf/report/summary.json
+  mhit report sweeps/bf --json             # ... and print the summary on stdout
+  mhit report sweeps/bf --smoothing 10 --converged-mode stays
+
+Definitions (converged iteration, final-mean window, normalized return, max-min, best seed) are those of
+mhit_core.evaluation.comparison and docs/evaluation.md; the flags below change their open choices.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from jobs.cli import UsageError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from mhit_core.evaluation.comparison import DEFAULT
+
+    parser.add_argument("dir", metavar="DIR", help="sweep directory (or a directory of <method>/seed_S runs)")
+    parser.add_argument("--out", help="where to write the figures and summary.json (default DIR/report)")
+    parser.add_argument("--json", action="store_true", help="print summary.json on stdout")
+    parser.add_argument(
+        "--final-window-fraction",
+        type=float,
+        default=DEFAULT.final_window_fraction,
+        help=f"share of a run's last iterations in its final mean (default {DEFAULT.final_window_fraction})",
+    )
+    parser.add_argument(
+        "--final-window-min",
+        type=int,
+        default=DEFAULT.final_window_min,
+        help=f"at least this many iterations in the final mean (default {DEFAULT.final_window_min})",
+    )
+    parser.add_argument(
+        "--smoothing",
+        type=int,
+        default=DEFAULT.smoothing,
+        help=f"trailing moving average before the 99%% test (default {DEFAULT.smoothing}: raw returns)",
+    )
+    parser.add_argument(
+        "--converged-mode",
+        default=DEFAULT.converged_mode,
+        help="first: first iteration reaching 99%% (paper, default); stays: first one never to fall back",
+    )
+    parser.add_argument("--return-key", default=DEFAULT.return_key, help="metrics.jsonl key of the return")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mhit_core.evaluation.comparison import ComparisonConfig
+
+    cfg = ComparisonConfig(
+        return_key=args.return_key,
+        final_window_fraction=args.final_window_fraction,
+        final_window_min=args.final_window_min,
+        smoothing=args.smoothing,
+        converged_mode=args.converged_mode,
+    )
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+    from mhit_core.evaluation.report import ReportError, _finite, write_report
+
+    try:
+        summary = write_report(args.dir, args.out, cfg)
+    except ReportError as exc:
+        raise UsageError(str(exc)) from None
+    if args.json:
+        print(json.dumps(_finite(summary), indent=2))
+    else:
+        for m, s in summary["methods"].items():
+            ci, nr = s["converged_iteration"], s["normalized_return"]
+
+            def f(x: float | None, fmt: str) -> str:
+                return "-" if x is None else format(x, fmt)
+
+            print(
+                f"{m:8s} runs {len(s['runs'])}  converged it {f(ci['mean'], '.1f')} "
+                f"[{f(ci['min'], '.0f')}, {f(ci['max'], '.0f')}]  normalized return {f(nr['mean'], '.3f')} "
+                f"(max-min {f(nr['max_min'], '.3f')})  best seed {s['best_seed']}"
+            )
+        for e in summary["errors"]:
+            print(f"{e['method']:8s} seed {e['seed']}: {e['message']}")
+        print("wrote " + ", ".join(summary["figures"]))
+    return 0
