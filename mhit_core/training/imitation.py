@@ -1,0 +1,593 @@
+"""Imitation transfer (IT), the baseline of paper Sec. V-B: DeepMimic (Peng et al. 2018, "DeepMimic:
+Example-Guided Deep Reinforcement Learning of Physics-Based Character Skills", ACM TOG 37(4)) on a kinematic
+reference recorded from the SRB policy, with reference state initialisation (RSI) and early termination (ET).
+
+Pieces, in the order a run uses them:
+1. `record_reference(policy, motion)`: roll the SRB policy (deterministic) over the motion in several envs, keep
+   the best completed episode: base pose and velocities, feet, contacts at every control step.
+2. `leg_ik`: analytic 3-DoF inverse kinematics of each foot (the inverse of `go1.leg_fk`), vectorised, gives the
+   joint references; joint velocities by central differences. Saved with the motion and timing to an npz.
+3. `ImitationReference.load(path)`, `reference_at(phase)` / `at_step(step)`: the reference frame of each env.
+4. `deepmimic_reward(state, qpos, qvel, ref) -> (total, terms)`: DeepMimic's four terms and weights, adapted to a
+   quadruped's floating base (docs/imitation.md).
+5. `rsi_init(ids, rng)`: a uniformly sampled reference step per env and the full-body state there (`BodyInit` +
+   joint angles and velocities); `apply_rsi(env, ids, rsi)` puts it into a full-body MotionEnv.
+6. `early_termination(state, ref)`: trunk contact, or the base too far from the reference (height, orientation).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mhit_core.robot import go1
+from mhit_core.state import BodyInit, BodyState
+
+FORMAT = "mhit-imitation-reference/1"
+
+
+# --------------------------------------------------------------------------------------------- configuration
+@dataclass
+class DeepMimicConfig:
+    """DeepMimic's reward weights and error scales (Peng et al. 2018, Eq. 7-11) and the IT choices."""
+
+    w_pose: float = 0.65
+    w_velocity: float = 0.1
+    w_end_effector: float = 0.15
+    w_root: float = 0.1
+    k_pose: float = 2.0
+    k_velocity: float = 0.1
+    k_end_effector: float = 40.0
+    k_root: float = 10.0
+    pose_includes_base_orientation: bool = True  # DeepMimic's pose error includes the root joint's rotation
+    velocity_includes_base_angular: bool = True  # ... and its velocity error the root's angular velocity
+    # early termination (ET)
+    et_trunk_contact: bool = True  # DeepMimic: the torso/head touching the ground ends the episode
+    et_max_height_error: float | None = 0.25  # m, |z_base - z_ref|
+    et_max_orientation_error: float | None = 1.0  # rad, angle of R_ref^T R
+    et_max_position_error: float | None = None  # m, ||p_base - p_ref|| (off by default)
+    # reference state initialisation (RSI)
+    rsi_max_step_fraction: float = 0.9  # sample steps in [0, fraction * T): leave at least a few steps to act
+
+    def __post_init__(self) -> None:
+        for f in ("k_pose", "k_velocity", "k_end_effector", "k_root"):
+            if not getattr(self, f) > 0:
+                raise ValueError(f"imitation.{f} must be > 0, got {getattr(self, f)}")
+        if not 0.0 < self.rsi_max_step_fraction <= 1.0:
+            raise ValueError(
+                f"imitation.rsi_max_step_fraction must be in (0, 1], got {self.rsi_max_step_fraction}"
+            )
+
+    @classmethod
+    def from_any(cls, value: DeepMimicConfig | dict | None) -> DeepMimicConfig:
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        unknown = sorted(set(value) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"imitation.{unknown[0]}: unknown imitation setting")
+        return cls(**value)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------------------------------------ kinematics
+def leg_ik(feet_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joint angles (..., 4, 3) for foot centres (..., 4, 3) in the trunk frame, and the residual (..., 4) in m.
+
+    The inverse of `go1.leg_fk`: the abduction angle a rotates the leg plane about x so that the thigh offset
+    (side * 0.08 m) stays sideways; in that plane the thigh/calf pair is a 2-link arm with the knee bent
+    backwards (calf < 0, the only sign the Go1's calf range allows). The abduction has two roots (the foot
+    below, z' < 0, or above, z' > 0, the hip in the leg plane); both are solved and the one that reaches the
+    point within the joint ranges wins (ties: the smaller |a|). Unreachable points are projected onto the
+    workspace (reach clamped to [|l1 - l2|, l1 + l2]) and the angles clipped to the joint ranges; the residual
+    says by how much the result misses.
+    """
+    p = np.asarray(feet_b, dtype=float)
+    rel = p - go1.HIP_OFFSETS
+    px, py, pz = rel[..., 0], rel[..., 1], rel[..., 2]
+    d = go1.THIGH_OFFSET
+    y = np.broadcast_to(go1.LEG_SIDE * d, px.shape)
+    l1, l2 = go1.THIGH_LENGTH, go1.CALF_LENGTH
+    lo, hi = go1.JOINT_RANGES_PER_LEG[:, 0], go1.JOINT_RANGES_PER_LEG[:, 1]
+    best_q, best_err, best_a = None, None, None
+    for sign in (-1.0, 1.0):
+        # abduction: (py, pz) = Rx(a) (y, z'), |(py, pz)|^2 = d^2 + z'^2
+        zp = sign * np.sqrt(np.maximum(py**2 + pz**2 - d**2, 0.0))
+        a = np.arctan2(pz, py) - np.arctan2(zp, y)
+        a = (a + np.pi) % (2.0 * np.pi) - np.pi
+        # planar 2-link: (-x, -z') = l1 (sin t, cos t) + l2 (sin(t + c), cos(t + c))
+        reach = np.clip(np.sqrt(px**2 + zp**2), abs(l1 - l2) + 1e-9, l1 + l2 - 1e-9)
+        cos_c = np.clip((reach**2 - l1**2 - l2**2) / (2.0 * l1 * l2), -1.0, 1.0)
+        c = -np.arccos(cos_c)
+        t = np.arctan2(-px, -zp) - np.arctan2(l2 * np.sin(c), l1 + l2 * np.cos(c))
+        t = (t - lo[1]) % (2.0 * np.pi) + lo[1]  # thigh range is 5.2 rad wide: wrap into [lo, lo + 2 pi)
+        q = np.clip(np.stack([a, t, c], axis=-1), lo, hi)
+        err = np.linalg.norm(legs_fk(q) - p, axis=-1)
+        if best_q is None:
+            best_q, best_err, best_a = q, err, np.abs(q[..., 0])
+            continue
+        better = (err < best_err - 1e-9) | ((np.abs(err - best_err) <= 1e-9) & (np.abs(q[..., 0]) < best_a))
+        best_q = np.where(better[..., None], q, best_q)
+        best_err = np.where(better, err, best_err)
+        best_a = np.where(better, np.abs(q[..., 0]), best_a)
+    return best_q, best_err
+
+
+def legs_fk(q: np.ndarray) -> np.ndarray:
+    """Foot centres (..., 4, 3) in the trunk frame for joint angles (..., 4, 3) (`go1.leg_fk` for all legs)."""
+    q = np.asarray(q, dtype=float)
+    return np.stack([go1.leg_fk(q[..., i, :], i) for i in range(4)], axis=-2)
+
+
+def _rot_to_quat(rot: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) -> (T, 4) (w, x, y, z), w >= 0 where possible, signs made continuous along T."""
+    from mhit_core.fullbody.sim import rot_to_quat
+
+    q = rot_to_quat(rot)
+    for i in range(1, len(q)):  # keep consecutive quaternions in the same hemisphere (for interpolation)
+        if np.dot(q[i], q[i - 1]) < 0:
+            q[i] = -q[i]
+    return q
+
+
+def _quat_to_rot(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+        ],
+        dim=-1,
+    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
+
+
+def rotation_angle(r_a: torch.Tensor, r_b: torch.Tensor) -> torch.Tensor:
+    """Angle (rad) of the rotation between r_a and r_b: arccos((tr(R_a^T R_b) - 1) / 2), (N,)."""
+    tr = (r_a * r_b).sum(dim=(-1, -2))
+    return torch.arccos(((tr - 1.0) * 0.5).clamp(-1.0, 1.0))
+
+
+# ---------------------------------------------------------------------------------------------- the reference
+@dataclass
+class ReferenceFrame:
+    """The reference at one phase per env (torch, (N, ...)): what the reward, RSI and ET compare against."""
+
+    step: torch.Tensor  # (N,) long, the sample index (floor of the phase)
+    pos: torch.Tensor  # (N, 3) base origin, world
+    rot: torch.Tensor  # (N, 3, 3)
+    lin_vel: torch.Tensor  # (N, 3) world
+    ang_vel: torch.Tensor  # (N, 3) world
+    feet: torch.Tensor  # (N, 4, 3) world (the IK feet: what the full body can reach)
+    joints: torch.Tensor  # (N, 12)
+    joint_vel: torch.Tensor  # (N, 12)
+    contact: torch.Tensor  # (N, 4) float
+
+
+@dataclass
+class ImitationReference:
+    """A recorded SRB trajectory with its joint references (numpy arrays over T control steps)."""
+
+    motion: str
+    control_dt: float
+    duration: float
+    pos: np.ndarray  # (T, 3)
+    quat: np.ndarray  # (T, 4) w, x, y, z (hemisphere-continuous)
+    lin_vel: np.ndarray  # (T, 3) world
+    ang_vel: np.ndarray  # (T, 3) world
+    feet: np.ndarray  # (T, 4, 3) world, as recorded from the SRB
+    contact: np.ndarray  # (T, 4)
+    joints: np.ndarray  # (T, 12) IK of the recorded feet
+    joint_vel: np.ndarray  # (T, 12) central differences of `joints`
+    ik_error: np.ndarray  # (T, 4) m, |FK(IK(p)) - p| (non-zero only where the SRB foot left the workspace)
+    meta: dict[str, Any] = field(default_factory=dict)
+    device: str = "cpu"
+
+    # -- construction, files ---------------------------------------------------------------------------
+    @classmethod
+    def from_trajectory(
+        cls,
+        motion: str,
+        control_dt: float,
+        duration: float,
+        pos: np.ndarray,
+        rot: np.ndarray,
+        lin_vel: np.ndarray,
+        ang_vel: np.ndarray,
+        feet: np.ndarray,
+        contact: np.ndarray,
+        meta: dict[str, Any] | None = None,
+    ) -> ImitationReference:
+        """Joint references by IK of the feet (in the base frame) and central-difference joint velocities."""
+        pos, rot, feet = (np.asarray(x, dtype=float) for x in (pos, rot, feet))
+        feet_b = np.einsum("tji,tlj->tli", rot, feet - pos[:, None, :])  # R^T (p - p_base)
+        q, err = leg_ik(feet_b)
+        joints = q.reshape(len(pos), 12)
+        joint_vel = np.gradient(joints, control_dt, axis=0) if len(pos) > 1 else np.zeros_like(joints)
+        return cls(
+            motion=motion,
+            control_dt=float(control_dt),
+            duration=float(duration),
+            pos=pos,
+            quat=_rot_to_quat(rot),
+            lin_vel=np.asarray(lin_vel, dtype=float),
+            ang_vel=np.asarray(ang_vel, dtype=float),
+            feet=feet,
+            contact=np.asarray(contact, dtype=float),
+            joints=joints,
+            joint_vel=joint_vel,
+            ik_error=err,
+            meta=dict(meta or {}),
+        )
+
+    @property
+    def num_steps(self) -> int:
+        return int(len(self.pos))
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        meta = {**self.meta, "format": FORMAT, "motion": self.motion, "control_dt": self.control_dt,
+                "duration": self.duration, "num_steps": self.num_steps}  # fmt: skip
+        np.savez(
+            tmp,
+            meta=np.array(json.dumps(meta)),
+            time=np.arange(self.num_steps) * self.control_dt,
+            phase=np.arange(self.num_steps) / self.num_steps,
+            pos=self.pos, quat=self.quat, lin_vel=self.lin_vel, ang_vel=self.ang_vel, feet=self.feet,
+            contact=self.contact, joints=self.joints, joint_vel=self.joint_vel, ik_error=self.ik_error,
+        )  # fmt: skip
+        tmp.replace(path)  # never a torn file
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> ImitationReference:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no imitation reference at {path}")
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            if meta.get("format") != FORMAT:
+                raise ValueError(f"{path}: not an imitation reference ({meta.get('format')!r})")
+            arrays = {k: z[k] for k in ("pos", "quat", "lin_vel", "ang_vel", "feet", "contact", "joints",
+                                        "joint_vel", "ik_error")}  # fmt: skip
+        return cls(
+            motion=meta["motion"], control_dt=float(meta["control_dt"]), duration=float(meta["duration"]),
+            meta=meta, device=str(device), **arrays,
+        )  # fmt: skip
+
+    # -- lookup ----------------------------------------------------------------------------------------
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        cache = self.__dict__.get("_cache")
+        if cache is None:
+            f32 = torch.float32
+            rot = _quat_to_rot(torch.as_tensor(self.quat, dtype=torch.float64)).to(f32)
+            pos = torch.as_tensor(self.pos, dtype=f32)
+            q = self.joints.reshape(-1, 4, 3)
+            feet_ik = torch.as_tensor(legs_fk(q), dtype=f32)  # base frame
+            feet_w = pos[:, None, :] + torch.einsum("tij,tlj->tli", rot, feet_ik)
+            cache = {
+                "pos": pos, "quat": torch.as_tensor(self.quat, dtype=f32), "rot": rot,
+                "lin_vel": torch.as_tensor(self.lin_vel, dtype=f32),
+                "ang_vel": torch.as_tensor(self.ang_vel, dtype=f32), "feet": feet_w,
+                "joints": torch.as_tensor(self.joints, dtype=f32),
+                "joint_vel": torch.as_tensor(self.joint_vel, dtype=f32),
+                "contact": torch.as_tensor(self.contact, dtype=f32),
+            }  # fmt: skip
+            cache = {k: v.to(self.device) for k, v in cache.items()}
+            self.__dict__["_cache"] = cache
+        return cache
+
+    def at_step(self, step: torch.Tensor) -> ReferenceFrame:
+        """The recorded sample of each env's control step (clamped to the last sample)."""
+        c = self._tensors()
+        k = step.to(device=self.device, dtype=torch.long).clamp(0, self.num_steps - 1)
+        return ReferenceFrame(
+            step=k, pos=c["pos"][k], rot=c["rot"][k], lin_vel=c["lin_vel"][k], ang_vel=c["ang_vel"][k],
+            feet=c["feet"][k], joints=c["joints"][k], joint_vel=c["joint_vel"][k], contact=c["contact"][k],
+        )  # fmt: skip
+
+    def reference_at(self, phase: torch.Tensor) -> ReferenceFrame:
+        """The reference at `phase` in [0, 1] (N,): phase * T samples, linear between samples (quaternions
+        normalised-linear), held at the last sample beyond it. Contacts are those of the lower sample."""
+        c = self._tensors()
+        x = (phase.to(device=self.device, dtype=torch.float32) * self.num_steps).clamp(
+            0.0, self.num_steps - 1
+        )
+        k0 = x.floor().long()
+        k1 = (k0 + 1).clamp(max=self.num_steps - 1)
+        w = (x - k0.float()).unsqueeze(-1)
+
+        def lerp(key: str) -> torch.Tensor:
+            a, b = c[key][k0], c[key][k1]
+            ww = w.reshape(w.shape[0], *([1] * (a.dim() - 1)))
+            return a + ww * (b - a)
+
+        quat = lerp("quat")
+        quat = quat / quat.norm(dim=-1, keepdim=True)
+        rot = _quat_to_rot(quat)
+        joints = lerp("joints")
+        base_feet = torch.as_tensor(
+            legs_fk(joints.detach().cpu().double().numpy().reshape(-1, 4, 3)), dtype=torch.float32
+        ).to(self.device)
+        pos = lerp("pos")
+        return ReferenceFrame(
+            step=k0, pos=pos, rot=rot, lin_vel=lerp("lin_vel"), ang_vel=lerp("ang_vel"),
+            feet=pos[:, None, :] + torch.einsum("nij,nlj->nli", rot, base_feet), joints=joints,
+            joint_vel=lerp("joint_vel"), contact=c["contact"][k0],
+        )  # fmt: skip
+
+    # -- RSI -------------------------------------------------------------------------------------------
+    def rsi_init(
+        self, ids: torch.Tensor, rng: torch.Generator | None = None, cfg: DeepMimicConfig | None = None
+    ) -> RSIState:
+        """Reference state initialisation: per env in `ids` a uniformly sampled step and the state there."""
+        cfg = cfg or DeepMimicConfig()
+        n = int(ids.numel()) if ids.dtype != torch.bool else int(ids.sum())
+        top = max(1, int(math.floor(cfg.rsi_max_step_fraction * self.num_steps)))
+        gen_dev = rng.device if rng is not None else torch.device("cpu")
+        step = torch.randint(0, top, (n,), generator=rng, device=gen_dev).to(self.device)
+        ref = self.at_step(step)
+        init = BodyInit(pos=ref.pos.clone(), rot=ref.rot.clone(), lin_vel=ref.lin_vel.clone(),
+                        ang_vel=ref.ang_vel.clone())  # fmt: skip
+        return RSIState(step=step, phase=step.float() / self.num_steps, init=init, joints=ref.joints.clone(),
+                        joint_vel=ref.joint_vel.clone())  # fmt: skip
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "motion": self.motion,
+            "num_steps": self.num_steps,
+            "control_dt": self.control_dt,
+            "ik_error_max_m": float(self.ik_error.max()),
+            "ik_error_mean_m": float(self.ik_error.mean()),
+            **{k: v for k, v in self.meta.items() if k in ("source", "success", "return", "episode")},
+        }
+
+
+@dataclass
+class RSIState:
+    """What RSI puts into the envs being reset."""
+
+    step: torch.Tensor  # (n,) control step of the motion (the env's episode_length_buf)
+    phase: torch.Tensor  # (n,) step / T
+    init: BodyInit
+    joints: torch.Tensor  # (n, 12)
+    joint_vel: torch.Tensor  # (n, 12)
+
+
+# ---------------------------------------------------------------------------------------------- the reward
+def deepmimic_reward(
+    state: BodyState,
+    qpos: torch.Tensor | None,
+    qvel: torch.Tensor | None,
+    ref: ReferenceFrame,
+    cfg: DeepMimicConfig | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """DeepMimic's imitation reward r = w_p r_p + w_v r_v + w_e r_e + w_c r_c (weights 0.65/0.1/0.15/0.1):
+
+    r_p = exp(-2 [sum_j (q_ref_j - q_j)^2 + theta(R_ref^T R)^2])       12 joints + the base orientation
+    r_v = exp(-0.1 [sum_j (dq_ref_j - dq_j)^2 + ||w_ref - w||^2])        joint rates + base angular velocity
+    r_e = exp(-40 sum_e ||(p_ref_e - p_ref_base) - (p_e - p_base)||^2)   feet relative to the base, world axes
+    r_c = exp(-10 ||p_ref_base - p_base||^2)                            the base ("root") position
+    `qpos`/`qvel` (N, 12) default to the state's proprio. Returns the total and each weighted term.
+    """
+    c = cfg or DeepMimicConfig()
+    if qpos is None or qvel is None:
+        if state.proprio is None:
+            raise ValueError("deepmimic_reward needs joint positions/velocities (the full-body proprio)")
+        qpos = state.proprio[:, :12] if qpos is None else qpos
+        qvel = state.proprio[:, 12:24] if qvel is None else qvel
+    rot = state.rot.float()
+    pose_err = (ref.joints - qpos.float()).square().sum(-1)
+    if c.pose_includes_base_orientation:
+        pose_err = pose_err + rotation_angle(ref.rot, rot).square()
+    vel_err = (ref.joint_vel - qvel.float()).square().sum(-1)
+    if c.velocity_includes_base_angular:
+        vel_err = vel_err + (ref.ang_vel - state.ang_vel.float()).square().sum(-1)
+    pos = state.pos.float()
+    ee_err = (
+        ((ref.feet - ref.pos[:, None, :]) - (state.feet.float() - pos[:, None, :])).square().sum((-1, -2))
+    )
+    root_err = (ref.pos - pos).square().sum(-1)
+    terms = {
+        "imitation_pose": c.w_pose * torch.exp(-c.k_pose * pose_err),
+        "imitation_velocity": c.w_velocity * torch.exp(-c.k_velocity * vel_err),
+        "imitation_end_effector": c.w_end_effector * torch.exp(-c.k_end_effector * ee_err),
+        "imitation_root": c.w_root * torch.exp(-c.k_root * root_err),
+    }
+    total = terms["imitation_pose"] + terms["imitation_velocity"] + terms["imitation_end_effector"]
+    total = torch.nan_to_num(total + terms["imitation_root"], nan=0.0)
+    return total, terms
+
+
+def early_termination(
+    state: BodyState, ref: ReferenceFrame, cfg: DeepMimicConfig | None = None
+) -> torch.Tensor:
+    """ET (N,) bool: trunk contact, or the base height / orientation / position off the reference by too much."""
+    c = cfg or DeepMimicConfig()
+    out = torch.zeros(state.pos.shape[0], dtype=torch.bool, device=state.pos.device)
+    if c.et_trunk_contact:
+        out |= state.trunk_contact.to(torch.bool)
+    pos = state.pos.float()
+    if c.et_max_height_error is not None:
+        out |= (pos[:, 2] - ref.pos[:, 2]).abs() > c.et_max_height_error
+    if c.et_max_orientation_error is not None:
+        out |= rotation_angle(ref.rot, state.rot.float()) > c.et_max_orientation_error
+    if c.et_max_position_error is not None:
+        out |= (pos - ref.pos).norm(dim=-1) > c.et_max_position_error
+    return out | ~torch.isfinite(pos).all(-1)
+
+
+# ---------------------------------------------------------------------------------------- full-body plumbing
+def set_joint_state(sim: Any, ids: torch.Tensor, joints: torch.Tensor, joint_vel: torch.Tensor) -> None:
+    """Write joint angles/velocities of copies `ids` into a `FullBodySim` (after its `reset`, which puts the
+    legs at the home pose), then recompute its derived quantities. Uses the batch's bound qpos/qvel views."""
+    import mujoco
+
+    idx = ids.detach().cpu().numpy().reshape(-1)
+    idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.int64)
+    if idx.size == 0:
+        return
+    sim._qpos[idx, 7:] = joints.detach().cpu().double().numpy()
+    sim._qvel[idx, 6:] = joint_vel.detach().cpu().double().numpy()
+    sim.batch.forward(idx, stage=int(mujoco.mjtStage.mjSTAGE_VEL))
+
+
+def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Tensor]:
+    """Put full-body MotionEnv envs `ids` into the RSI state: the standard reset (trackers, commands), then the
+    base pose/velocity and joints of the reference, and the env's step counter at the sampled step so that its
+    contact plan and phase follow the reference. Returns the env's new observations."""
+    from mhit_core.srb.dynamics import mtv
+
+    if ids.dtype == torch.bool:
+        ids = ids.nonzero().squeeze(-1)
+    if ids.numel() == 0:
+        return env.get_observations()
+    env._reset_ids(ids)
+    env.backend.reset(ids, rsi.init)
+    set_joint_state(env.backend, ids, rsi.joints, rsi.joint_vel)
+    step = rsi.step.to(env.episode_length_buf.device)
+    env.episode_length_buf[ids] = step
+    env.prev_stance[ids] = env.tables.stance[env._row(step)]
+    st = env.backend.state()
+    env.liftoff_world[ids] = st.feet[ids].to(env.liftoff_world.dtype)
+    env.liftoff_base[ids] = mtv(st.rot[ids].unsqueeze(1), st.feet[ids] - st.pos[ids].unsqueeze(1)).float()
+    env._obs = env._observe()
+    return env._obs
+
+
+# ------------------------------------------------------------------------------------------------- recording
+@torch.no_grad()
+def record_reference(
+    policy: Any,
+    motion: str,
+    episodes: int = 16,
+    seed: int = 0,
+    env_overrides: dict[str, Any] | None = None,
+    meta: dict[str, Any] | None = None,
+) -> ImitationReference:
+    """Roll `policy` (TensorDict -> actions, deterministic) in `episodes` SRB envs for one episode each and keep
+    the best: a successful episode with the highest return, else the completed one with the highest return,
+    else the longest. Samples are the state at the start of every control step (k = 0 .. T-1)."""
+    from mhit_core.env import make_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    env = make_env(motion, backend="srb", num_envs=episodes, seed=seed, **(env_overrides or {}))
+    venv = MotionVecEnv(env)
+    obs = venv.reset()
+    n, steps = episodes, int(env.max_episode_length)
+    keys = ("pos", "rot", "lin_vel", "ang_vel", "feet", "contact")
+    rec = {k: [] for k in keys}
+    alive = torch.ones(n, dtype=torch.bool)
+    length = torch.zeros(n, dtype=torch.long)
+    ret = torch.zeros(n)
+    success = torch.zeros(n, dtype=torch.bool)
+    completed = torch.zeros(n, dtype=torch.bool)
+    for _ in range(steps):
+        s = env.backend.state()
+        for k in keys:
+            rec[k].append(getattr(s, k).detach().cpu().double().clone())
+        obs, reward, done, _ = venv.step(policy(obs))
+        info = venv.last_info
+        ret += reward.cpu() * alive
+        length += alive.long()
+        ended = done.cpu().bool() & alive
+        if bool(ended.any()):
+            completed |= ended & info["time_outs"].cpu().bool()
+            success |= ended & info["success"].cpu().bool()
+        alive &= ~done.cpu().bool()
+        if not bool(alive.any()):
+            break
+    completed |= alive  # still running at the motion's end
+    score = ret.clone()
+    score[~completed] = -1e9 + length[~completed].float()
+    score[success] += 1e9
+    best = int(score.argmax())
+    t = int(length[best])
+    arr = {k: torch.stack(v)[:t, best].numpy() for k, v in rec.items()}
+    info_meta = {
+        "episode": best,
+        "success": bool(success[best]),
+        "completed": bool(completed[best]),
+        "return": float(ret[best]),
+        "episodes": n,
+        "seed": seed,
+        "created": time.time(),
+        **(meta or {}),
+    }
+    return ImitationReference.from_trajectory(
+        motion, env.control_dt, float(env.motion.duration), arr["pos"], arr["rot"], arr["lin_vel"],
+        arr["ang_vel"], arr["feet"], arr["contact"], meta=info_meta,
+    )  # fmt: skip
+
+
+def policy_from_checkpoint(path: str | Path) -> Any:
+    """The deterministic actor of an SRB run's checkpoint (as `mhit eval` rebuilds it)."""
+    import contextlib
+    import io
+
+    from rsl_rl.models import MLPModel
+    from tensordict import TensorDict
+
+    from mhit_core.training.checkpoints import load_checkpoint
+    from mhit_core.training.config import TrainConfig
+
+    ckpt = load_checkpoint(str(path))
+    cfg = TrainConfig.from_dict(dict(ckpt["config"]))
+    dims = ckpt.get("obs_dims") or cfg.resolved.get("obs_dims")
+    obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
+    q = cfg.policy
+    dist = {"class_name": "GaussianDistribution", "init_std": q.init_std, "std_type": q.std_type}
+    with contextlib.redirect_stdout(io.StringIO()):
+        actor = MLPModel(obs, {"actor": ["policy"]}, "actor", int(ckpt.get("num_actions") or 12),
+                         hidden_dims=list(q.actor_hidden_dims), activation=q.activation,
+                         obs_normalization=q.obs_normalization, distribution_cfg=dist)  # fmt: skip
+    actor.load_state_dict(ckpt["actor_state_dict"])
+    actor.eval()
+    return actor
+
+
+def record_from_checkpoint(
+    checkpoint: str | Path, out: str | Path, motion: str | None = None, episodes: int = 16, seed: int = 0
+) -> ImitationReference:
+    """Record the reference of an SRB checkpoint's policy and save it to `out` (npz)."""
+    from mhit_core.training.checkpoints import load_checkpoint
+
+    ckpt = load_checkpoint(str(checkpoint))
+    cfg = ckpt["config"]
+    motion = motion or cfg["motion"]
+    actor = policy_from_checkpoint(checkpoint)
+    ref = record_reference(
+        actor, motion, episodes=episodes, seed=seed, env_overrides=dict(cfg.get("env") or {}),
+        meta={"source": str(checkpoint), "source_iteration": int(ckpt.get("next_iteration", 0))},
+    )  # fmt: skip
+    ref.save(out)
+    return ref
+
+
+__all__ = [
+    "DeepMimicConfig",
+    "ImitationReference",
+    "RSIState",
+    "ReferenceFrame",
+    "apply_rsi",
+    "deepmimic_reward",
+    "early_termination",
+    "leg_ik",
+    "legs_fk",
+    "record_from_checkpoint",
+    "record_reference",
+    "rotation_angle",
+    "set_joint_state",
+]

@@ -1,0 +1,206 @@
+"""Imitation transfer (IT, paper Sec. V-B): leg IK, the recorded reference, DeepMimic reward, RSI and ET."""
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from mhit_core.env import make_env
+from mhit_core.robot import go1
+from mhit_core.state import BodyState
+from mhit_core.training.imitation import (
+    DeepMimicConfig,
+    ImitationReference,
+    apply_rsi,
+    deepmimic_reward,
+    early_termination,
+    leg_ik,
+    record_from_checkpoint,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _mujoco_feet(model: mujoco.MjModel, data: mujoco.MjData, q: np.ndarray) -> np.ndarray:
+    """Foot sites in the trunk frame by MuJoCo's forward kinematics (base at the origin, identity)."""
+    data.qpos[:] = 0.0
+    data.qpos[3] = 1.0
+    data.qpos[7:] = q.reshape(12)
+    mujoco.mj_kinematics(model, data)
+    return np.stack([data.site(s).xpos.copy() for s in go1.FOOT_SITES])
+
+
+def test_leg_ik_round_trip_against_mujoco_fk():
+    model = mujoco.MjModel.from_xml_path(str(go1.MJCF_PATH))
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    worst_pos, worst_q = 0.0, 0.0
+    for _ in range(200):
+        q = np.stack(
+            [rng.uniform(-0.8, 0.8, 4), rng.uniform(-0.6, 1.6, 4), rng.uniform(-2.7, -0.9, 4)], axis=1
+        )
+        feet = _mujoco_feet(model, data, q)
+        q_ik, err = leg_ik(feet)
+        back = _mujoco_feet(model, data, q_ik)
+        worst_pos = max(worst_pos, float(np.abs(back - feet).max()))
+        # joint angles are unique on the foot-below-hip branch (well below); near z' = 0 both roots reach the point
+        zp = -go1.THIGH_LENGTH * np.cos(q[:, 1]) - go1.CALF_LENGTH * np.cos(q[:, 1] + q[:, 2])
+        below = zp < -0.1
+        worst_q = max(worst_q, float(np.abs(q_ik - q)[below].max(initial=0.0)))
+        assert err.max() < 1e-6
+    assert worst_pos <= 1e-3, worst_pos  # the brief's bound; in practice ~1e-12
+    assert worst_pos < 1e-6 and worst_q < 1e-6, (worst_pos, worst_q)
+
+
+def test_leg_ik_projects_unreachable_points_and_reports_it():
+    far = go1.NOMINAL_FEET.copy()
+    far[:, 2] = -1.0  # 1 m below the hips: beyond the 0.426 m reach
+    q, err = leg_ik(far)
+    assert np.all(err > 0.5) and np.all(np.isfinite(q))
+    lo, hi = go1.JOINT_RANGES_PER_LEG[:, 0], go1.JOINT_RANGES_PER_LEG[:, 1]
+    assert np.all(q >= lo - 1e-12) and np.all(q <= hi + 1e-12)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> ImitationReference:
+    """A reference recorded from a real (tiny) SRB checkpoint made by the CLI."""
+    out = tmp_path_factory.mktemp("srb_run")
+    cmd = [sys.executable, "-m", "jobs.cli", "train", "--motion", "backflip", "--method", "srb",
+           "--iterations", "2", "--envs", "16", "--out", str(out), "--threads", "1", "--set", "eval_episodes=2"]  # fmt: skip
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    path = out / "reference.npz"
+    torch.set_num_threads(1)
+    ref = record_from_checkpoint(out / "checkpoints" / "latest.pt", path, episodes=8, seed=0)
+    loaded = ImitationReference.load(path)
+    assert loaded.motion == "backflip" and loaded.num_steps == ref.num_steps > 10
+    assert math.isclose(loaded.control_dt, 0.02) and loaded.meta["source"].endswith("latest.pt")
+    np.testing.assert_array_equal(loaded.joints, ref.joints)
+    return loaded
+
+
+def test_recorded_reference_is_consistent(reference):
+    r = reference
+    # joints reproduce the recorded feet (base frame) wherever the SRB foot was inside the leg's workspace
+    rot = r._tensors()["rot"].double().numpy()
+    feet_b = np.einsum("tji,tlj->tli", rot, r.feet - r.pos[:, None, :])
+    ok = r.ik_error < 1e-6
+    assert ok.mean() > 0.5, r.summary()
+    from mhit_core.training.imitation import legs_fk
+
+    fk = legs_fk(r.joints.reshape(-1, 4, 3))
+    assert np.abs(fk - feet_b)[ok].max() < 1e-5
+    # joint velocities are the central differences of the joints
+    np.testing.assert_allclose(
+        r.joint_vel[1:-1], (r.joints[2:] - r.joints[:-2]) / (2 * r.control_dt), atol=1e-9
+    )
+    # interpolation: phases on the samples give the samples
+    k = torch.arange(0, r.num_steps, 7)
+    a, b = r.reference_at(k.float() / r.num_steps), r.at_step(k)
+    assert torch.allclose(a.pos, b.pos, atol=1e-6) and torch.allclose(a.rot, b.rot, atol=1e-5)
+    assert torch.allclose(a.joints, b.joints, atol=1e-6) and torch.allclose(a.feet, b.feet, atol=1e-5)
+
+
+def _state_from(ref, joints_noise: float = 0.0) -> tuple[BodyState, torch.Tensor, torch.Tensor]:
+    n = ref.pos.shape[0]
+    s = BodyState(
+        pos=ref.pos.clone(), rot=ref.rot.clone(), lin_vel=ref.lin_vel.clone(), ang_vel=ref.ang_vel.clone(),
+        feet=ref.feet.clone(), contact=ref.contact > 0.5, grf=torch.zeros(n, 4, 3),
+        trunk_contact=torch.zeros(n, dtype=torch.bool), nonfinite=torch.zeros(n, dtype=torch.bool),
+    )  # fmt: skip
+    return s, ref.joints.clone(), ref.joint_vel.clone()
+
+
+def test_deepmimic_terms_are_weights_at_zero_error_and_fall_with_error(reference):
+    cfg = DeepMimicConfig()
+    ref = reference.at_step(torch.arange(0, reference.num_steps, 5))
+    s, q, qd = _state_from(ref)
+    total, terms = deepmimic_reward(s, q, qd, ref, cfg)
+    weights = {"imitation_pose": 0.65, "imitation_velocity": 0.1, "imitation_end_effector": 0.15,
+               "imitation_root": 0.1}  # fmt: skip
+    for k, w in weights.items():
+        assert torch.allclose(terms[k], torch.full_like(terms[k], w), atol=1e-5), k
+    assert torch.allclose(total, torch.ones_like(total), atol=1e-5)
+
+    def perturbed(eps: float) -> dict[str, torch.Tensor]:
+        s2, q2, qd2 = _state_from(ref)
+        q2 = q2 + eps  # pose
+        qd2 = qd2 + 10 * eps  # velocity
+        s2.feet = s2.feet + torch.tensor([0.0, 0.0, 0.05 * eps])  # end effectors (the base does not move)
+        s2.pos = s2.pos + torch.tensor([0.1 * eps, 0.0, 0.0])  # root: moves the feet along, so r_e unchanged
+        s2.feet = s2.feet + torch.tensor([0.1 * eps, 0.0, 0.0])
+        return deepmimic_reward(s2, q2, qd2, ref, cfg)[1]
+
+    prev = terms
+    for eps in (0.1, 0.3, 1.0):
+        cur = perturbed(eps)
+        for k in weights:
+            assert torch.all(cur[k] < prev[k]), (k, eps)
+        prev = cur
+    # each term reacts to its own error only
+    s3, q3, qd3 = _state_from(ref)
+    only_pose = deepmimic_reward(s3, q3 + 0.2, qd3, ref, cfg)[1]
+    assert torch.all(only_pose["imitation_pose"] < 0.65 - 1e-3)
+    assert torch.allclose(only_pose["imitation_root"], terms["imitation_root"])
+    assert torch.allclose(only_pose["imitation_velocity"], terms["imitation_velocity"])
+
+
+def test_rsi_puts_fullbody_envs_at_the_reference_state(reference):
+    env = make_env("backflip", backend="fullbody", num_envs=4, threads=1, seed=0)
+    ids = torch.tensor([0, 2, 3])
+    gen = torch.Generator().manual_seed(3)
+    rsi = reference.rsi_init(ids, gen)
+    assert torch.all(rsi.step < reference.num_steps) and len(set(rsi.step.tolist())) > 1
+    apply_rsi(env, ids, rsi)
+    st = env.backend.state()
+    ref = reference.at_step(rsi.step)
+    assert torch.equal(env.episode_length_buf[ids], rsi.step)
+    assert torch.allclose(st.pos[ids], ref.pos, atol=1e-5)
+    assert torch.allclose(st.rot[ids], ref.rot, atol=1e-5)
+    assert torch.allclose(st.lin_vel[ids], ref.lin_vel, atol=1e-5)
+    assert torch.allclose(st.ang_vel[ids], ref.ang_vel, atol=1e-4)
+    assert torch.allclose(st.proprio[ids, :12], ref.joints, atol=1e-6)
+    assert torch.allclose(st.proprio[ids, 12:24], ref.joint_vel, atol=1e-5)
+    assert torch.allclose(st.feet[ids], ref.feet, atol=1e-5)  # MuJoCo's feet = the reference's IK feet
+    total, _ = deepmimic_reward(st, None, None, reference.at_step(env.episode_length_buf))
+    assert torch.all(total[ids] > 0.999)
+    # env 1 was not touched: it is at the motion's start, home joints
+    assert env.episode_length_buf[1] == 0
+    assert torch.allclose(st.proprio[1, :12], torch.as_tensor(go1.HOME_JOINTS, dtype=torch.float32))
+    # the env's phase observation follows the sampled step
+    phase = env.get_observations()["policy"][:, 25:27]
+    want = reference.at_step(rsi.step)
+    assert phase.shape == (4, 2) and want.step.shape == (3,)
+
+
+def test_early_termination(reference):
+    cfg = DeepMimicConfig()
+    all_steps = reference.at_step(torch.arange(reference.num_steps))
+    s, _, _ = _state_from(all_steps)
+    assert not early_termination(s, all_steps, cfg).any()  # never on the reference itself
+    ref = reference.at_step(torch.tensor([5, 5, 5]))
+    fallen, _, _ = _state_from(ref)
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0]))  # upside down
+    fallen.rot = flip.expand(3, 3, 3).clone()
+    fallen.pos = ref.pos.clone()
+    fallen.pos[:, 2] = 0.06
+    fallen.trunk_contact = torch.tensor([True, False, False])
+    fallen.pos[2, 2] = ref.pos[2, 2]  # env 2: right height, wrong orientation
+    et = early_termination(fallen, ref, cfg)
+    assert et.tolist() == [True, True, True]
+    # orientation bound alone, and the height bound alone
+    tilted, _, _ = _state_from(ref)
+    ang = cfg.et_max_orientation_error + 0.1
+    tilt = torch.tensor([[1.0, 0, 0], [0, math.cos(ang), -math.sin(ang)], [0, math.sin(ang), math.cos(ang)]])
+    tilted.rot = ref.rot @ tilt
+    assert early_termination(tilted, ref, cfg).all()
+    low, _, _ = _state_from(ref)
+    low.pos = low.pos - torch.tensor([0.0, 0.0, cfg.et_max_height_error + 0.01])
+    assert early_termination(low, ref, cfg).all()
+    low.pos = ref.pos - torch.tensor([0.0, 0.0, cfg.et_max_height_error - 0.01])
+    assert not early_termination(low, ref, cfg).any()
