@@ -19,7 +19,6 @@ Metrics a motion does not define (no axis, no orientation keyframe, no commands)
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Any
 
@@ -154,39 +153,13 @@ def evaluate_checkpoint(
     path: str, episodes: int = 100, seed: int = 0, threads: int | None = None, overrides: dict | None = None
 ) -> dict[str, Any]:
     """`mhit eval`: rebuild the actor of a checkpoint (run or zoo file) from its config and evaluate it."""
-    import io
-
-    from rsl_rl.models import MLPModel
-    from tensordict import TensorDict
-
-    from mhit_core.training.checkpoints import load_checkpoint
+    from mhit_core.training.checkpoints import load_actor
     from mhit_core.training.runner import resolve_threads
 
     torch.set_num_threads(resolve_threads(threads))
-    ckpt = load_checkpoint(path)
-    cfg = TrainConfig.from_dict({k: v for k, v in ckpt["config"].items()})
+    actor, cfg, ckpt = load_actor(path)
     if overrides:
         cfg.env.update(overrides)
-    dims = ckpt.get("obs_dims") or cfg.resolved.get("obs_dims")
-    num_actions = int(ckpt.get("num_actions") or cfg.resolved.get("num_actions") or 12)
-    obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
-    q = cfg.policy
-    with contextlib.redirect_stdout(io.StringIO()):
-        actor = MLPModel(
-            obs,
-            {"actor": ["policy"]},
-            "actor",
-            num_actions,
-            hidden_dims=list(q.actor_hidden_dims),
-            activation=q.activation,
-            obs_normalization=q.obs_normalization,
-            distribution_cfg={
-                "class_name": "GaussianDistribution",
-                "init_std": q.init_std,
-                "std_type": q.std_type,
-            },
-        )
-    actor.load_state_dict(ckpt["actor_state_dict"])
     res = evaluate_policy(actor, cfg, episodes=episodes, seed=seed)
     res["checkpoint"] = str(path)
     res["iteration"] = int(ckpt.get("next_iteration", 0))

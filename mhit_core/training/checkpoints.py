@@ -77,6 +77,46 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
+def load_actor(path: str | Path, map_location: str = "cpu") -> tuple[Any, Any, dict[str, Any]]:
+    """(actor in eval mode, TrainConfig, checkpoint dict) of a run checkpoint or zoo policy.
+
+    The actor is rsl-rl-lib's MLPModel rebuilt from the checkpoint's own config, normalisers included; call it on
+    a TensorDict with a `policy` group for the deterministic (mean) action.
+    """
+    import contextlib
+    import io
+
+    from rsl_rl.models import MLPModel
+    from tensordict import TensorDict
+
+    from mhit_core.training.config import TrainConfig
+
+    ckpt = load_checkpoint(path, map_location=map_location)
+    cfg = TrainConfig.from_dict(dict(ckpt["config"]))
+    dims = ckpt.get("obs_dims") or cfg.resolved.get("obs_dims") or {"policy": 30}
+    num_actions = int(ckpt.get("num_actions") or cfg.resolved.get("num_actions") or 12)
+    obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
+    q = cfg.policy
+    with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints nothing here, but stay quiet regardless
+        actor = MLPModel(
+            obs,
+            {"actor": ["policy"]},
+            "actor",
+            num_actions,
+            hidden_dims=list(q.actor_hidden_dims),
+            activation=q.activation,
+            obs_normalization=q.obs_normalization,
+            distribution_cfg={
+                "class_name": "GaussianDistribution",
+                "init_std": q.init_std,
+                "std_type": q.std_type,
+            },
+        )
+    actor.load_state_dict(ckpt["actor_state_dict"])
+    actor.eval()
+    return actor, cfg, ckpt
+
+
 def export_policy(ckpt: dict[str, Any], dst: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Write a small policy file for the zoo: weights and normalisers, no optimizer, no RNG."""
     keep = {

@@ -342,7 +342,7 @@ class Trainer:
             m["success_rate"] = sum(st.successes) / len(st.successes)
         m["episodes"] = float(len(st.returns))
         for key, total in sorted(st.episode_sums.items()):
-            m[f"episode/{key}"] = total / max(len(st.returns), 1)
+            m[f"episode/{key}"] = total / max(st.episode_counts.get(key, 0), 1)
         for name, total in sorted(st.term_sums.items()):
             m[f"reward/{name}"] = total / max(st.steps, 1)
         m["nonfinite_resets"] = float(st.nonfinite)

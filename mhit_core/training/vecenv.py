@@ -42,6 +42,7 @@ class IterationStats:
     nonfinite: Any = 0  # summed as tensors (no sync per step), ints after pop_stats
     timeouts: Any = 0
     episode_sums: dict[str, float] = field(default_factory=dict)  # motion metrics of the episodes that ended
+    episode_counts: dict[str, int] = field(default_factory=dict)
     env_s: float = 0.0  # wall time inside MotionEnv.step (the rest of a rollout is the policy and storage)
 
 
@@ -175,9 +176,17 @@ class MotionVecEnv(VecEnv):
                 succ = success.reshape(-1)[ids].float().tolist()
                 s.successes += succ
                 self.recent_success.extend(succ)
-            for key, value in (info.get("episode_metrics") or {}).items():
-                if key in self.episode_metrics:
-                    s.episode_sums[key] = s.episode_sums.get(key, 0.0) + float(value.reshape(-1)[ids].sum())
+            em = info.get("episode_metrics") or {}
+            for key, value in em.items():
+                if key not in self.episode_metrics:
+                    continue
+                sel = ids
+                if key == "orientation_error" and "orientation_steps" in em:
+                    # only episodes that reached an orientation keyframe have an orientation error
+                    sel = ids[em["orientation_steps"].reshape(-1)[ids] > 0]
+                if sel.numel():
+                    s.episode_sums[key] = s.episode_sums.get(key, 0.0) + float(value.reshape(-1)[sel].sum())
+                    s.episode_counts[key] = s.episode_counts.get(key, 0) + int(sel.numel())
             self._ret[ids] = 0.0
             self._elen[ids] = 0.0
             if self._own_len:
