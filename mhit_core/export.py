@@ -1,0 +1,395 @@
+"""Export a trained policy (and its concurrent estimator) for deployment (issue 4 item 8; paper Sec. V-C).
+
+What a robot-side runtime needs is the deterministic policy: the Gaussian's mean action as a function of the
+observation, with the running-mean/std observation normaliser folded in, so the caller feeds raw observations in
+the layout of `mhit_core.observations` and gets the 12 action numbers of `mhit_core.actions`. The exported file is
+built from rsl-rl-lib's own export wrappers (`MLPModel.as_jit()` / `as_onnx()`), which hold exactly the modules the
+PyTorch actor runs (normaliser, MLP, deterministic output), and is then **verified**: the exported model is run
+(TorchScript through `torch.jit.load`, ONNX through onnxruntime) on random observations and must reproduce the
+PyTorch actor's mean action to `tolerance` (1e-5) in the max-abs sense, or the export fails.
+
+Written next to the model, `layout.json` says everything needed to drive it: the input's observation groups with
+each named slice (`observations.POLICY_LAYOUT`, ...), the action layout per foot with the stance/swing conversion
+and its scales (`actions.ActionConfig`, resolved to numbers), the control period and rate, lambda, the motion and
+the verification result. The concurrent estimator (Sec. IV-C) is exported the same way when the checkpoint holds
+one (`estimator_state_dict`) and `mhit_core.training.estimator` provides `from_checkpoint(ckpt)`; otherwise it is
+skipped with the reason recorded in `layout.json`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from mhit_core.observations import POLICY_DIM, POLICY_LAYOUT, PRIVILEGED_LAYOUT, PROPRIO_DIM
+from mhit_core.robot import go1
+
+FORMATS = ("onnx", "torchscript")
+EXPORT_FORMAT = "mhit-export/1"
+TOLERANCE = 1e-5
+
+
+class ExportError(ValueError):
+    """The checkpoint cannot be exported (bad input, unsupported model) or the export did not verify."""
+
+
+# ------------------------------------------------------------------------------------------------ the actor
+
+
+def _resolve(name: Any) -> Any:
+    if not isinstance(name, str):
+        return name
+    from rsl_rl.utils.utils import resolve_callable
+
+    if name == "MLPModel":
+        from rsl_rl.models import MLPModel
+
+        return MLPModel
+    return resolve_callable(name)
+
+
+def load_actor(ckpt: dict[str, Any]) -> tuple[nn.Module, list[str], dict[str, int]]:
+    """The checkpoint's actor model, as the runner built it (its class, groups, sizes), in eval mode.
+
+    Returns (actor, the observation groups it reads in order, the size of every observation group).
+    """
+    cfg = ckpt.get("config") or {}
+    resolved = cfg.get("resolved") or {}
+    rsl = resolved.get("rsl_rl") or {}
+    dims = ckpt.get("obs_dims") or resolved.get("obs_dims")
+    if not dims:
+        raise ExportError("the checkpoint records no observation sizes (obs_dims)")
+    num_actions = int(ckpt.get("num_actions") or resolved.get("num_actions") or 12)
+    actor_cfg = dict(rsl.get("actor") or {})
+    obs_groups = dict(rsl.get("obs_groups") or {"actor": ["policy"], "critic": ["critic"]})
+    if not actor_cfg:  # a checkpoint without the resolved rsl-rl config: the TrainConfig's policy section
+        q = cfg.get("policy") or {}
+        actor_cfg = {
+            "class_name": "MLPModel",
+            "hidden_dims": q.get("actor_hidden_dims", [256, 128, 64]),
+            "activation": q.get("activation", "elu"),
+            "obs_normalization": q.get("obs_normalization", True),
+            "distribution_cfg": {
+                "class_name": "GaussianDistribution",
+                "init_std": q.get("init_std", 1.0),
+                "std_type": q.get("std_type", "scalar"),
+            },
+        }
+    cls = _resolve(actor_cfg.pop("class_name", "MLPModel"))
+    obs = _zeros_td({k: int(v) for k, v in dims.items()}, 1)
+    with contextlib.redirect_stdout(io.StringIO()):
+        actor = cls(obs, obs_groups, "actor", num_actions, **actor_cfg)
+    try:
+        actor.load_state_dict(ckpt["actor_state_dict"])
+    except RuntimeError as exc:
+        raise ExportError(
+            f"the actor weights do not fit its recorded config: {str(exc).splitlines()[0]}"
+        ) from None
+    actor.eval()
+    groups = list(getattr(actor, "obs_groups", obs_groups["actor"]))
+    return actor, groups, {k: int(v) for k, v in dims.items()}
+
+
+def _zeros_td(dims: dict[str, int], n: int):
+    from tensordict import TensorDict
+
+    return TensorDict({k: torch.zeros(n, d) for k, d in dims.items()}, batch_size=[n])
+
+
+def _split_td(x: torch.Tensor, groups: list[str], dims: dict[str, int]):
+    from tensordict import TensorDict
+
+    parts, i = {}, 0
+    for g in groups:
+        parts[g] = x[:, i : i + dims[g]]
+        i += dims[g]
+    return TensorDict(parts, batch_size=[x.shape[0]])
+
+
+# ------------------------------------------------------------------------------------------------ layouts
+
+
+def group_layout(group: str, dim: int) -> list[dict[str, Any]]:
+    """Named slices of one observation group (docs/architecture.md), each {name, start, stop, size}."""
+    if group == "policy" and dim == POLICY_DIM:
+        layout = list(POLICY_LAYOUT)
+    elif group == "critic" and dim == POLICY_DIM + sum(n for _, n in PRIVILEGED_LAYOUT):
+        layout = list(POLICY_LAYOUT) + list(PRIVILEGED_LAYOUT)
+    elif group == "proprio" and dim % PROPRIO_DIM == 0:
+        per = [("joint_pos", 12), ("joint_vel", 12), ("joint_tau_cmd", 12)]
+        hist = dim // PROPRIO_DIM
+        layout = per if hist == 1 else [(f"{n}[t-{h}]", k) for h in range(hist) for n, k in per]
+    else:
+        layout = [(group, dim)]
+    out, i = [], 0
+    for name, n in layout:
+        out.append({"name": name, "start": i, "stop": i + n, "size": n})
+        i += n
+    return out
+
+
+def input_layout(groups: list[str], dims: dict[str, int]) -> dict[str, Any]:
+    """The exported model's single input: the actor's groups concatenated in order, with every named slice."""
+    slices, offset = [], 0
+    for g in groups:
+        for s in group_layout(g, dims[g]):
+            slices.append({**s, "group": g, "start": s["start"] + offset, "stop": s["stop"] + offset})
+        offset += dims[g]
+    return {"name": "obs", "dim": offset, "dtype": "float32", "groups": groups, "slices": slices}
+
+
+def action_layout(cfg: dict[str, Any], num_actions: int) -> dict[str, Any]:
+    """The 12 outputs per foot and axis, and the conversion with resolved numbers (`mhit_core.actions`)."""
+    from mhit_core.actions import ActionConfig
+
+    env_res = ((cfg.get("resolved") or {}).get("env") or {}).get("env") or {}
+    action = env_res.get("action") or (cfg.get("env") or {}).get("action") or {}
+    ac = ActionConfig(**action) if isinstance(action, dict) else ActionConfig()
+    mass = float(go1.TOTAL_MASS_M)
+    offset = list(ac.grf_offset) if ac.grf_offset is not None else [0.0, 0.0, mass * 9.81 / 4.0]
+    slices = [
+        {"name": f"{leg}_{axis}", "index": 3 * i + j, "foot": leg, "axis": axis}
+        for i, leg in enumerate(go1.LEGS)
+        for j, axis in enumerate("xyz")
+    ]
+    return {
+        "name": "actions",
+        "dim": num_actions,
+        "dtype": "float32",
+        "frame": "base",
+        "slices": slices,
+        "clip": float(ac.clip),
+        "stance": "grf_world = R (grf_offset + grf_scale * clip(a)); the force the surface exerts on the foot",
+        "swing": "residual_world = R (residual_scale * clip(a)), added to the motion's nominal swing point",
+        "grf_offset": [float(v) for v in offset],
+        "grf_scale": [float(v) for v in ac.grf_scale],
+        "residual_scale": float(ac.residual_scale),
+        "mass": mass,
+    }
+
+
+# ------------------------------------------------------------------------------------------------ export
+
+
+def _reference(actor: nn.Module, groups: list[str], dims: dict[str, int], x: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return actor(_split_td(x, groups, dims), stochastic_output=False)
+
+
+def _random_obs(dim: int, n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(n, dim, generator=g) * 2.0
+
+
+def _export_module(module: nn.Module, fmt: str, path: Path, dim: int, in_name: str, out_name: str) -> Any:
+    """Write one module (input (B, dim) -> output) and return a callable running the written file."""
+    example = torch.zeros(1, dim)
+    with (
+        warnings.catch_warnings()
+    ):  # torch 2.13 marks torch.jit and the TorchScript-based ONNX exporter deprecated
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", FutureWarning)
+        return _export_module_inner(module, fmt, path, example, in_name, out_name)
+
+
+def _export_module_inner(
+    module: nn.Module, fmt: str, path: Path, example: torch.Tensor, in_name: str, out_name: str
+) -> Any:
+    if fmt == "torchscript":
+        try:
+            scripted = torch.jit.script(module)
+        except Exception:  # a module TorchScript cannot compile: trace it (no control flow in an MLP)
+            scripted = torch.jit.trace(module, example)
+        scripted.save(str(path))
+        loaded = torch.jit.load(str(path))
+        loaded.eval()
+
+        def run_ts(x: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return loaded(torch.from_numpy(x)).numpy()
+
+        return run_ts
+    import onnxruntime as ort
+
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        torch.onnx.export(
+            module,
+            (example,),
+            str(path),
+            input_names=[in_name],
+            output_names=[out_name],
+            dynamic_axes={in_name: {0: "batch"}, out_name: {0: "batch"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+    def run_onnx(x: np.ndarray) -> np.ndarray:
+        return sess.run([out_name], {in_name: x})[0]
+
+    return run_onnx
+
+
+def _verify(run_exported: Any, reference: Any, dim: int, samples: int, seed: int) -> dict[str, Any]:
+    x = _random_obs(dim, samples, seed)
+    want = reference(x).detach().numpy()
+    got = run_exported(x.numpy().astype(np.float32))
+    err = float(np.abs(got - want).max()) if want.size else 0.0
+    return {
+        "samples": samples,
+        "seed": seed,
+        "max_abs_error": err,
+        "tolerance": TOLERANCE,
+        "ok": err <= TOLERANCE,
+    }
+
+
+def _estimator(ckpt: dict[str, Any]) -> tuple[nn.Module | None, dict[str, Any]]:
+    """The concurrent estimator of the checkpoint as an exportable module, or None with the reason."""
+    if ckpt.get("estimator_state_dict") is None:
+        return None, {"exported": False, "reason": "the checkpoint has no estimator"}
+    try:
+        from mhit_core.training import estimator as est
+    except ImportError:
+        return None, {"exported": False, "reason": "mhit_core.training.estimator is not available"}
+    build = getattr(est, "from_checkpoint", None)
+    if not callable(build):
+        return None, {
+            "exported": False,
+            "reason": "mhit_core.training.estimator has no from_checkpoint(ckpt)",
+        }
+    module = build(ckpt)
+    module.eval()
+    info: dict[str, Any] = {"exported": True}
+    for key in ("input_dim", "input_layout", "output_layout", "history"):
+        val = getattr(module, key, None)
+        if val is not None:
+            info[key] = val
+    if "input_dim" not in info:
+        return None, {"exported": False, "reason": "the estimator module does not state its input_dim"}
+    return module, info
+
+
+def default_out(run: Path) -> Path:
+    """`RUN/export` for a run directory, the run's `export/` next to `checkpoints/` for a checkpoint file."""
+    if run.is_dir():
+        return run / "export"
+    parent = run.parent
+    return (parent.parent if parent.name == "checkpoints" else parent) / "export"
+
+
+def export(
+    run: str | Path,
+    fmt: str = "onnx",
+    out: str | Path | None = None,
+    samples: int = 256,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Export the policy (and estimator) of `run` (a run directory or a checkpoint file) to `out` in `fmt`.
+
+    Returns the content of the written `layout.json`. Raises ExportError for bad input and when the exported model
+    does not reproduce PyTorch within `TOLERANCE`.
+    """
+    from mhit_core.training.checkpoints import load_checkpoint
+
+    if fmt not in FORMATS:
+        raise ExportError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    run = Path(run)
+    try:
+        ckpt = load_checkpoint(run)
+    except (FileNotFoundError, ValueError, RuntimeError, EOFError, OSError) as exc:
+        raise ExportError(f"{run}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+    except Exception as exc:  # a file torch cannot unpickle
+        raise ExportError(f"{run}: not a readable checkpoint ({type(exc).__name__})") from None
+    actor, groups, dims = load_actor(ckpt)
+    cfg = ckpt.get("config") or {}
+    resolved = cfg.get("resolved") or {}
+    num_actions = int(ckpt.get("num_actions") or resolved.get("num_actions") or 12)
+    in_layout = input_layout(groups, dims)
+    out_dir = Path(out) if out is not None else default_out(run)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ext = "onnx" if fmt == "onnx" else "pt"
+
+    # the policy: rsl-rl-lib's own deterministic export wrapper (normaliser + MLP + mean output)
+    wrapper = actor.as_onnx(verbose=False) if fmt == "onnx" else actor.as_jit()
+    wrapper.eval()
+    policy_path = out_dir / f"policy.{ext}"
+    run_policy = _export_module(wrapper, fmt, policy_path, in_layout["dim"], "obs", "actions")
+    ver = _verify(run_policy, lambda x: _reference(actor, groups, dims, x), in_layout["dim"], samples, seed)
+    if not ver["ok"]:
+        raise ExportError(
+            f"exported policy differs from PyTorch by {ver['max_abs_error']:.3g} > {TOLERANCE:g}"
+        )
+
+    est_module, est_info = _estimator(ckpt)
+    if est_module is not None:
+        est_path = out_dir / f"estimator.{ext}"
+        dim = int(est_info["input_dim"])
+        run_est = _export_module(est_module, fmt, est_path, dim, "estimator_input", "estimate")
+
+        def est_ref(x: torch.Tensor) -> torch.Tensor:
+            with torch.no_grad():
+                return est_module(x)
+
+        est_ver = _verify(run_est, est_ref, dim, samples, seed)
+        if not est_ver["ok"]:
+            raise ExportError(
+                f"exported estimator differs from PyTorch by {est_ver['max_abs_error']:.3g} > {TOLERANCE:g}"
+            )
+        est_info.update({"file": est_path.name, "verification": est_ver})
+
+    control_dt = float(resolved.get("control_dt") or 0.02)
+    env_res = resolved.get("env") or {}
+    layout = {
+        "format": EXPORT_FORMAT,
+        "model_format": fmt,
+        "source": str(run),
+        "motion": cfg.get("motion"),
+        "method": cfg.get("method"),
+        "iteration": int(ckpt.get("next_iteration", 0)),
+        "lam": ckpt.get("lam"),
+        "control_dt": control_dt,
+        "control_hz": 1.0 / control_dt if control_dt > 0 else None,
+        "max_episode_length": resolved.get("max_episode_length"),
+        "policy": {
+            "file": policy_path.name,
+            "deterministic": True,
+            "normalizer_included": bool(getattr(actor, "obs_normalization", False)),
+            "input": in_layout,
+            "output": action_layout(cfg, num_actions),
+            "verification": {**ver, "runtime": "onnxruntime" if fmt == "onnx" else "torch.jit"},
+        },
+        "estimator": est_info,
+        "observation_groups": {g: group_layout(g, d) for g, d in dims.items()},
+        "motion_config": env_res.get("motion"),
+        "backend_config": env_res.get("backend"),
+    }
+    layout = _finite(layout)
+    (out_dir / "layout.json").write_text(json.dumps(layout, indent=2) + "\n")
+    return layout
+
+
+def _finite(obj: Any) -> Any:
+    """JSON without NaN/inf (strict parsers reject them)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+__all__ = ["FORMATS", "TOLERANCE", "ExportError", "action_layout", "export", "input_layout", "load_actor"]

@@ -1,0 +1,136 @@
+"""`mhit export`: the exported ONNX / TorchScript policy of a real (tiny) training run reproduces the PyTorch actor's
+mean action within 1e-5, observation normaliser included; the layout JSON names every slice; bad input exits 2."""
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
+
+from jobs.cli import main
+from mhit_core.observations import POLICY_DIM, POLICY_LAYOUT
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "run"
+    env = {**os.environ, "MHIT_TORCH_THREADS": "1", "GIT_PYTHON_REFRESH": "quiet"}
+    cmd = [sys.executable, "-m", "jobs.cli", "train", "--motion", "trot", "--method", "srb"]
+    cmd += ["--iterations", "2", "--envs", "16", "--out", str(out)]
+    subprocess.run(cmd, cwd=ROOT, env=env, check=True, capture_output=True, timeout=300)
+    return out
+
+
+def _reference_actor(ckpt: dict) -> MLPModel:
+    """The actor as rsl-rl-lib's runner builds it from the recorded config (independent of mhit_core.export)."""
+    a = dict(ckpt["config"]["resolved"]["rsl_rl"]["actor"])
+    assert a.pop("class_name") == "MLPModel"
+    obs = TensorDict({k: torch.zeros(1, d) for k, d in ckpt["obs_dims"].items()}, batch_size=[1])
+    with contextlib.redirect_stdout(io.StringIO()):
+        actor = MLPModel(obs, {"actor": ["policy"]}, "actor", ckpt["num_actions"], **a)
+    actor.load_state_dict(ckpt["actor_state_dict"])
+    return actor.eval()
+
+
+def _random_obs(n: int = 500, seed: int = 7) -> torch.Tensor:
+    return torch.randn(n, POLICY_DIM, generator=torch.Generator().manual_seed(seed)) * 3.0
+
+
+def _cli(*args: str) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse errors
+            code = int(exc.code)
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_exported_policy_matches_pytorch_within_1e_5(run_dir, tmp_path, fmt):
+    code, _, err = _cli("export", str(run_dir), "--format", fmt, "--out", str(tmp_path))
+    assert code == 0, err
+    ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    actor = _reference_actor(ckpt)
+    assert actor.obs_normalizer._mean.abs().max() > 1e-3  # two iterations of data: a real normaliser
+    x = _random_obs()
+    with torch.no_grad():
+        want = actor(TensorDict({"policy": x}, batch_size=[len(x)]), stochastic_output=False).numpy()
+        raw = actor.mlp(x).numpy()  # the MLP without the normaliser: must NOT be what the export computes
+    if fmt == "onnx":
+        sess = ort.InferenceSession(str(tmp_path / "policy.onnx"), providers=["CPUExecutionProvider"])
+        got = sess.run(None, {"obs": x.numpy()})[0]
+    else:
+        model = torch.jit.load(str(tmp_path / "policy.pt"))
+        with torch.no_grad():
+            got = model(x).numpy()
+    assert got.shape == (500, 12)
+    assert np.abs(got - want).max() <= 1e-5
+    assert np.abs(raw - want).max() > 1e-3
+    layout = json.loads((tmp_path / "layout.json").read_text())
+    ver = layout["policy"]["verification"]
+    assert ver["ok"] and ver["max_abs_error"] <= 1e-5
+
+
+def test_layout_names_every_observation_and_action_slice(run_dir, tmp_path):
+    code, out, err = _cli(
+        "export", str(run_dir / "checkpoints" / "latest.pt"), "--out", str(tmp_path), "--json"
+    )
+    assert code == 0, err
+    layout = json.loads(out)
+    assert layout == json.loads((tmp_path / "layout.json").read_text())
+    inp = layout["policy"]["input"]
+    assert inp["dim"] == POLICY_DIM and inp["groups"] == ["policy"]
+    assert [s["name"] for s in inp["slices"]] == [n for n, _ in POLICY_LAYOUT]
+    stops = [0] + [s["stop"] for s in inp["slices"]]
+    assert all(
+        s["start"] == stops[i] and s["size"] == s["stop"] - s["start"] for i, s in enumerate(inp["slices"])
+    )
+    assert stops[-1] == POLICY_DIM
+    act = layout["policy"]["output"]
+    assert act["dim"] == 12 and [s["name"] for s in act["slices"]][:3] == ["FR_x", "FR_y", "FR_z"]
+    assert act["grf_scale"] == [25.0, 25.0, 50.0] and act["residual_scale"] == 0.1
+    assert abs(act["grf_offset"][2] - 12.743448 * 9.81 / 4) < 1e-6
+    assert layout["control_hz"] == pytest.approx(50.0) and layout["motion"] == "trot"
+    assert layout["estimator"]["exported"] is False and layout["estimator"]["reason"]
+
+
+def test_a_checkpoint_with_an_estimator_is_exported_or_skipped_cleanly(run_dir, tmp_path):
+    ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
+    ckpt["estimator_state_dict"] = {}
+    path = tmp_path / "with_estimator.pt"
+    torch.save(ckpt, path)
+    code, out, err = _cli("export", str(path), "--out", str(tmp_path / "x"), "--json")
+    est = json.loads(out)["estimator"] if code == 0 else None
+    if est is not None and est["exported"]:
+        assert est["verification"]["ok"]
+    else:
+        assert code == 0, err
+        assert est["reason"]
+
+
+def test_bad_input_exits_2_with_one_line(run_dir, tmp_path):
+    (tmp_path / "junk.pt").write_text("not a checkpoint")
+    (tmp_path / "empty").mkdir()
+    for args in (
+        [str(tmp_path / "missing")],
+        [str(tmp_path / "junk.pt")],
+        [str(tmp_path / "empty")],
+        [str(run_dir), "--format", "tflite"],
+        [str(run_dir), "--samples", "0"],
+    ):
+        code, _, err = _cli("export", *args)
+        assert code == 2, args
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
