@@ -1,0 +1,210 @@
+"""`mhit sweep` and `mhit report` on real tiny trainings: layout, shared SRB checkpoints, resume, figures, summary.
+
+Frugal: trot, 8 envs, 0.4 s rollouts, 2-3 iterations, one torch thread per run (about a minute in total).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "--envs",
+    "8",
+    "--set",
+    "rollout_s=0.4",
+    "--set",
+    "eval_episodes=8",
+    "--threads",
+    "1",
+    "--no-progress",
+]
+
+
+def mhit(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MHIT_TORCH_THREADS": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "jobs.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+
+
+def metrics(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def _unimplemented() -> list[str]:
+    from mhit_core.training.methods import METHOD_SPECS
+
+    return [m for m in ("it", "vanilla") if not METHOD_SPECS[m].implemented][:1]
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "trot"
+    extra = _unimplemented()  # a method the trainer refuses: recorded, the others go on
+    methods = ",".join(["srb", "dt", *extra])
+    p = mhit("sweep", "--motion", "trot", "--methods", methods, "--seeds", "2", "--out", str(out),
+             "--iterations", "2", *TINY)  # fmt: skip
+    return out, p, extra
+
+
+def test_sweep_layout_and_shared_srb(sweep):
+    out, p, extra = sweep
+    assert p.returncode == (1 if extra else 0), p.stderr[-2000:]
+    plan = json.loads((out / "sweep.json").read_text())
+    states = {r["path"]: r for r in plan["runs"]}
+    for s in (0, 1):
+        assert states[f"srb/seed_{s}"]["state"] == "succeeded"
+        assert states[f"dt/seed_{s}"]["state"] == "succeeded"
+        for m in ("srb", "dt"):
+            run = out / m / f"seed_{s}"
+            assert [x["iteration"] for x in metrics(run)] == [0, 1]
+            assert json.loads((run / "status.json").read_text())["state"] == "succeeded"
+            assert (run / "eval.json").is_file()
+        cfg = json.loads((out / "dt" / f"seed_{s}" / "config.json").read_text())
+        # DT fine-tunes the SRB pretraining of its own seed, not a second SRB run
+        assert (
+            Path(cfg["init_checkpoint"]) == out.resolve() / "srb" / f"seed_{s}" / "checkpoints" / "latest.pt"
+        )
+        assert cfg["seed"] == s and cfg["method"] == "dt"
+    for m in extra:
+        from mhit_core.training.methods import MethodNotImplemented, get_method
+
+        with pytest.raises(MethodNotImplemented) as exc:
+            get_method(m)
+        for s in (0, 1):
+            r = states[f"{m}/seed_{s}"]
+            assert r["state"] == "failed" and r["message"] == str(exc.value)
+
+
+def test_report_figures_and_summary_match_runs(sweep):
+    out, _, extra = sweep
+    p = mhit("report", str(out), "--json")
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout)
+    assert summary == json.loads((out / "report" / "summary.json").read_text())
+    for name in ("converged_iteration.png", "normalized_return.png", "learning_curves.png"):
+        data = (out / "report" / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+    assert list(summary["methods"]) == ["srb", "dt", *extra]
+    # recompute from metrics.jsonl independently: with 2 stored returns the final window is the whole run
+    finals = {}
+    for m in ("srb", "dt"):
+        rows = summary["methods"][m]["runs"]
+        assert [r["seed"] for r in rows] == [0, 1]
+        for r in rows:
+            ret = [
+                x["metrics"]["return"]
+                for x in metrics(out / m / f"seed_{r['seed']}")
+                if "return" in x["metrics"]
+            ]
+            fin = float(np.mean(ret))
+            assert r["final_return"] == pytest.approx(fin)
+            thr = fin - 0.01 * abs(fin)
+            assert r["converged_iteration"] == next(i for i, v in enumerate(ret) if v >= thr)
+            ev = json.loads((out / m / f"seed_{r['seed']}" / "eval.json").read_text())
+            assert r["success_rate"] == ev["success_rate"]
+        finals[m] = [r["final_return"] for r in rows]
+    best = max(np.mean(v) for v in finals.values())
+    for m, v in finals.items():
+        s = summary["methods"][m]
+        assert [r["normalized_return"] for r in s["runs"]] == pytest.approx([x / best for x in v])
+        assert s["normalized_return"]["max_min"] == pytest.approx((max(v) - min(v)) / best)
+        assert s["best_seed"] in (0, 1) and "success_rate" in s["best_seed_metrics"]
+        c = s["curve"]
+        assert c["iterations"] == [0, 1] and all(
+            lo <= mu <= hi for lo, mu, hi in zip(c["min"], c["mean"], c["max"], strict=True)
+        )
+    for m in extra:
+        assert summary["methods"][m]["normalized_return"]["mean"] is None
+        assert {e["method"] for e in summary["errors"]} == {m}
+
+
+def test_rerun_skips_finished_and_extends(sweep):
+    out, _, _ = sweep
+    srb_before = (out / "srb" / "seed_0" / "metrics.jsonl").read_text()
+    dt_before = metrics(out / "dt" / "seed_0")
+    p = mhit("sweep", "--motion", "trot", "--methods", "srb,dt", "--seeds", "1", "--out", str(out),
+             "--iterations", "3", "--srb-iterations", "2", *TINY)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert (out / "srb" / "seed_0" / "metrics.jsonl").read_text() == srb_before  # finished: not re-run
+    dt_after = metrics(out / "dt" / "seed_0")
+    assert [x["iteration"] for x in dt_after] == [0, 1, 2]
+    assert dt_after[:2] == dt_before  # resumed, not restarted
+    # a changed setup is refused, one line, exit 2
+    p = mhit(
+        "sweep", "--motion", "trot", "--methods", "srb", "--seeds", "1", "--out", str(out), "--envs", "4"
+    )
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "envs" in p.stderr
+
+
+def test_sigterm_then_resume(tmp_path):
+    out = tmp_path / "sw"
+    cmd = [sys.executable, "-m", "jobs.cli", "sweep", "--motion", "trot", "--methods", "srb", "--seeds", "1",
+           "--out", str(out), "--iterations", "15", *TINY]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    status = out / "srb" / "seed_0" / "status.json"
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline:
+            try:
+                if json.loads(status.read_text()).get("iteration", 0) >= 1:
+                    break
+            except (OSError, ValueError):
+                pass
+            assert proc.poll() is None, proc.stderr.read()
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 143
+    plan = json.loads((out / "sweep.json").read_text())
+    assert plan["runs"][0]["state"] == "cancelled"
+    first = metrics(out / "srb" / "seed_0")
+    assert 1 <= len(first) < 15
+    p = mhit("sweep", *cmd[4:])
+    assert p.returncode == 0, p.stderr[-2000:]
+    after = metrics(out / "srb" / "seed_0")
+    assert [x["iteration"] for x in after] == list(range(15))
+    assert after[: len(first)] == first  # the iterations done before SIGTERM were kept, not repeated
+    assert json.loads((out / "sweep.json").read_text())["runs"][0]["state"] == "succeeded"
+
+
+@pytest.mark.parametrize(
+    "args, word",
+    [
+        (["--methods", "mhit,nope"], "nope"),
+        (["--seeds", "0"], "--seeds"),
+        (["--seeds", "a,b"], "--seeds"),
+        (["--set", "ppo.bogus=1"], "ppo.bogus"),
+        (["--set", "seed=3"], "seed"),
+        (["--iterations", "-1"], "--iterations"),
+    ],
+)
+def test_sweep_bad_input_is_one_line_exit_2(tmp_path, args, word):
+    p = mhit("sweep", "--motion", "trot", "--out", str(tmp_path / "x"), *args)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and word in p.stderr, p.stderr
+    assert not (tmp_path / "x").exists()  # nothing half-written
+
+
+def test_report_bad_input(tmp_path):
+    p = mhit("report", str(tmp_path / "none"))
+    assert p.returncode == 2 and "no such directory" in p.stderr
+    p = mhit("report", str(tmp_path))
+    assert p.returncode == 2 and "no runs" in p.stderr
