@@ -204,3 +204,35 @@ def test_early_termination(reference):
     assert early_termination(low, ref, cfg).all()
     low.pos = ref.pos - torch.tensor([0.0, 0.0, cfg.et_max_height_error - 0.01])
     assert not early_termination(low, ref, cfg).any()
+
+
+def test_imitation_env_rewards_resets_by_rsi_and_terminates_early(reference):
+    from mhit_core.training.imitation import make_imitation_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    torch.manual_seed(0)
+    tight = {"et_max_height_error": 0.005, "et_max_orientation_error": 0.02}  # so that ET surely fires here
+    env = make_imitation_env(
+        make_env("backflip", backend="fullbody", num_envs=6, threads=1, seed=0), reference, tight
+    )
+    assert len(set(env.episode_length_buf.tolist())) > 1  # every env starts at an RSI state
+    venv = MotionVecEnv(env)
+    ended, et_seen = 0, 0
+    for _ in range(15):
+        before = env.episode_length_buf.clone()
+        _, rew, done, _ = venv.step(torch.randn(6, 12))
+        info = venv.last_info
+        assert torch.all((rew >= 0) & (rew <= 1.0 + 1e-6))
+        assert set(info["reward_terms"]) == {"imitation_pose", "imitation_velocity", "imitation_end_effector",
+                                             "imitation_root"}  # fmt: skip
+        et_seen += int(info["early_termination"].sum())
+        d = done.bool()
+        ended += int(d.sum())
+        live = ~d
+        assert torch.equal(env.episode_length_buf[live], before[live] + 1)
+        if d.any():  # the new episodes start on the reference: the state matches its sample exactly
+            st = env.backend.state()
+            ref = reference.at_step(env.episode_length_buf[d])
+            assert torch.allclose(st.pos[d], ref.pos, atol=1e-5)
+            assert torch.allclose(st.proprio[d, :12], ref.joints, atol=1e-6)
+    assert ended > 0 and et_seen > 0  # a random policy leaves the reference: ET fires and resets by RSI

@@ -467,6 +467,99 @@ def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Ten
     return env._obs
 
 
+class _StateTap:
+    """A backend proxy that keeps the state right after each `step` (before the env resets finished envs)."""
+
+    def __init__(self, backend: Any) -> None:
+        self.__dict__["inner"] = backend
+        self.__dict__["after_step"] = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.__dict__["inner"], name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self.__dict__["inner"], name, value)
+
+    def step(self, cmd: Any) -> None:
+        self.inner.step(cmd)
+        self.__dict__["after_step"] = self.inner.state()
+
+
+class ImitationEnv:
+    """A full-body MotionEnv trained by imitation (IT): DeepMimic reward, RSI at every reset, ET.
+
+    The motion's own reward is not optimised; it is kept in `info["motion_reward"]` (and the motion's success
+    and episode metrics stay the env's) so IT's runs compare with the other methods on the same footing.
+    Attributes not defined here are the wrapped env's (so `MotionVecEnv`, `set_lambda`, the estimator's
+    `EstimatorObservations` wrap it like the env itself).
+    """
+
+    def __init__(
+        self, env: Any, reference: ImitationReference, cfg: DeepMimicConfig | dict | None = None
+    ) -> None:
+        if getattr(env.backend, "batch", None) is None:
+            raise ValueError("imitation transfer trains on the full-body backend (RSI sets joint angles)")
+        if reference.motion != env.motion.name:
+            raise ValueError(
+                f"the reference is of motion {reference.motion!r}, the env's is {env.motion.name!r}"
+            )
+        self.env = env
+        self.reference = reference
+        self.reference.device = str(env.device)
+        self.reference.__dict__.pop("_cache", None)
+        self.cfg = DeepMimicConfig.from_any(cfg)
+        self.tap = _StateTap(env.backend)
+        env.backend = self.tap
+        self.generator = torch.Generator(device=env.device)
+        self.generator.manual_seed(int(getattr(env.cfg, "seed", 0)) + 7919)
+        self.reset()
+
+    def __getattr__(self, name: str) -> Any:  # only called for names this wrapper does not define
+        return getattr(self.__dict__["env"], name)
+
+    def _rsi(self, ids: torch.Tensor) -> dict[str, torch.Tensor]:
+        return apply_rsi(self.env, ids, self.reference.rsi_init(ids, self.generator, self.cfg))
+
+    def reset(self, ids: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        if ids is None:
+            ids = torch.arange(self.env.num_envs, device=self.env.device)
+        elif ids.dtype == torch.bool:
+            ids = ids.nonzero().squeeze(-1)
+        return self._rsi(ids)
+
+    def get_observations(self) -> dict[str, torch.Tensor]:
+        return self.env.get_observations()
+
+    def step(self, actions: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
+        env = self.env
+        ref = self.reference.at_step(env.episode_length_buf + 1)  # the sample of the state after this step
+        _, motion_reward, done, info = env.step(actions)
+        s1 = self.tap.after_step
+        reward, terms = deepmimic_reward(s1, None, None, ref, self.cfg)
+        et = early_termination(s1, ref, self.cfg) & ~done
+        if bool(et.any()):
+            fresh = env.tracker.metrics()  # the ET episodes' own metrics, before their reset
+            old = info.get("episode_metrics")
+            if old is not None:
+                fresh = {k: torch.where(done, old[k], v) if k in old else v for k, v in fresh.items()}
+            info["episode_metrics"] = fresh
+            info["terminated"] = info["terminated"] | et
+            info["episode_done"] = info["episode_done"] | et
+        all_done = done | et
+        info["early_termination"] = et
+        info["motion_reward"] = motion_reward
+        info["motion_reward_terms"] = info.get("reward_terms", {})
+        info["reward_terms"] = terms
+        obs = self._rsi(all_done.nonzero().squeeze(-1)) if bool(all_done.any()) else env.get_observations()
+        return obs, reward, all_done, info
+
+
+def make_imitation_env(env: Any, reference: ImitationReference | str | Path, cfg: Any = None) -> ImitationEnv:
+    """The IT training env: `reference` is an `ImitationReference` or the path of its npz."""
+    ref = reference if isinstance(reference, ImitationReference) else ImitationReference.load(reference)
+    return ImitationEnv(env, ref, cfg)
+
+
 # ------------------------------------------------------------------------------------------------- recording
 @torch.no_grad()
 def record_reference(
@@ -578,6 +671,7 @@ def record_from_checkpoint(
 
 __all__ = [
     "DeepMimicConfig",
+    "ImitationEnv",
     "ImitationReference",
     "RSIState",
     "ReferenceFrame",
@@ -586,6 +680,7 @@ __all__ = [
     "early_termination",
     "leg_ik",
     "legs_fk",
+    "make_imitation_env",
     "record_from_checkpoint",
     "record_reference",
     "rotation_angle",
