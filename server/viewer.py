@@ -72,8 +72,9 @@ class ViewerProcess:
         ]  # fmt: skip
         with open(self._log_path, "ab") as err:
             self.proc = subprocess.Popen(
-                cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env, cwd=REPO_ROOT
-            )
+                cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env, cwd=REPO_ROOT,
+                start_new_session=True,  # a terminal's Ctrl-C goes to `mhit serve`, which stops the viewer
+            )  # fmt: skip
         self._buf = b""
         self.starts += 1
         self.run_ids = []

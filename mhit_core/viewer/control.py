@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import threading
 import traceback
@@ -168,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.runs_root and Path(args.runs_root).is_dir():
         kwargs["runs_root"] = Path(args.runs_root)
     hub = ViewerHub(host=args.host, port=args.port, **kwargs)
+    for sig in (signal.SIGTERM, signal.SIGINT):  # close the server cleanly, without a traceback
+        signal.signal(sig, lambda *_: sys.exit(0))
     serve(hub, sys.stdin, replies)
     return 0
 

@@ -53,6 +53,12 @@ class ViewerState(ViewerOut):
     running: bool
     busy: bool = Field(False, description="a load is in progress; the rest is the last known state")
     starts: int = Field(0, description="viewer processes started by this API (restarts included)")
+    clients: int = Field(0, description="browsers connected to the viewer")
+    playing: bool = Field(False, description="the rollout plays (paused while no browser is connected)")
+    paused_idle: bool = Field(
+        False, description="paused because nobody watches; resumes when a browser connects"
+    )
+    scene: str | None = Field(None, description="the motion's scene kind (flat, wall, wall_platform)")
 
 
 def checkpoint_of(run_dir: Path) -> Path | None:
@@ -89,27 +95,26 @@ def _out(
 
 
 def _runs_for(svc, run_ids: list[int], body: bool) -> tuple[list[Path], str]:
-    dirs: list[Path] = []
-    motions: dict[int, str] = {}
+    """The runs' folders and their motion; unknown runs and mixed motions first (422), then checkpoints (409)."""
+    found: list[tuple[int, Path, str, str]] = []
     with svc.db.read() as s:
         for rid in run_ids:
             run = s.get(Run, rid) if body else run_or_404(s, rid)
             if run is None:
                 raise field_error("run_ids", f"run {rid} not found")
-            state = run.job.state if run.job else "unknown"
-            run_dir = Path(run.run_dir)
-            if checkpoint_of(run_dir) is None:
-                raise HTTPException(
-                    status.HTTP_409_CONFLICT,
-                    detail=f"run {rid} has no checkpoint yet (its job is {state}); "
-                    "the viewer can show it once the worker uploads the first checkpoint",
-                )
-            dirs.append(run_dir)
-            motions[rid] = run.motion
+            found.append((rid, Path(run.run_dir), run.motion, run.job.state if run.job else "unknown"))
+    motions = {rid: motion for rid, _, motion, _ in found}
     if len(set(motions.values())) > 1:
         names = ", ".join(f"run {r}: {m}" for r, m in motions.items())
         raise field_error("run_ids", f"runs shown side by side must share one motion ({names})")
-    return dirs, next(iter(motions.values()))
+    for rid, run_dir, _, state in found:
+        if checkpoint_of(run_dir) is None:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                detail=f"run {rid} has no checkpoint yet (its job is {state}); "
+                "the viewer can show it once the worker uploads the first checkpoint",
+            )
+    return [d for _, d, _, _ in found], found[0][2]
 
 
 async def _open(svc, request: Request, run_ids: list[int], body: bool) -> ViewerOut:

@@ -81,8 +81,9 @@ export function jobTable({ empty = "No jobs yet.", showExperiment = false } = {}
       h(
         "td.actions",
         cancelButton(job, (u) => update(u)),
-        job.viewer_url
-          ? h("a.btn.btn-small.btn-ghost", { href: job.viewer_url, target: "_blank", rel: "noopener", title: "Open the run in the 3D viewer" }, "3D ↗")
+        // A run can be shown once it has a checkpoint: after its first iteration (or when it finished).
+        job.viewer_url && (job.iteration !== null && job.iteration !== undefined || job.state === "succeeded")
+          ? viewerControl(job.viewer_url, { cls: "btn-small.btn-ghost" })
           : null,
       ),
     );
@@ -121,4 +122,66 @@ export function jobTable({ empty = "No jobs yet.", showExperiment = false } = {}
   }, 1000);
 
   return { el, update, setJobs, rows, destroy: () => clearInterval(timer) };
+}
+
+/**
+ * Load runs into the service's 3D viewer (`POST endpoint`) and open the viewer's page in a new tab.
+ * The tab is opened at the click (popup blockers only allow that) and navigated once the API answers
+ * (a first load starts the viewer process: seconds); on an error it is closed and `onError(err)` says why.
+ */
+export async function openInViewer(endpoint, body, { button, onError, onStart } = {}) {
+  if (onStart) onStart();
+  const tab = window.open("", "_blank");
+  if (tab) {
+    tab.document.title = "Opening the 3D viewer…";
+    tab.document.body.textContent = "Loading the run into the 3D viewer…";
+  }
+  const label = button ? button.textContent : "";
+  if (button) {
+    button.disabled = true;
+    button.textContent = "Opening viewer…";
+  }
+  try {
+    const out = await post(endpoint, body);
+    if (tab && !tab.closed) {
+      tab.opener = null;
+      tab.location.href = out.url;
+    } else {
+      window.open(out.url, "_blank", "noopener");
+    }
+    return out;
+  } catch (err) {
+    if (tab) tab.close();
+    if (onError) onError(err);
+    else toast(`3D viewer: ${err.message}`, "error", 8000);
+    return null;
+  } finally {
+    if (button) {
+      button.disabled = false;
+      button.textContent = label;
+    }
+  }
+}
+
+/**
+ * The job's or run's `viewer_url` as a control: the built-in viewer's API path (`/api/...`, POSTed to load
+ * the run) becomes a button, an external viewer's address a plain link.
+ */
+export function viewerControl(viewerUrl, { id, cls = "btn-ghost", text = "3D ↗", title, onError, onStart } = {}) {
+  if (!viewerUrl) return null;
+  const tip = title || "Open the run in the 3D viewer (new tab)";
+  if (viewerUrl.startsWith("/api/")) {
+    const btn = h(`button.btn.${cls}${id ? `#${id}` : ""}`, {
+      type: "button",
+      title: tip,
+      dataset: { action: "viewer" },
+      onclick: (ev) => {
+        ev.preventDefault();
+        ev.stopPropagation();
+        openInViewer(viewerUrl, {}, { button: btn, onError, onStart });
+      },
+    }, text);
+    return btn;
+  }
+  return h(`a.btn.${cls}${id ? `#${id}` : ""}`, { href: viewerUrl, target: "_blank", rel: "noopener", title: tip }, text);
 }

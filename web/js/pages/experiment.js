@@ -3,7 +3,7 @@
 
 import { get, withQuery } from "../api.js";
 import { bandChart, barChart, colorOf, heatmap, purge } from "../charts.js";
-import { cancelJob, jobTable } from "../components.js";
+import { cancelJob, jobTable, openInViewer } from "../components.js";
 import { on } from "../events.js";
 import { ACTIVE_STATES, fmtNumber, fmtTime, h, throttle, fill } from "../format.js";
 import { MAX_WEIGHT } from "../smoothing.js";
@@ -103,6 +103,10 @@ export async function render(root, { experimentId }) {
   const heatmapsHost = h("div");
   const evalHost = h("div");
   const summaryNote = h("div.muted.note");
+  const viewerHost = h("div.card.viewer-pick#viewer-pick", { hidden: true });
+  let viewerSeed = null;
+  let viewerSig = "";
+  const viewerOff = new Set(); // methods the user unticked
   const table = jobTable({ empty: "This experiment has no jobs." });
   const smoothValue = h("output", smoothing.toFixed(3));
   // The curve chart compares the summary's return by default; any other metric (or the individual seeds)
@@ -168,6 +172,7 @@ export async function render(root, { experimentId }) {
       curvesEl,
     ),
     summaryTable,
+    viewerHost,
     evalHost,
     heatmapsHost,
     h("h2.section", "Jobs"),
@@ -217,6 +222,77 @@ export async function render(root, { experimentId }) {
         h("div.meta-item", h("span.k", "Created"), h("span.v", fmtTime(exp.created_at))),
         h("div.meta-item.wide", h("span.k", `Jobs ${jobs.filter((j) => !ACTIVE_STATES.has(j.state)).length}/${jobs.length} done`), stateStrip(states, jobs.length)),
       ),
+    );
+  }
+
+  // "Open in 3D viewer": the chosen methods of one seed side by side (POST /api/viewer), when the server
+  // runs the built-in viewer (its jobs' viewer_url is the API path that opens a run).
+  function drawViewerPicker() {
+    const runs = runsOf();
+    const builtIn = jobs.some((j) => String(j.viewer_url || "").startsWith("/api/"));
+    const sig = JSON.stringify([builtIn, runs.map((r) => [r.method, r.seed, r.run_id])]);
+    if (sig === viewerSig) return; // redraw only when the runs change (keeps the user's selection open)
+    viewerSig = sig;
+    viewerHost.hidden = !builtIn || !runs.length;
+    if (viewerHost.hidden) return;
+    const methods = Object.keys(summary.methods || {});
+    const seeds = [...new Set(runs.map((r) => r.seed))].sort((a, b) => a - b);
+    if (viewerSeed === null || !seeds.includes(viewerSeed)) viewerSeed = seeds[0];
+    const msg = h("div#viewer-pick-msg");
+    const chosen = () =>
+      methods
+        .filter((m) => !viewerOff.has(m))
+        .map((m) => runs.find((r) => r.method === m && r.seed === viewerSeed))
+        .filter(Boolean);
+    const button = h(
+      "button.btn.btn-primary#viewer-compare",
+      {
+        type: "button",
+        onclick: () => {
+          const ids = chosen().map((r) => r.run_id);
+          if (!ids.length) {
+            fill(msg, h("div.error-box", "Tick at least one method."));
+            return;
+          }
+          openInViewer("/api/viewer", { run_ids: ids }, {
+            button,
+            onStart: () => fill(msg),
+            onError: (err) => fill(msg, h("div.error-box#viewer-error", `3D viewer: ${err.message}`)),
+          });
+        },
+      },
+      "Open in 3D viewer ↗",
+    );
+    fill(
+      viewerHost,
+      h("div.chart-title", "3D viewer"),
+      h("div.chart-sub", "the chosen methods of one seed side by side, from the same start state (SRB lane of the first)"),
+      h(
+        "div.chart-head",
+        h(
+          "label.filter.inline",
+          h("span", "Seed"),
+          h(
+            "select#viewer-seed",
+            { onchange: (ev) => (viewerSeed = Number(ev.target.value)) },
+            seeds.map((sd) => h("option", { value: String(sd), selected: sd === viewerSeed }, String(sd))),
+          ),
+        ),
+        methods.map((m) =>
+          h(
+            "label.check.inline",
+            h("input", {
+              type: "checkbox",
+              checked: !viewerOff.has(m),
+              dataset: { method: m },
+              onchange: (ev) => (ev.target.checked ? viewerOff.delete(m) : viewerOff.add(m)),
+            }),
+            h(`span.method.method-${m}`, m),
+          ),
+        ),
+        button,
+      ),
+      msg,
     );
   }
 
@@ -356,6 +432,8 @@ export async function render(root, { experimentId }) {
         : h("div.empty", "No runs yet."),
     );
 
+    drawViewerPicker();
+
     const ev = evalTable(summary);
     fill(
       evalHost,
@@ -418,6 +496,7 @@ export async function render(root, { experimentId }) {
       jobs = page.items || [];
       table.setJobs(jobs);
       renderHead();
+      if (summary) drawViewerPicker();
     } catch (err) {
       summaryNote.textContent = `Jobs: ${err.message}`;
     }

@@ -2,7 +2,7 @@
 
 import { artifactUrl, get, withQuery } from "../api.js";
 import { lineChart, purge } from "../charts.js";
-import { cancelButton } from "../components.js";
+import { cancelButton, viewerControl } from "../components.js";
 import { on } from "../events.js";
 import {
   ACTIVE_STATES,
@@ -58,6 +58,7 @@ export async function render(root, { jobId, runId, query }) {
   // ---- header ---------------------------------------------------------------------------------------
   const head = h("div.run-head");
   const meta = h("div.card.meta");
+  const viewerMsg = h("div#viewer-msg"); // why the 3D viewer could not open (kept until the next try)
   const stats = h("div.stats");
   const curvesHost = h("div.curve-groups");
   const artifactsHost = h("div.card.flush");
@@ -145,6 +146,7 @@ export async function render(root, { jobId, runId, query }) {
 
   page.append(
     head,
+    viewerMsg,
     meta,
     h("h2.section", "Learning curves"),
     stats,
@@ -174,8 +176,15 @@ export async function render(root, { jobId, runId, query }) {
           job ? cancelButton(job, (u) => setJob(u)) : null,
           run ? h("a.btn.btn-ghost#csv-link", { href: `/api/runs/${run.id}/metrics.csv`, download: `run-${run.id}-metrics.csv` }, "⤓ CSV") : null,
           viewerUrl
-            ? h("a.btn.btn-primary#viewer-link", { href: viewerUrl, target: "_blank", rel: "noopener" }, "Open in 3D viewer ↗")
-            : h("span.btn.btn-ghost.disabled", { title: "The viewer link appears once the API provides one for this run" }, "3D viewer"),
+            ? viewerControl(viewerUrl, {
+                id: viewerUrl.startsWith("/api/") ? "viewer-open" : "viewer-link",
+                cls: "btn-primary",
+                text: "Open in 3D viewer ↗",
+                title: "The SRB and full-body rollouts of this run's latest checkpoint, side by side (new tab)",
+                onStart: () => fill(viewerMsg),
+                onError: (err) => fill(viewerMsg, h("div.error-box#viewer-error", `3D viewer: ${err.message}`)),
+              })
+            : h("span.btn.btn-ghost.disabled", { title: "The 3D viewer is off on this server" }, "3D viewer"),
           job
             ? h(
                 "a.btn.btn-ghost",
