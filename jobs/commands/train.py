@@ -55,6 +55,15 @@ def _positive(name: str, value: int | None) -> None:
         raise UsageError(f"{name} must be a positive integer, got {value}")
 
 
+def _source_policy(path: str) -> dict:
+    from mhit_core.training.checkpoints import load_checkpoint
+
+    try:
+        return dict(load_checkpoint(path)["config"]["policy"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise UsageError(f"--from {path}: not a usable checkpoint ({exc})") from None
+
+
 def resolve_config(args: argparse.Namespace):
     """The run's TrainConfig from flags (and, on --resume, the run's own config.json); UsageError on bad input."""
     from mhit_core.names import METHODS, MOTIONS
@@ -113,6 +122,9 @@ def resolve_config(args: argparse.Namespace):
             ):
                 if value is not None:
                     changes[field] = value
+            if args.init_from and Path(args.init_from).exists():
+                # Fine-tuning keeps the source policy's architecture unless --set policy.* says otherwise.
+                changes["policy"] = _source_policy(args.init_from)
         if args.iterations is not None:
             changes["iterations"] = args.iterations
         if args.threads is not None:
@@ -154,8 +166,5 @@ def run(args: argparse.Namespace) -> int:
         return trainer.run()
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
-    except TrainingError as exc:
-        import sys
-
-        sys.stderr.write(f"mhit train: error: {exc}\n")
-        return 1
+    except TrainingError as exc:  # a --from or --resume that does not fit: bad input, nothing was changed
+        raise UsageError(str(exc).splitlines()[0]) from None

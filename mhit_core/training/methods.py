@@ -61,7 +61,6 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         False,
         "one",
         "motion rewards at lambda = 1 from a random policy",
-        implemented=False,
     ),
 }
 assert tuple(METHOD_SPECS) == METHODS

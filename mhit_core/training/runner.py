@@ -236,7 +236,10 @@ class Trainer:
             if self.spec.load_critic and "critic_state_dict" in ckpt:
                 self.alg.critic.load_state_dict(ckpt["critic_state_dict"])
         except RuntimeError as exc:
-            raise TrainingError(f"--from {path}: its networks do not fit this run ({exc})") from None
+            first = str(exc).strip().splitlines()[-1].strip()[:200]
+            raise TrainingError(
+                f"--from {path}: its networks do not fit this run's policy.* sizes ({first})"
+            ) from None
 
     def _restore(self) -> None:
         """`--resume`: state of the last checkpoint; metrics lines past it are dropped (they will be rerun)."""
@@ -370,12 +373,14 @@ class Trainer:
         with self._signals():
             # A config the environment rejects (an unknown env.* key) fails here, before anything is written.
             self._setup()
+            if not self.resume and cfg.init_checkpoint:
+                self._init_from(
+                    cfg.init_checkpoint
+                )  # a source that does not fit fails before anything is written
             rd.create()
             try:
                 if self.resume:
                     self._restore()
-                elif cfg.init_checkpoint:
-                    self._init_from(cfg.init_checkpoint)
                 it = self.start_iteration
                 cfg.save(rd.config)
                 rd.write_status("running", it, cfg.iterations, "resumed" if self.resume else "starting")
