@@ -127,3 +127,20 @@ def test_comparison_imports_without_torch():
     code = "import sys, mhit_core.evaluation.comparison; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_tracking_errors_known_answer():
+    from mhit_core.evaluation.tracking import tracking_errors
+
+    # 4 steps x 2 envs; the first step is the skipped transient; env 1 falls after step 2
+    vx = np.array([[9.0, 9.0], [1.0, 0.0], [1.5, 2.0], [0.5, 9.0]])
+    wz = np.array([[9.0, 9.0], [0.3, 0.3], [0.6, 0.0], [0.3, 9.0]])
+    alive = np.array([[1, 1], [1, 1], [1, 1], [1, 0]], dtype=bool)
+    r = tracking_errors(vx, wz, alive, 1.0, 0.3, skip_steps=1)
+    # kept samples: vx 1, 0, 1.5, 2, 0.5 -> errors 0, -1, .5, 1, -.5 -> mean sq (0+1+.25+1+.25)/5 = 0.5
+    assert r["samples"] == 5
+    assert r["velocity_rmse"] == pytest.approx(np.sqrt(0.5))
+    # yaw errors 0, 0, .3, -.3, 0 -> mean sq 0.18/5
+    assert r["yaw_rate_rmse"] == pytest.approx(np.sqrt(0.18 / 5))
+    assert r["mean_velocity"] == pytest.approx(1.0)
+    assert tracking_errors(vx, wz, np.zeros_like(alive), 1.0, 0.3, 0)["velocity_rmse"] is None

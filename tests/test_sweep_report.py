@@ -186,6 +186,21 @@ def test_sigterm_then_resume(tmp_path):
     assert json.loads((out / "sweep.json").read_text())["runs"][0]["state"] == "succeeded"
 
 
+def test_trot_tracking_on_a_sweep_checkpoint(sweep):
+    from mhit_core.evaluation.tracking import TrackingConfig, tracking_rmse
+
+    out, _, _ = sweep
+    ckpt = str(out / "srb" / "seed_0" / "checkpoints" / "latest.pt")
+    tc = TrackingConfig(duration_s=1.0, transient_s=0.0, num_envs=4)
+    r = tracking_rmse(ckpt, backend="srb", cfg=tc)
+    assert r["command"] == {"vx": 1.0, "vy": 0.0, "yaw_rate": 0.3} and r["steps"] == 50
+    assert 0 < r["samples"] <= r["steps"] * r["envs"] and 0 <= r["falls"] <= 4
+    # an RMSE is never below the bias of the mean (the untrained policy barely moves: near 1 m/s off)
+    assert r["velocity_rmse"] >= abs(r["mean_velocity"] - 1.0) - 1e-9
+    assert r["yaw_rate_rmse"] >= abs(r["mean_yaw_rate"] - 0.3) - 1e-9
+    assert r["velocity_rmse"] > 0.5
+
+
 @pytest.mark.parametrize(
     "args, word",
     [
