@@ -56,7 +56,7 @@ class EstimatorConfig:
     """The estimator's choices (JSON-serialisable; docs/estimator.md gives the reason for each default)."""
 
     history: int = 5  # control steps of proprio in the window (0.1 s at 50 Hz), newest first
-    hidden_dims: list[int] = field(default_factory=lambda: [256, 128])  # "two-layer MLP"
+    hidden_dims: list[int] = field(default_factory=lambda: [128, 64])  # "two-layer MLP"
     activation: str = "elu"
     privileged: bool = (
         False  # ablation: the policy sees the true velocity/contacts (the estimator still trains)
