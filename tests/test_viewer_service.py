@@ -67,8 +67,12 @@ def test_run_opens_in_one_reused_viewer_process(tmp_path):
     new_pid = None
     try:
         with svc.client() as c, playwright_sync.sync_playwright() as p:
-            a = c.post("/api/jobs", json=TINY).json()
-            b = c.post("/api/jobs", json={**TINY, "seed": 1}).json()
+            # A one-method sweep over two seeds: runs A (seed 0) and B (seed 1), and an experiment page.
+            sweep = {"name": "viewer", "motion": "trot", "methods": ["srb"], "seeds": 2, "iterations": 2}
+            sweep |= {"srb_iterations": 2, "num_envs": 8, "overrides": FAST}
+            exp = c.post("/api/experiments", json=sweep).json()
+            jobs = c.get("/api/jobs", params={"experiment_id": exp["id"]}).json()["items"]
+            a, b = sorted(jobs, key=lambda j: j["seed"])
             assert a["viewer_url"] == f"/api/runs/{a['run_id']}/viewer"
             assert c.get(f"/api/runs/{a['run_id']}").json()["viewer_url"] == a["viewer_url"]
 
@@ -116,6 +120,17 @@ def test_run_opens_in_one_reused_viewer_process(tmp_path):
             assert [lane["kind"] for lane in both["lanes"]] == ["srb", "fullbody", "fullbody"]
             assert runs[1] == run_a and runs[2].endswith(f"run-{b['run_id']:06d}")
             assert c.get("/api/viewer").json()["starts"] == 1
+
+            # The experiment page opens the chosen seed's runs of the ticked methods.
+            page.goto(f"{svc.url}/#/experiments/{exp['id']}")
+            page.select_option("#viewer-seed", "1")
+            with page.expect_popup(timeout=60_000) as popup_info:
+                page.click("#viewer-compare")
+            popup_info.value.wait_for_url(f"{url}/**", timeout=60_000)
+            popup_info.value.close()
+            state = c.get("/api/viewer").json()
+            assert state["run_ids"] == [b["run_id"]] and state["pid"] == pid
+            assert state["lanes"][1]["meta"]["run"].endswith(f"run-{b['run_id']:06d}")
 
             # The run page's button loads the run and opens the viewer's page in a new tab.
             page.goto(f"{svc.url}/#/runs/{a['run_id']}")
