@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,3 +145,47 @@ def test_tracking_errors_known_answer():
     assert r["yaw_rate_rmse"] == pytest.approx(np.sqrt(0.18 / 5))
     assert r["mean_velocity"] == pytest.approx(1.0)
     assert tracking_errors(vx, wz, np.zeros_like(alive), 1.0, 0.3, 0)["velocity_rmse"] is None
+
+
+def test_report_from_hand_built_runs_with_disturbances(tmp_path):
+    from mhit_core.evaluation.report import write_report
+
+    grids = {0: [[1.0, 0.5], [0.5, 0.0]], 1: [[1.0, 1.0], [0.0, 0.0]]}
+    for method, level in (("mhit", 10.0), ("dt", 5.0)):
+        for seed in (0, 1):
+            run = tmp_path / method / f"seed_{seed}"
+            run.mkdir(parents=True)
+            conf = {
+                "method": method,
+                "seed": seed,
+                "motion": "backflip",
+                "schedule": {"continuation_iterations": 20},
+            }
+            (run / "config.json").write_text(json.dumps(conf))
+            rets = [level * min(1.0, i / 20) + seed for i in range(40)]
+            (run / "metrics.jsonl").write_text(
+                "".join(
+                    json.dumps({"iteration": i, "metrics": {"return": r}}) + "\n" for i, r in enumerate(rets)
+                )
+            )
+            dist = {"force_norms": [0.0, 50.0], "torque_norms": [0.0, 10.0], "success": grids[seed]}
+            (run / "eval.json").write_text(
+                json.dumps({"success_rate": 0.5 + 0.1 * seed, "disturbances": dist})
+            )
+    s = write_report(tmp_path)
+    assert list(s["methods"]) == ["mhit", "dt"]  # the paper's method order, not the directory's
+    assert (
+        s["methods"]["mhit"]["continuation_iterations"] == 20
+        and s["methods"]["dt"]["continuation_iterations"] is None
+    )
+    assert s["disturbances"]["dt"]["success"] == [[1.0, 0.75], [0.25, 0.0]]
+    m = s["methods"]["mhit"]
+    # final window = 10 (the minimum); seed 1 returns are 11 at the end -> final 11, reached first at iteration 20
+    assert [r["final_return"] for r in m["runs"]] == pytest.approx([10.0, 11.0])
+    assert [r["converged_iteration"] for r in m["runs"]] == [20, 20]
+    assert m["best_seed"] == 1
+    assert m["normalized_return"]["max_min"] == pytest.approx(1 / 10.5)
+    for f in s["figures"]:
+        assert Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert any(f.endswith("disturbance.png") for f in s["figures"])
+    assert json.loads((tmp_path / "report" / "summary.json").read_text())["methods"]["dt"]["best_seed"] == 1

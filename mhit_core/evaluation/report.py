@@ -175,7 +175,17 @@ def _bars(summary: dict[str, Any], key: str, path: Path, ylabel: str, box: bool)
         vals = [r[key] for r in summary["methods"][m]["runs"] if r[key] is not None]
         c = _color(m)
         if st["mean"] is None:
-            ax.text(i, 0, "no data", ha="center", va="bottom", fontsize=8, color="0.4", rotation=90)
+            why = "failed" if any(r.get("error") for r in summary["methods"][m]["runs"]) else "no data"
+            ax.text(
+                i,
+                0.02,
+                why,
+                ha="center",
+                va="bottom",
+                fontsize=9,
+                color="0.4",
+                transform=ax.get_xaxis_transform(),
+            )
             continue
         ax.bar(i, st["mean"], width=0.6, color=c, alpha=0.55, edgecolor=c, label=_label(m))
         if box:
@@ -203,6 +213,7 @@ def _bars(summary: dict[str, Any], key: str, path: Path, ylabel: str, box: bool)
         jitter = np.linspace(-0.12, 0.12, len(vals)) if len(vals) > 1 else [0.0]
         ax.scatter(i + np.asarray(jitter), vals, s=16, color="k", zorder=4)
     ax.set_xticks(x, [_label(m) for m in methods])
+    ax.set_xlim(-0.6, len(methods) - 0.4)
     ax.set_ylabel(ylabel)
     if key == "normalized_return":
         ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
