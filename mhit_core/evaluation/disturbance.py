@@ -1,0 +1,221 @@
+"""Robustness to external disturbances (paper Sec. V-B, the disturbance heatmaps; issue 4 item 5).
+
+A grid of force norms x torque norms. In every cell the policy runs `directions` (100) episodes of its motion
+in parallel environments, one per pair of directions (force direction, torque direction), each drawn uniformly on
+the unit sphere. The wrench F d_f, T d_t (world frame) acts **continuously on the trunk** (MuJoCo's
+`xfrc_applied`, at the trunk's centre of mass) for the whole episode, from its first step to its end. A cell's
+value is the fraction of its episodes that meet the motion's own success criterion (`Motion.success`, evaluated by
+the environment at the episode's timeout; an episode that terminates early fails). Training never sees a
+disturbance: this module is evaluation only.
+
+Choices (docs/sim2real.md, "Disturbance grid"):
+- the same `directions` direction pairs (seeded) in every cell, and the same initial states (the environment's
+  generator is reseeded per cell): common random numbers, so cells differ only in the wrench's size;
+- the deterministic policy (mean action), the model at lambda = `lam` (1: the full body);
+- the full-body backend (`set_external_wrench`); the SRB backend has no external wrench.
+
+`disturbance_grid(policy, motion)` returns a JSON-serialisable dict
+`{force_norms, torque_norms, success: [[...]] (rows: forces, columns: torques), ...}` for the report's and the
+dashboard's heatmaps. `python -m mhit_core.evaluation.disturbance CHECKPOINT --out grid.json` runs it on a
+checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+DEFAULT_FORCES = (0.0, 20.0, 40.0, 60.0, 80.0, 100.0)  # N; the robot weighs 125 N
+DEFAULT_TORQUES = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # N m
+
+
+@dataclass
+class DisturbanceConfig:
+    """The grid (JSON-serialisable)."""
+
+    force_norms: list[float] = field(default_factory=lambda: list(DEFAULT_FORCES))
+    torque_norms: list[float] = field(default_factory=lambda: list(DEFAULT_TORQUES))
+    directions: int = 100  # episodes (parallel environments) per cell
+    seed: int = 0  # directions and initial states
+    lam: float = 1.0
+    backend: str = "fullbody"
+
+    def __post_init__(self) -> None:
+        self.force_norms = [float(f) for f in self.force_norms]
+        self.torque_norms = [float(t) for t in self.torque_norms]
+        if not self.force_norms or not self.torque_norms:
+            raise ValueError("the grid needs at least one force norm and one torque norm")
+        if min(self.force_norms) < 0 or min(self.torque_norms) < 0:
+            raise ValueError("force and torque norms must be >= 0")
+        if not (isinstance(self.directions, int) and self.directions >= 1):
+            raise ValueError(f"directions must be a positive integer, got {self.directions!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def sphere_directions(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) unit vectors uniform on the sphere (normalised standard normals; rotation invariant)."""
+    v = rng.standard_normal((n, 3))
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    while (norm < 1e-9).any():  # measure zero, but never divide by it
+        bad = norm[:, 0] < 1e-9
+        v[bad] = rng.standard_normal((int(bad.sum()), 3))
+        norm = np.linalg.norm(v, axis=1, keepdims=True)
+    return v / norm
+
+
+def disturbance_grid(
+    policy: Callable[[Any], torch.Tensor],
+    motion: str,
+    cfg: DisturbanceConfig | None = None,
+    *,
+    env_overrides: dict[str, Any] | None = None,
+    motion_overrides: dict[str, Any] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Success rate of `policy` (observation TensorDict -> mean action) per cell of the wrench grid.
+
+    One environment batch of `cfg.directions` copies is built once and reused for every cell.
+    """
+    from mhit_core.env import make_env
+    from mhit_core.evaluation.evaluate import run_episodes
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    cfg = cfg or DisturbanceConfig()
+    n = cfg.directions
+    env = make_env(
+        motion,
+        backend=cfg.backend,
+        num_envs=n,
+        seed=cfg.seed,
+        motion=motion_overrides,
+        **(env_overrides or {}),
+    )
+    backend = env.backend
+    if not callable(getattr(backend, "set_external_wrench", None)):
+        raise ValueError(f"the {cfg.backend} backend has no external wrench; use backend='fullbody'")
+    if callable(getattr(backend, "set_lambda", None)):
+        backend.set_lambda(cfg.lam)
+    venv = MotionVecEnv(env)
+    rng = np.random.default_rng(cfg.seed)
+    dir_f, dir_t = sphere_directions(n, rng), sphere_directions(n, rng)
+    success = np.zeros((len(cfg.force_norms), len(cfg.torque_norms)))
+    length = np.zeros_like(success)
+    total, done = success.size, 0
+    t0 = time.perf_counter()
+    for i, f in enumerate(cfg.force_norms):
+        for j, tq in enumerate(cfg.torque_norms):
+            backend.set_external_wrench(f * dir_f, tq * dir_t)
+            env.generator.manual_seed(int(cfg.seed))  # the same initial states in every cell
+            per = run_episodes(policy, venv)
+            success[i, j] = float(per["success"].float().mean())
+            length[i, j] = float(per["length"].float().mean()) * venv.control_dt
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    backend.set_external_wrench(np.zeros(3), np.zeros(3))
+    return {
+        "force_norms": list(cfg.force_norms),
+        "torque_norms": list(cfg.torque_norms),
+        "success": success.tolist(),
+        "episode_length_s": length.tolist(),
+        "directions": n,
+        "seed": cfg.seed,
+        "motion": motion,
+        "backend": cfg.backend,
+        "lam": cfg.lam,
+        "frame": "world",
+        "applied_at": "trunk centre of mass (xfrc_applied), continuously over the whole episode",
+        "rows": "force_norms",
+        "columns": "torque_norms",
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def checkpoint_policy(path: str) -> tuple[Callable[[Any], torch.Tensor], dict[str, Any]]:
+    """The deterministic actor of a checkpoint (run or zoo file) and its config."""
+    from mhit_core.export import load_actor
+    from mhit_core.training.checkpoints import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    actor, _groups, _dims = load_actor(ckpt)
+
+    @torch.no_grad()
+    def policy(obs: Any) -> torch.Tensor:
+        return actor(obs, stochastic_output=False)
+
+    return policy, ckpt["config"]
+
+
+def disturbance_grid_checkpoint(
+    path: str, cfg: DisturbanceConfig | None = None, progress: Callable[[int, int], None] | None = None
+) -> dict[str, Any]:
+    """`disturbance_grid` for a checkpoint, on its motion with its run's environment settings."""
+    from mhit_core.training.methods import METHOD_SPECS
+
+    policy, conf = checkpoint_policy(path)
+    spec = METHOD_SPECS.get(conf.get("method", ""), None)
+    env_kw = {**(spec.env_overrides if spec else {}), **(conf.get("env") or {})}
+    env_kw.pop("seed", None)
+    motion_kw = env_kw.pop("motion", None)
+    res = disturbance_grid(policy, conf["motion"], cfg, env_overrides=env_kw, motion_overrides=motion_kw,
+                           progress=progress)  # fmt: skip
+    res.update({"checkpoint": str(path), "method": conf.get("method")})
+    return res
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mhit_core.evaluation.disturbance", description=__doc__)
+    p.add_argument("checkpoint")
+    p.add_argument("--forces", default=",".join(str(f) for f in DEFAULT_FORCES), help="N, comma-separated")
+    p.add_argument(
+        "--torques", default=",".join(str(t) for t in DEFAULT_TORQUES), help="N m, comma-separated"
+    )
+    p.add_argument("--directions", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lam", type=float, default=1.0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", help="write the JSON here (default: stdout)")
+    a = p.parse_args(argv)
+    torch.set_num_threads(max(1, a.threads))
+    try:
+        cfg = DisturbanceConfig(_floats(a.forces), _floats(a.torques), a.directions, a.seed, a.lam)
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(cfg.force_norms) * len(cfg.torque_norms), unit="cell", file=sys.stderr)
+
+        def step(done: int, _total: int) -> None:
+            bar.update(done - bar.n)
+
+        res = disturbance_grid_checkpoint(a.checkpoint, cfg, progress=step)
+        bar.close()
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        sys.stderr.write(f"disturbance: error: {str(exc).splitlines()[0]}\n")
+        return 2
+    text = json.dumps(res)
+    if a.out:
+        with open(a.out, "w") as fh:
+            fh.write(text + "\n")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["DisturbanceConfig", "disturbance_grid", "disturbance_grid_checkpoint", "sphere_directions"]
