@@ -18,6 +18,7 @@ Works with both backends: `make_env(..., backend="srb" | "fullbody")`.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -55,6 +56,7 @@ class MotionEnvConfig:
     gait_fall_cos: float = 0.5  # gaits end when R_z . z drops below this (60 degrees of tilt)
     wall_contact_tol: float = 0.01  # m, a foot in contact within foot radius + margin + tol of the wall face
     seed: int = 0
+    compile: bool = False  # torch.compile the task's per-step math (and the SRB control period, via make_env)
 
     def __post_init__(self) -> None:
         if isinstance(self.action, dict):
@@ -115,6 +117,9 @@ class MotionEnv:
         self.phase = torch.zeros(n, dtype=f32, device=dev)  # observation phase (read by the viewer)
         self.nonfinite_total = 0
         self._obs: dict[str, torch.Tensor] | None = None
+        self._command_fn = _maybe_compile(self._command, self.cfg.compile)
+        self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile)
+        self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile)
         self.reset()
 
     # -- plan lookup --------------------------------------------------------------------------------------
@@ -176,12 +181,8 @@ class MotionEnv:
 
     def _observe(self, state: BodyState | None = None) -> dict[str, torch.Tensor]:
         s = state if state is not None else self.backend.state()
-        step = self.episode_length_buf
-        self.phase = self._phase_at(step)
-        pol = policy_obs(s, self.phase, self.commands).float()
-        row = self._row(step)
-        target = self.tables.kf_pos[self.tables.keyframe[row]]
-        obs = {"policy": pol, "critic": critic_obs(pol, s, self.tables.stance[row], target).float()}
+        self.phase, pol, crit = self._observe_fn(s, self.episode_length_buf, self.commands)
+        obs = {"policy": pol, "critic": crit}
         if s.proprio is not None:
             obs["proprio"] = s.proprio.float()
         # Sim-to-real sensing (full body, docs/sim2real.md): the policy and proprio groups see the delayed, noisy
@@ -193,6 +194,16 @@ class MotionEnv:
             obs["proprio"] = sensed.proprio.float()
         return obs
 
+    def _observe_groups(
+        self, s: BodyState, step: torch.Tensor, commands: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(phase, policy group, critic group) as a function of tensors (compiled with `compile`)."""
+        phase = self._phase_at(step)
+        pol = policy_obs(s, phase, commands).float()
+        row = self._row(step)
+        target = self.tables.kf_pos[self.tables.keyframe[row]]
+        return phase, pol, critic_obs(pol, s, self.tables.stance[row], target).float()
+
     def get_observations(self) -> dict[str, torch.Tensor]:
         if self._obs is None:
             self._obs = self._observe()
@@ -201,60 +212,28 @@ class MotionEnv:
     # -- the step -----------------------------------------------------------------------------------------
 
     def step(self, actions: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
-        tb = self.tables
-        dt = self.control_dt
         actions = torch.nan_to_num(actions.to(self.device, torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
         step = self.episode_length_buf
-        row = self._row(step)
-        stance = tb.stance[row]
-        kf = tb.keyframe[row]
         s0 = self.backend.state()
-        rot0 = s0.rot.float()
-        # 2. lift-off bookkeeping
-        lift = (self.prev_stance & ~stance).unsqueeze(-1).float()
-        feet0 = s0.feet.float()
-        self.liftoff_world = torch.addcmul(self.liftoff_world, lift, feet0 - self.liftoff_world)
-        feet_b = mtv(rot0.unsqueeze(1), feet0 - s0.pos.float().unsqueeze(1))
-        self.liftoff_base = torch.addcmul(self.liftoff_base, lift, feet_b - self.liftoff_base)
-        # 3. actions -> GRF / residual
-        grf, residual = self.converter(actions, rot0, stance)
-        # 4. nominal swing + residual
-        phase_mid = ((step.float() + 0.5) * dt / self.motion.duration).clamp(0.0, 1.0)
-        ctx = StepContext(
-            step=step, idx=row, state=s0, stance=stance, swing_s=tb.swing_s[row], command=self.commands,
-            liftoff_world=self.liftoff_world, liftoff_base=self.liftoff_base, phase=phase_mid, kf=kf,
-        )  # fmt: skip
-        nominal = self.motion.nominal_swing(ctx, self.shoulders_b, self.nominal_feet_b)
-        self.backend.step(LegCommand(stance=stance, grf=grf, foot_target=nominal + residual))
+        # 1-4. plan row, lift-off bookkeeping, action conversion, nominal swing + residual
+        stance, grf, residual, target, self.liftoff_world, self.liftoff_base = self._command_fn(
+            actions, step, s0, self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands
+        )
+        self.backend.step(LegCommand(stance=stance, grf=grf, foot_target=target))
         self.prev_stance = stance
         s1 = self.backend.state()
-        # 5. rewards
-        inp = RewardInputs(
-            pos=s1.pos.float(), rot=s1.rot.float(), lin_vel=s1.lin_vel.float(), ang_vel=s1.ang_vel.float(),
-            grf=grf, residual=residual, command=self.commands, axis=self.axis,
-            target_pos=tb.kf_pos[kf], target_rot=tb.kf_rot[kf], target_mask=tb.kf_mask[kf],
-            air=tb.air[row], landing=tb.landing[row],
-        )  # fmt: skip
-        neg, pos = self.motion.reward_terms(inp)
-        reward = torch.nan_to_num(total_reward(neg, pos), nan=0.0, posinf=0.0, neginf=0.0)
-        terms = {**neg, **pos}
-        self._track(inp, s1, reward)
-        # 6. termination and timeouts
+        # 5-6. rewards, tracker sums, termination, timeouts
+        reward, terms, track, terminated, time_outs = self._evaluate_fn(
+            s1, grf, residual, step, self.commands
+        )
+        self._apply_track(track, s1)
         self.episode_length_buf += 1
-        nonfinite = s1.nonfinite.to(torch.bool)
-        terminated = nonfinite.clone()
-        if self.cfg.terminate_on_trunk_contact:
-            terminated |= s1.trunk_contact.to(torch.bool)
-        if self.motion.kind == "gait":
-            terminated |= inp.rot[:, 2, 2] < self.cfg.gait_fall_cos
-        time_outs = (self.episode_length_buf >= self.max_episode_length) & ~terminated
         done = terminated | time_outs
-        # 7. success of finished episodes, metrics
-        final = BodyState(
-            pos=inp.pos, rot=inp.rot, lin_vel=inp.lin_vel, ang_vel=inp.ang_vel, feet=s1.feet, contact=s1.contact,
-            grf=s1.grf, trunk_contact=s1.trunk_contact, nonfinite=nonfinite,
-        )  # fmt: skip
-        success = self.motion.success(final, self.tracker) & time_outs if bool(time_outs.any()) else time_outs
+        nonfinite = s1.nonfinite.to(torch.bool)
+        # 7. success of finished episodes (the motion's criterion on the final state), metrics
+        success = time_outs
+        if bool(time_outs.any()):
+            success = self.motion.success(s1, self.tracker) & time_outs
         n_bad = int(nonfinite.sum())
         self.nonfinite_total += n_bad
         info: dict[str, Any] = {
@@ -266,6 +245,7 @@ class MotionEnv:
             "nonfinite": nonfinite,
             "nonfinite_count": n_bad,
         }
+        # 8. resets, observations
         if bool(done.any()):
             info["episode_metrics"] = self.tracker.metrics()
             self._reset_ids(done.nonzero().squeeze(-1))
@@ -273,22 +253,92 @@ class MotionEnv:
         self._obs = self._observe(s1)
         return self._obs, reward, done, info
 
-    def _track(self, inp: RewardInputs, s: BodyState, reward: torch.Tensor) -> None:
-        tr = self.tracker
+    def _command(
+        self,
+        actions: torch.Tensor,
+        step: torch.Tensor,
+        s0: BodyState,
+        prev_stance: torch.Tensor,
+        liftoff_world: torch.Tensor,
+        liftoff_base: torch.Tensor,
+        commands: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
+        """Steps 1-4 as a function of tensors (compiled with `MotionEnvConfig.compile`)."""
+        tb = self.tables
+        row = self._row(step)
+        stance = tb.stance[row]
+        kf = tb.keyframe[row]
+        rot0 = s0.rot.float()
+        lift = (prev_stance & ~stance).unsqueeze(-1).float()
+        feet0 = s0.feet.float()
+        liftoff_world = torch.addcmul(liftoff_world, lift, feet0 - liftoff_world)
+        feet_b = mtv(rot0.unsqueeze(1), feet0 - s0.pos.float().unsqueeze(1))
+        liftoff_base = torch.addcmul(liftoff_base, lift, feet_b - liftoff_base)
+        grf, residual = self.converter(actions, rot0, stance)
+        phase_mid = ((step.float() + 0.5) * self.control_dt / self.motion.duration).clamp(0.0, 1.0)
+        ctx = StepContext(
+            step=step, idx=row, state=s0, stance=stance, swing_s=tb.swing_s[row], command=commands,
+            liftoff_world=liftoff_world, liftoff_base=liftoff_base, phase=phase_mid, kf=kf,
+        )  # fmt: skip
+        nominal = self.motion.nominal_swing(ctx, self.shoulders_b, self.nominal_feet_b)
+        return stance, grf, residual, nominal + residual, liftoff_world, liftoff_base
+
+    def _evaluate(
+        self,
+        s1: BodyState,
+        grf: torch.Tensor,
+        residual: torch.Tensor,
+        step: torch.Tensor,
+        commands: torch.Tensor,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+        """Steps 5-6 as a function of tensors: reward, its terms, tracker increments, terminated, timeouts."""
+        tb = self.tables
+        row = self._row(step)
+        kf = tb.keyframe[row]
+        inp = RewardInputs(
+            pos=s1.pos.float(), rot=s1.rot.float(), lin_vel=s1.lin_vel.float(), ang_vel=s1.ang_vel.float(),
+            grf=grf, residual=residual, command=commands, axis=self.axis,
+            target_pos=tb.kf_pos[kf], target_rot=tb.kf_rot[kf], target_mask=tb.kf_mask[kf],
+            air=tb.air[row], landing=tb.landing[row],
+        )  # fmt: skip
+        neg, pos = self.motion.reward_terms(inp)
+        reward = torch.nan_to_num(total_reward(neg, pos), nan=0.0, posinf=0.0, neginf=0.0)
+        terms = {**neg, **pos}
+        track = self._track(inp, reward)
+        terminated = s1.nonfinite.to(torch.bool)
+        if self.cfg.terminate_on_trunk_contact:
+            terminated = terminated | s1.trunk_contact.to(torch.bool)
+        if self.motion.kind == "gait":
+            terminated = terminated | (inp.rot[:, 2, 2] < self.cfg.gait_fall_cos)
+        time_outs = ((step + 1) >= self.max_episode_length) & ~terminated
+        return reward, terms, track, terminated, time_outs
+
+    def _track(self, inp: RewardInputs, reward: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-step increments of the episode sums (Sec. V-B metrics)."""
         w = inp.ang_vel
         along = (w * self.axis).sum(-1)
-        tr.rotation += along * self.control_dt
-        tr.sums["rot_rate"] += along
-        tr.sums["cross_axis"] += (w - along.unsqueeze(-1) * self.axis).norm(dim=-1)
-        has_target = inp.target_mask.any(-1)
-        err = orientation_error(inp.rot, inp.target_rot, inp.target_mask)
-        tr.sums["ori_err"] += torch.where(has_target, err, 0.0)
-        tr.ori_steps += has_target.float()
+        has_target = inp.target_mask.any(-1).float()
+        out = {
+            "rotation": along * self.control_dt,
+            "rot_rate": along,
+            "cross_axis": (w - along.unsqueeze(-1) * self.axis).norm(dim=-1),
+            "ori_err": orientation_error(inp.rot, inp.target_rot, inp.target_mask) * has_target,
+            "ori_steps": has_target,
+            "return": reward,
+        }
         if self.motion.has_commands:
             v = heading_velocity(inp.rot, inp.lin_vel)
-            tr.sums["vel_err"] += (v[:, :2] - inp.command[:, :2]).norm(dim=-1)
-            tr.sums["yaw_err"] += (w[:, 2] - inp.command[:, 2]).abs()
-        tr.sums["return"] += reward
+            out["vel_err"] = (v[:, :2] - inp.command[:, :2]).norm(dim=-1)
+            out["yaw_err"] = (w[:, 2] - inp.command[:, 2]).abs()
+        return out
+
+    def _apply_track(self, track: dict[str, torch.Tensor], s: BodyState) -> None:
+        tr = self.tracker
+        tr.rotation += track["rotation"]
+        tr.ori_steps += track["ori_steps"]
+        for key in ("rot_rate", "cross_axis", "ori_err", "return", "vel_err", "yaw_err"):
+            if key in track:
+                tr.sums[key] += track[key]
         tr.steps += 1.0
         tr.trunk_contact |= s.trunk_contact.to(torch.bool)
         if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
@@ -311,6 +361,29 @@ class MotionEnv:
         if bcfg is not None and hasattr(bcfg, "to_dict"):
             out["backend"] = bcfg.to_dict()
         return out
+
+
+def _maybe_compile(fn, enabled: bool):
+    """`torch.compile(fn)` when enabled; if compiling fails (no C++ toolchain, an unsupported construct) the
+    eager function is used, with a warning, so a run never fails for want of a compiler."""
+    if not enabled:
+        return fn
+    compiled = torch.compile(fn, dynamic=False)
+    state = {"fn": compiled}
+
+    def call(*args, **kwargs):
+        try:
+            return state["fn"](*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to eager
+            if state["fn"] is fn:
+                raise
+            warnings.warn(
+                f"torch.compile failed ({type(exc).__name__}: {exc}); running eagerly", stacklevel=2
+            )
+            state["fn"] = fn
+            return fn(*args, **kwargs)
+
+    return call
 
 
 def _motion_dict(motion: Motion) -> dict[str, Any]:
@@ -357,6 +430,7 @@ def make_env(
 
         env_kw, be_kw = _split_overrides(overrides, MotionEnvConfig, SRBConfig)
         be_kw.setdefault("scene", m.scene)
+        be_kw.setdefault("compile", bool(env_kw.get("compile", False)))
         sim = SRBSim(num_envs, SRBConfig(**be_kw), device=device)
     elif backend == "fullbody":
         from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim

@@ -244,8 +244,10 @@ class SRBSim:
         self.nonfinite_total = 0
         self._state: BodyState | None = None
         self._control_fn = self._control_period
+        self._state_fn = self._state_tensors
         if self.cfg.compile:
             self._control_fn = torch.compile(self._control_period, dynamic=False)
+            self._state_fn = torch.compile(self._state_tensors, dynamic=False)
         self.reset(torch.arange(n, device=dev), self.standing_init(n))
 
     # -- writable views in the architecture's layout (environment first; for tests and tools) -------------
@@ -341,29 +343,31 @@ class SRBSim:
         self._guard_nonfinite()
 
     def state(self) -> BodyState:
-        if self._state is not None:
-            return self._state
-        rot = self._rot.permute(2, 0, 1).contiguous()
-        r = [[self._rot[i, j] for j in range(3)] for i in range(3)]
-        p = list(self._p.unbind(0))
-        off = [sum(r[i][j] * self._com_b[j] for j in range(3)) for i in range(3)]
-        base = torch.stack([p[i] - off[i] for i in range(3)], dim=-1)
-        w = c_angular_velocity(r, list(self._mom.unbind(0)), self._iinv)
-        # base-origin velocity: v_base = v_com - w x (R c)
-        wxo = c_cross(w, off)
-        lin_vel = torch.stack([self._v[i] - wxo[i] for i in range(3)], dim=-1)
-        self._state = BodyState(
-            pos=base,
-            rot=rot,
-            lin_vel=lin_vel,
-            ang_vel=torch.stack(w, dim=-1),
-            feet=self._feet.permute(2, 1, 0).contiguous(),
-            contact=self._contact.T.contiguous(),
-            grf=self._grf.permute(2, 1, 0).contiguous(),
-            trunk_contact=self.trunk_contact,
-            nonfinite=self.nonfinite,
-        )
+        if self._state is None:
+            out = self._state_fn(self._p, self._v, self._rot, self._mom, self._feet, self._contact, self._grf)
+            pos, rot, lin_vel, ang_vel, feet, contact, grf = out
+            self._state = BodyState(
+                pos=pos, rot=rot, lin_vel=lin_vel, ang_vel=ang_vel, feet=feet, contact=contact, grf=grf,
+                trunk_contact=self.trunk_contact, nonfinite=self.nonfinite,
+            )  # fmt: skip
         return self._state
+
+    def _state_tensors(self, p_t, v_t, rot_t, mom_t, feet_t, contact_t, grf_t) -> tuple[torch.Tensor, ...]:
+        """Component-first storage -> the environment-first BodyState tensors (compiled with `compile`)."""
+        rot = rot_t.permute(2, 0, 1).contiguous()
+        r = [[rot_t[i, j] for j in range(3)] for i in range(3)]
+        p = list(p_t.unbind(0))
+        off = [
+            r[i][0] * self._com_b[0] + r[i][1] * self._com_b[1] + r[i][2] * self._com_b[2] for i in range(3)
+        ]
+        base = torch.stack([p[i] - off[i] for i in range(3)], dim=-1)
+        w = c_angular_velocity(r, list(mom_t.unbind(0)), self._iinv)
+        wxo = c_cross(w, off)  # base-origin velocity: v_base = v_com - w x (R c)
+        lin_vel = torch.stack([v_t[i] - wxo[i] for i in range(3)], dim=-1)
+        return (
+            base, rot, lin_vel, torch.stack(w, dim=-1), feet_t.permute(2, 1, 0).contiguous(),
+            contact_t.T.contiguous(), grf_t.permute(2, 1, 0).contiguous(),
+        )  # fmt: skip
 
     # -- the control period (component form) --------------------------------------------------------------
 
