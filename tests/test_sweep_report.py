@@ -168,6 +168,8 @@ def test_sigterm_then_resume(tmp_path):
                 pass
             assert proc.poll() is None, proc.stderr.read()
             time.sleep(0.1)
+        second = mhit("sweep", *cmd[4:])  # the same sweep twice at once would train the runs twice
+        assert second.returncode == 2 and "another mhit sweep is running" in second.stderr
         proc.send_signal(signal.SIGTERM)
         code = proc.wait(timeout=60)
     finally:

@@ -372,8 +372,21 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {root} is not empty and holds no sweep.json; choose another directory")
     plan = _merge(plan, old)
     root.mkdir(parents=True, exist_ok=True)
-    plan.setdefault("created", None)
-    plan["created"] = plan["created"] or time.time()
-    sweep = _Sweep(root.resolve(), plan, args.threads, progress=not args.no_progress)
-    sweep.save()
-    return sweep.run()
+    import fcntl
+
+    # One sweep per directory: a second invocation while the first runs would train the same runs twice.
+    lock = (root / ".sweep.lock").open("a+")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.close()
+        raise UsageError(f"--out {root}: another mhit sweep is running in this directory") from None
+    try:
+        plan.setdefault("created", None)
+        plan["created"] = plan["created"] or time.time()
+        sweep = _Sweep(root.resolve(), plan, args.threads, progress=not args.no_progress)
+        sweep.save()
+        return sweep.run()
+    finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
