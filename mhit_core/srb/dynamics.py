@@ -137,13 +137,8 @@ def c_exp_times(phi: Vec, r: Mat) -> Mat:
     x, y, z = phi
     xx, yy, zz = x * x, y * y, z * z
     t2 = xx + yy + zz
-    if torch.compiler.is_compiling():  # branch-free under torch.compile (no graph break)
-        small = t2 < 1e-8
-        t2s = torch.where(small, torch.ones_like(t2), t2)
-        t = t2s.sqrt()
-        a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(t) / t)
-        b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(t)) / t2s)
-    elif bool(t2.max() > 0.25):
+    # under torch.compile the exact branch is taken unconditionally (no data-dependent graph break)
+    if torch.compiler.is_compiling() or bool(t2.max() > 0.25):
         small = t2 < 1e-8
         t2s = torch.where(small, torch.ones_like(t2), t2)
         t = t2s.sqrt()
