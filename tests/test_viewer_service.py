@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -96,7 +97,16 @@ def test_run_opens_in_one_reused_viewer_process(tmp_path):
             _wait_states(c, [a["id"], b["id"]])
 
             # First open: the viewer process starts and shows run A (SRB + full-body lanes of its folder).
-            r = c.post(a["viewer_url"], timeout=200)
+            # The load runs beside the event loop: while it is in flight the API answers and says so.
+            with ThreadPoolExecutor(1) as pool:
+                opening = pool.submit(c.post, a["viewer_url"], timeout=200)
+                seen_busy = False
+                while not opening.done():
+                    state = c.get("/api/viewer", timeout=10).json()
+                    seen_busy |= state["busy"] and not opening.done()
+                    time.sleep(0.1)
+                r = opening.result()
+            assert seen_busy, "GET /api/viewer never answered while the first load was in flight"
             assert r.status_code == 200, r.text
             first = r.json()
             url, pid = first["url"], first["pid"]
