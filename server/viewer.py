@@ -71,18 +71,23 @@ class ViewerProcess:
             "--port", str(self.port), "--runs-root", str(self.settings.runs_dir.resolve()), "--threads", threads,
         ]  # fmt: skip
         with open(self._log_path, "ab") as err:
-            self.proc = subprocess.Popen(
-                cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env, cwd=REPO_ROOT,
-                start_new_session=True,  # a terminal's Ctrl-C goes to `mhit serve`, which stops the viewer
-            )  # fmt: skip
+            try:
+                self.proc = subprocess.Popen(
+                    cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, env=env, cwd=REPO_ROOT,
+                    start_new_session=True,  # a terminal's Ctrl-C goes to `mhit serve`, which stops the viewer
+                )  # fmt: skip
+            except OSError as exc:
+                raise ViewerUnavailable(f"cannot start the viewer process: {exc}") from exc
         self._buf = b""
         self.starts += 1
         self.run_ids = []
         try:
             first = self._read(self.settings.viewer_start_s)
-        except ViewerUnavailable:
+        except (ViewerUnavailable, ValueError) as exc:
             self._kill()
-            raise
+            if isinstance(exc, ViewerUnavailable):
+                raise
+            raise ViewerUnavailable(f"the viewer process did not start: {exc}") from exc
         if not first.get("ready"):
             self._kill()
             raise ViewerUnavailable(f"the viewer process said {first!r} instead of ready")
@@ -131,11 +136,15 @@ class ViewerProcess:
 
     # --------------------------------------------------------------------------------------------- requests
 
-    def request(self, op: str, timeout: float | None = None, **fields: Any) -> dict[str, Any]:
-        """Send one request (starting the process if it is not running) and return its reply."""
+    def request(
+        self, op: str, timeout: float | None = None, start: bool = True, **fields: Any
+    ) -> dict[str, Any]:
+        """Send one request (starting the process if it is not running, unless `start` is False)."""
         if self.mode == "off":
             raise ViewerUnavailable("the 3D viewer is off on this server (MHIT_VIEWER=off)")
         with self._lock:
+            if not self.alive() and not start:
+                raise ViewerUnavailable("the viewer is not running")
             if not self.alive():
                 if self.proc is not None:
                     log.warning("viewer process %d had exited (code %s): restarting", self.proc.pid,
@@ -180,7 +189,7 @@ class ViewerProcess:
             return out | {"busy": True, **_public(self.last_state), "run_ids": self.run_ids}
         self._lock.release()
         try:
-            reply = self.request("state", timeout=10)
+            reply = self.request("state", timeout=10, start=False)
         except (ViewerUnavailable, ViewerRefused):
             return out | {
                 "running": False,
@@ -193,8 +202,15 @@ class ViewerProcess:
         return out | {"busy": False, **_public(reply), "run_ids": self.run_ids}
 
     def stop(self, timeout: float = 5.0) -> None:
-        """Close the pipe (the child closes its server and exits); SIGTERM, then SIGKILL if it lingers."""
-        with self._lock:
+        """Close the pipe (the child closes its server and exits); SIGTERM, then SIGKILL if it lingers.
+
+        A load in flight holds the lock for up to `viewer_timeout_s`: shutdown does not wait for it, it kills
+        the process (the request then fails at once with the end of the pipe)."""
+        if not self._lock.acquire(timeout=2.0):
+            if self.proc is not None and self.proc.poll() is None:
+                self.proc.kill()
+            self._lock.acquire()
+        try:
             proc = self.proc
             if proc is None:
                 return
@@ -213,6 +229,8 @@ class ViewerProcess:
                     except subprocess.TimeoutExpired:
                         proc.kill()
             self._kill()
+        finally:
+            self._lock.release()
 
 
 def _public(reply: dict[str, Any]) -> dict[str, Any]:
