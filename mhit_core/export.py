@@ -11,9 +11,11 @@ PyTorch actor's mean action to `tolerance` (1e-5) in the max-abs sense, or the e
 Written next to the model, `layout.json` says everything needed to drive it: the input's observation groups with
 each named slice (`observations.POLICY_LAYOUT`, ...), the action layout per foot with the stance/swing conversion
 and its scales (`actions.ActionConfig`, resolved to numbers), the control period and rate, lambda, the motion and
-the verification result. The concurrent estimator (Sec. IV-C) is exported the same way when the checkpoint holds
-one (`estimator_state_dict`) and `mhit_core.training.estimator` provides `from_checkpoint(ckpt)`; otherwise it is
-skipped with the reason recorded in `layout.json`.
+the verification result. The concurrent estimator (Sec. IV-C) lives inside the actor
+(`training.estimator.EstimatorActor`); the exported policy then runs it internally (input: the policy group and the
+proprio history, concatenated), and it is also exported alone as `estimator.*` (same input -> base velocity and
+contact probabilities), verified against the actor's own `estimate()`. A plain actor has none: skipped, with the
+reason in `layout.json`.
 """
 
 from __future__ import annotations
@@ -124,7 +126,9 @@ def group_layout(group: str, dim: int) -> list[dict[str, Any]]:
         layout = list(POLICY_LAYOUT)
     elif group == "critic" and dim == POLICY_DIM + sum(n for _, n in PRIVILEGED_LAYOUT):
         layout = list(POLICY_LAYOUT) + list(PRIVILEGED_LAYOUT)
-    elif group == "proprio" and dim % PROPRIO_DIM == 0:
+    elif (
+        group in ("proprio", "estimator") and dim % PROPRIO_DIM == 0
+    ):  # one proprio or a history, newest first
         per = [("joint_pos", 12), ("joint_vel", 12), ("joint_tau_cmd", 12)]
         hist = dim // PROPRIO_DIM
         layout = per if hist == 1 else [(f"{n}[t-{h}]", k) for h in range(hist) for n, k in per]
@@ -256,29 +260,29 @@ def _verify(run_exported: Any, reference: Any, dim: int, samples: int, seed: int
     }
 
 
-def _estimator(ckpt: dict[str, Any]) -> tuple[nn.Module | None, dict[str, Any]]:
-    """The concurrent estimator of the checkpoint as an exportable module, or None with the reason."""
-    if ckpt.get("estimator_state_dict") is None:
-        return None, {"exported": False, "reason": "the checkpoint has no estimator"}
-    try:
-        from mhit_core.training import estimator as est
-    except ImportError:
-        return None, {"exported": False, "reason": "mhit_core.training.estimator is not available"}
-    build = getattr(est, "from_checkpoint", None)
+def _estimator(actor: nn.Module) -> tuple[nn.Module | None, dict[str, Any]]:
+    """The concurrent estimator of the actor (`training.estimator.EstimatorActor.estimator_module()`: the actor's
+    concatenated input -> [v_hat (3, base frame, m/s), contact probabilities (4)]), or None with the reason."""
+    build = getattr(actor, "estimator_module", None)
     if not callable(build):
-        return None, {
-            "exported": False,
-            "reason": "mhit_core.training.estimator has no from_checkpoint(ckpt)",
-        }
-    module = build(ckpt)
+        return None, {"exported": False, "reason": "the checkpoint's actor has no estimator"}
+    module = build()
     module.eval()
-    info: dict[str, Any] = {"exported": True}
-    for key in ("input_dim", "input_layout", "output_layout", "history"):
-        val = getattr(module, key, None)
-        if val is not None:
-            info[key] = val
-    if "input_dim" not in info:
-        return None, {"exported": False, "reason": "the estimator module does not state its input_dim"}
+    cfg = getattr(actor, "estimator_cfg", None)
+    info: dict[str, Any] = {
+        "exported": True,
+        "input": "the policy's input (same concatenation and slices as policy.input)",
+        "output": {
+            "name": "estimate",
+            "dim": 7,
+            "slices": [
+                {"name": "lin_vel_b", "start": 0, "stop": 3, "size": 3, "unit": "m/s, base frame"},
+                {"name": "contact_prob", "start": 3, "stop": 7, "size": 4, "order": list(go1.LEGS)},
+            ],
+        },
+    }
+    if cfg is not None:
+        info["config"] = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(vars(cfg))
     return module, info
 
 
@@ -333,15 +337,16 @@ def export(
             f"exported policy differs from PyTorch by {ver['max_abs_error']:.3g} > {TOLERANCE:g}"
         )
 
-    est_module, est_info = _estimator(ckpt)
+    est_module, est_info = _estimator(actor)
     if est_module is not None:
         est_path = out_dir / f"estimator.{ext}"
-        dim = int(est_info["input_dim"])
-        run_est = _export_module(est_module, fmt, est_path, dim, "estimator_input", "estimate")
+        dim = in_layout["dim"]
+        run_est = _export_module(est_module, fmt, est_path, dim, "obs", "estimate")
 
-        def est_ref(x: torch.Tensor) -> torch.Tensor:
+        def est_ref(x: torch.Tensor) -> torch.Tensor:  # the actor's own estimate, not the export wrapper
             with torch.no_grad():
-                return est_module(x)
+                vel, prob = actor.estimate(_split_td(x, groups, dims))
+            return torch.cat([vel, prob], dim=-1)
 
         est_ver = _verify(run_est, est_ref, dim, samples, seed)
         if not est_ver["ok"]:

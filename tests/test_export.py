@@ -107,18 +107,57 @@ def test_layout_names_every_observation_and_action_slice(run_dir, tmp_path):
     assert layout["estimator"]["exported"] is False and layout["estimator"]["reason"]
 
 
-def test_a_checkpoint_with_an_estimator_is_exported_or_skipped_cleanly(run_dir, tmp_path):
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_an_estimator_actor_exports_policy_and_estimator_matching_pytorch(run_dir, tmp_path, fmt):
+    """A checkpoint whose actor is the concurrent estimator's `EstimatorActor` (as the runner records it): the
+    exported policy runs the estimator inside, the estimator is exported alone; both match PyTorch within 1e-5."""
+    from mhit_core.training.estimator import EstimatorActor
+
     ckpt = torch.load(run_dir / "checkpoints" / "latest.pt", weights_only=False)
-    ckpt["estimator_state_dict"] = {}
-    path = tmp_path / "with_estimator.pt"
+    est_cfg = {"history": 2}
+    dims = {"policy": POLICY_DIM, "critic": ckpt["obs_dims"]["critic"], "estimator": 72}
+    actor_cfg = {**ckpt["config"]["resolved"]["rsl_rl"]["actor"], "estimator": est_cfg}
+    actor_cfg["class_name"] = "mhit_core.training.estimator:EstimatorActor"
+    obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
+    kw = {k: v for k, v in actor_cfg.items() if k != "class_name"}
+    groups = {"actor": ["policy", "estimator"], "critic": ["critic"]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        actor = EstimatorActor(obs, groups, "actor", 12, **kw)
+    g = torch.Generator().manual_seed(3)
+    batch = TensorDict({k: torch.randn(64, d, generator=g) * 2 + 1 for k, d in dims.items()}, batch_size=[64])
+    actor.update_normalization(batch)  # real normaliser statistics for both networks
+    ckpt["actor_state_dict"] = actor.state_dict()
+    ckpt["obs_dims"] = dims
+    ckpt["config"]["resolved"]["rsl_rl"]["actor"] = actor_cfg
+    ckpt["config"]["resolved"]["rsl_rl"]["obs_groups"] = groups
+    path = tmp_path / "estimator_ckpt.pt"
     torch.save(ckpt, path)
-    code, out, err = _cli("export", str(path), "--out", str(tmp_path / "x"), "--json")
-    est = json.loads(out)["estimator"] if code == 0 else None
-    if est is not None and est["exported"]:
-        assert est["verification"]["ok"]
-    else:
-        assert code == 0, err
-        assert est["reason"]
+    code, out, err = _cli("export", str(path), "--format", fmt, "--out", str(tmp_path / "x"), "--json")
+    assert code == 0, err
+    layout = json.loads(out)
+    assert (
+        layout["policy"]["input"]["groups"] == ["policy", "estimator"]
+        and layout["policy"]["input"]["dim"] == 102
+    )
+    assert layout["estimator"]["exported"] and layout["estimator"]["verification"]["ok"]
+    x = torch.randn(200, 102, generator=g)
+    td = TensorDict({"policy": x[:, :30], "estimator": x[:, 30:]}, batch_size=[200])
+    actor.eval()
+    with torch.no_grad():
+        want_a = actor(td, stochastic_output=False).numpy()
+        want_e = torch.cat(actor.estimate(td), -1).numpy()
+    ext = "onnx" if fmt == "onnx" else "pt"
+    got = []
+    for name in ("policy", "estimator"):
+        f = tmp_path / "x" / f"{name}.{ext}"
+        if fmt == "onnx":
+            sess = ort.InferenceSession(str(f), providers=["CPUExecutionProvider"])
+            got.append(sess.run(None, {"obs": x.numpy()})[0])
+        else:
+            with torch.no_grad():
+                got.append(torch.jit.load(str(f))(x).numpy())
+    assert np.abs(got[0] - want_a).max() <= 1e-5
+    assert np.abs(got[1] - want_e).max() <= 1e-5 and got[1].shape == (200, 7)
 
 
 def test_bad_input_exits_2_with_one_line(run_dir, tmp_path):
