@@ -185,3 +185,20 @@ def test_component_cone_equals_the_shared_projection():
         comp = sim._cone([f[..., i] for i in range(3)], [normal[..., i].contiguous() for i in range(3)])
         ref = project_friction_cone(f, normal, 0.7, 150.0)
         assert torch.allclose(torch.stack(comp, -1), ref, atol=1e-4)
+
+
+def test_external_wrench_accelerates_the_body():
+    """A disturbance force F on the CoM in the air gives a = F / m + g; a torque about a principal axis w = tau/I t."""
+    sim = SRBSim(2)
+    sim.reset(torch.arange(2), _init([0.0, 0.0, 1.0], n=2))
+    force = torch.tensor([[50.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    sim.set_external_wrench(force, None)
+    zero = torch.zeros(2, 4, 3)
+    for _ in range(5):  # 0.1 s, feet in the air: no GRF
+        sim.step(_cmd(2, torch.zeros(2, 4, dtype=torch.bool), zero, sim.state().feet.clone()))
+    v = sim.state().lin_vel
+    assert abs(v[0, 0].item() - 50.0 / sim.mass * 0.1) < 1e-4 and abs(v[1, 0].item()) < 1e-6
+    assert abs(v[0, 2].item() + 9.81 * 0.1) < 1e-4
+    sim.set_external_wrench(None)
+    sim.step(_cmd(2, torch.zeros(2, 4, dtype=torch.bool), zero, sim.state().feet.clone()))
+    assert abs(sim.state().lin_vel[0, 0].item() - 50.0 / sim.mass * 0.1) < 1e-4  # cleared: no more push

@@ -239,6 +239,7 @@ class SRBSim:
         self._pinned = torch.zeros(4, n, dtype=torch.bool, device=dev)
         self._contact = torch.zeros(4, n, dtype=torch.bool, device=dev)
         self._grf = torch.zeros(3, 4, n, dtype=dt, device=dev)
+        self._ext = torch.zeros(6, n, dtype=dt, device=dev)  # external force, torque at the CoM (world)
         self.trunk_contact = torch.zeros(n, dtype=torch.bool, device=dev)
         self.nonfinite = torch.zeros(n, dtype=torch.bool, device=dev)
         self.nonfinite_total = 0
@@ -300,6 +301,15 @@ class SRBSim:
             ang_vel=torch.zeros(n, 3, dtype=dt, device=dev),
         )
 
+    def set_external_wrench(self, force: torch.Tensor | None, torque: torch.Tensor | None = None) -> None:
+        """A world-frame force (N, 3) and torque (N, 3) on the CoM, applied every substep until changed (disturbance
+        tests, viewer pushes); None clears it."""
+        self._ext.zero_()
+        if force is not None:
+            self._ext[:3] = force.to(self.dtype).T
+        if torque is not None:
+            self._ext[3:] = torque.to(self.dtype).T
+
     # -- Backend protocol ---------------------------------------------------------------------------------
 
     def reset(self, ids: torch.Tensor, init: BodyInit) -> None:
@@ -335,8 +345,9 @@ class SRBSim:
         grf = cmd.grf.to(self.dtype).permute(2, 1, 0).contiguous()  # (3, 4, N)
         target = cmd.foot_target.to(self.dtype).permute(2, 1, 0).contiguous()
         out = self._control_fn(
-            self._p, self._v, self._rot, self._mom, self._feet, self._hold, self._pinned, stance, grf, target
-        )
+            self._p, self._v, self._rot, self._mom, self._feet, self._hold, self._pinned, stance, grf, target,
+            self._ext,
+        )  # fmt: skip
         self._p, self._v, self._rot, self._mom, self._feet, self._hold, self._pinned = out[:7]
         self._contact, self._grf, self.trunk_contact = out[7:]
         self._state = None
@@ -464,6 +475,7 @@ class SRBSim:
         stance_b: torch.Tensor,
         grf_t: torch.Tensor,
         target_t: torch.Tensor,
+        ext_t: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
         """One control period on component tensors (a pure function of tensors, so it can be compiled)."""
         cfg = self.cfg
@@ -498,8 +510,8 @@ class SRBSim:
             grf = [f_proj[i] * active for i in range(3)]
             arm = [feet[i] - p[i] for i in range(3)]
             tq = c_cross(arm, grf)
-            force = [g[0] + g[1] + g[2] + g[3] for g in grf]
-            torque = [t[0] + t[1] + t[2] + t[3] for t in tq]
+            force = [g[0] + g[1] + g[2] + g[3] + ext_t[i] for i, g in enumerate(grf)]
+            torque = [t[0] + t[1] + t[2] + t[3] + ext_t[3 + i] for i, t in enumerate(tq)]
             p, v, r, mom = c_rigid_body_step(
                 p, v, r, mom, force, torque, self.mass, self._iinv, cfg.gravity, h,
                 orthonormalize=k == cfg.substeps - 1,
