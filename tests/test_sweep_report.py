@@ -155,7 +155,7 @@ def test_rerun_skips_finished_and_extends(sweep):
 def test_sigterm_then_resume(tmp_path):
     out = tmp_path / "sw"
     cmd = [sys.executable, "-m", "jobs.cli", "sweep", "--motion", "trot", "--methods", "srb", "--seeds", "1",
-           "--out", str(out), "--iterations", "15", *TINY]  # fmt: skip
+           "--out", str(out), "--iterations", "10", *TINY]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     status = out / "srb" / "seed_0" / "status.json"
     deadline = time.monotonic() + 120
@@ -179,28 +179,31 @@ def test_sigterm_then_resume(tmp_path):
     plan = json.loads((out / "sweep.json").read_text())
     assert plan["runs"][0]["state"] == "cancelled"
     first = metrics(out / "srb" / "seed_0")
-    assert 1 <= len(first) < 15
+    assert 1 <= len(first) < 10
     p = mhit("sweep", *cmd[4:])
     assert p.returncode == 0, p.stderr[-2000:]
     after = metrics(out / "srb" / "seed_0")
-    assert [x["iteration"] for x in after] == list(range(15))
+    assert [x["iteration"] for x in after] == list(range(10))
     assert after[: len(first)] == first  # the iterations done before SIGTERM were kept, not repeated
     assert json.loads((out / "sweep.json").read_text())["runs"][0]["state"] == "succeeded"
 
 
-def test_trot_tracking_on_a_sweep_checkpoint(sweep):
-    from mhit_core.evaluation.tracking import TrackingConfig, tracking_rmse
-
+def test_report_trot_tracking_on_the_full_body(sweep, tmp_path):
     out, _, _ = sweep
-    ckpt = str(out / "srb" / "seed_0" / "checkpoints" / "latest.pt")
-    tc = TrackingConfig(duration_s=1.0, transient_s=0.0, num_envs=4)
-    r = tracking_rmse(ckpt, backend="srb", cfg=tc)
-    assert r["command"] == {"vx": 1.0, "vy": 0.0, "yaw_rate": 0.3} and r["steps"] == 50
-    assert 0 < r["samples"] <= r["steps"] * r["envs"] and 0 <= r["falls"] <= 4
-    # an RMSE is never below the bias of the mean (the untrained policy barely moves: near 1 m/s off)
-    assert r["velocity_rmse"] >= abs(r["mean_velocity"] - 1.0) - 1e-9
-    assert r["yaw_rate_rmse"] >= abs(r["mean_yaw_rate"] - 0.3) - 1e-9
-    assert r["velocity_rmse"] > 0.5
+    p = mhit("report", str(out), "--out", str(tmp_path), "--json", "--tracking", "--tracking-duration", "1",
+             "--tracking-transient", "0", "--tracking-envs", "4")  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    tr = json.loads(p.stdout)["tracking"]
+    assert set(tr) == {"srb", "dt"}  # srb: the SRB policy run directly in the full body; dt: its best seed
+    for r in tr.values():
+        assert r["backend"] == "fullbody" and r["lam"] == 1.0
+        assert r["command"] == {"vx": 1.0, "vy": 0.0, "yaw_rate": 0.3} and r["steps"] == 50
+        assert 0 < r["samples"] <= r["steps"] * r["envs"] and 0 <= r["falls"] <= 4
+        # an RMSE is never below the bias of the mean; the barely trained policies do not walk at 1 m/s
+        assert r["velocity_rmse"] >= abs(r["mean_velocity"] - 1.0) - 1e-9
+        assert r["yaw_rate_rmse"] >= abs(r["mean_yaw_rate"] - 0.3) - 1e-9
+        assert r["velocity_rmse"] > 0.5
+    assert (tmp_path / "tracking.png").read_bytes()[:4] == b"\x89PNG"
 
 
 @pytest.mark.parametrize(

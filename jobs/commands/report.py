@@ -47,6 +47,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="first: first iteration reaching 99%% (paper, default); stays: first one never to fall back",
     )
     parser.add_argument("--return-key", default=DEFAULT.return_key, help="metrics.jsonl key of the return")
+    parser.add_argument(
+        "--tracking",
+        action="store_true",
+        help="trot: add the velocity-tracking RMSE (1.0 m/s, 0.3 rad/s) of each best seed on the full body",
+    )
+    parser.add_argument(
+        "--tracking-duration", type=float, default=10.0, help="seconds of trotting (default 10)"
+    )
+    parser.add_argument("--tracking-transient", type=float, default=2.0, help="seconds skipped (default 2)")
+    parser.add_argument("--tracking-envs", type=int, default=16, help="environments (default 16)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -64,10 +74,24 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
+    tc = None
+    if args.tracking:
+        from mhit_core.evaluation.tracking import TrackingConfig
+
+        tc = TrackingConfig(
+            duration_s=args.tracking_duration,
+            transient_s=args.tracking_transient,
+            num_envs=args.tracking_envs,
+        )
+        try:
+            tc.validate()
+        except ValueError as exc:
+            raise UsageError(f"--tracking-*: {exc}") from None
+
     from mhit_core.evaluation.report import ReportError, _finite, write_report
 
     try:
-        summary = write_report(args.dir, args.out, cfg)
+        summary = write_report(args.dir, args.out, cfg, tracking=tc)
     except ReportError as exc:
         raise UsageError(str(exc)) from None
     if args.json:
@@ -83,6 +107,11 @@ def run(args: argparse.Namespace) -> int:
                 f"{m:8s} runs {len(s['runs'])}  converged it {f(ci['mean'], '.1f')} "
                 f"[{f(ci['min'], '.0f')}, {f(ci['max'], '.0f')}]  normalized return {f(nr['mean'], '.3f')} "
                 f"(max-min {f(nr['max_min'], '.3f')})  best seed {s['best_seed']}"
+            )
+        for m, t in (summary.get("tracking") or {}).items():
+            print(
+                f"{m:8s} seed {t['seed']} tracking on the full body: velocity RMSE {t['velocity_rmse']} m/s, "
+                f"yaw-rate RMSE {t['yaw_rate_rmse']} rad/s ({t['falls']}/{t['envs']} fell)"
             )
         for e in summary["errors"]:
             print(f"{e['method']:8s} seed {e['seed']}: {e['message']}")

@@ -281,11 +281,65 @@ def _heatmaps(summary: dict[str, Any], path: Path) -> None:
     fig.savefig(path)
 
 
+def tracking_table(root: str | Path, summary: dict[str, Any], tc: Any = None) -> dict[str, Any]:
+    """Trot tracking RMSE on the full body of each method's best seed, and of the SRB policy it started from.
+
+    The SRB entry is the pretraining of MHIT's best seed (else of the first method's best seed) run directly
+    in the full-body model: the paper's baseline for the transferred policy (Sec. V-C).
+    """
+    from mhit_core.evaluation.tracking import tracking_rmse
+
+    root = Path(root)
+    out: dict[str, Any] = {}
+    for m, s in summary["methods"].items():
+        seed = s["best_seed"]
+        ckpt = root / m / f"seed_{seed}" / "checkpoints" / "latest.pt"
+        if seed is not None and ckpt.is_file():
+            out[m] = {"seed": seed, **tracking_rmse(str(ckpt), "fullbody", tc)}
+    seeds = [s["best_seed"] for s in summary["methods"].values() if s["best_seed"] is not None]
+    mh = summary["methods"].get("mhit", {}).get("best_seed")
+    seed = mh if mh is not None else (seeds[0] if seeds else None)
+    ckpt = root / "srb" / f"seed_{seed}" / "checkpoints" / "latest.pt"
+    if "srb" not in out and seed is not None and ckpt.is_file():
+        out["srb"] = {"seed": seed, **tracking_rmse(str(ckpt), "fullbody", tc)}
+    return out
+
+
+def _tracking_bars(summary: dict[str, Any], path: Path) -> None:
+    tr = summary["tracking"]
+    fig = _figure(6.4, 3.6)
+    axes = fig.subplots(1, 2)
+    names = list(tr)
+    for ax, key, unit in zip(axes, ("velocity_rmse", "yaw_rate_rmse"), ("m/s", "rad/s"), strict=True):
+        vals = [tr[m][key] if tr[m][key] is not None else 0.0 for m in names]
+        ax.bar(range(len(names)), vals, color=[_color(m) for m in names], alpha=0.7)
+        for i, m in enumerate(names):
+            txt = "all fell" if tr[m][key] is None else f"{vals[i]:.2f}"
+            ax.text(i, vals[i], txt, ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(range(len(names)), [f"{_label(m)}\nseed {tr[m]['seed']}" for m in names])
+        ax.set_title(f"{key.replace('_', ' ')} ({unit})", fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+    c = next(iter(tr.values()))["command"]
+    fig.suptitle(
+        f"trot tracking on the full body, command {c['vx']:g} m/s, {c['yaw_rate']:g} rad/s", fontsize=10
+    )
+    fig.savefig(path)
+
+
 def write_report(
-    root: str | Path, out: str | Path | None = None, cfg: ComparisonConfig = DEFAULT
+    root: str | Path, out: str | Path | None = None, cfg: ComparisonConfig = DEFAULT, tracking: Any = None
 ) -> dict[str, Any]:
-    """Write the figures and summary.json into `out` (default `root/report`); return the summary."""
+    """Write the figures and summary.json into `out` (default `root/report`); return the summary.
+
+    `tracking`: a TrackingConfig to add the trot tracking RMSE of the best seeds (`summary["tracking"]`).
+    """
     summary = build_summary(root, cfg)
+    if tracking is not None:
+        if summary.get("motion") != "trot":
+            raise ReportError(
+                f"tracking RMSE is defined for the trot, this sweep is {summary.get('motion')!r}"
+            )
+        summary["tracking"] = tracking_table(root, summary, tracking)
     out_dir = Path(out) if out is not None else Path(root) / "report"
     out_dir.mkdir(parents=True, exist_ok=True)
     _bars(summary, "converged_iteration", out_dir / FIGURES[0], "converged iteration", box=False)
@@ -295,6 +349,9 @@ def write_report(
     if summary["disturbances"]:
         _heatmaps(summary, out_dir / "disturbance.png")
         figures.append(str(out_dir / "disturbance.png"))
+    if summary.get("tracking"):
+        _tracking_bars(summary, out_dir / "tracking.png")
+        figures.append(str(out_dir / "tracking.png"))
     summary["figures"] = figures
     tmp = out_dir / "summary.json.tmp"
     tmp.write_text(json.dumps(_finite(summary), indent=2) + "\n")
