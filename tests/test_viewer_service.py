@@ -169,6 +169,13 @@ def test_run_opens_in_one_reused_viewer_process(tmp_path):
             new_pid = r.json()["pid"]
             assert new_pid != pid and _alive(new_pid)
             assert c.get("/api/viewer").json()["starts"] == 2
+
+            # A checkpoint the viewer cannot load is a 409 with its reason; the viewer stays up.
+            ckpt = svc.data / "runs" / f"run-{b['run_id']:06d}" / "checkpoints" / "latest.pt"
+            ckpt.write_bytes(b"not a checkpoint")
+            r = c.post(b["viewer_url"], timeout=200)
+            assert r.status_code == 409 and "cannot load its policy" in r.json()["detail"], r.text
+            assert c.get("/api/viewer").json()["pid"] == new_pid
     finally:
         if worker is not None:
             os.killpg(worker.pid, signal.SIGTERM)
