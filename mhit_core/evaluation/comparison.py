@@ -90,6 +90,7 @@ class RunSeries:
     state: str | None = None
     continuation_iterations: int | None = None  # MHIT: length of the lambda < 1 phase (config.json)
     path: str | None = None
+    run_id: Any = None  # the caller's own key (the service's run id), passed through to the summary rows
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -289,6 +290,7 @@ def compare(
             rows.append(
                 {
                     "seed": r.seed,
+                    "run_id": r.run_id,
                     "path": r.path,
                     "state": r.state,
                     "iterations_done": int(its[-1]) + 1 if its.size else 0,
