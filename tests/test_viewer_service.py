@@ -61,6 +61,7 @@ def _worker(svc: Service) -> subprocess.Popen:
     )
 
 
+@pytest.mark.browser
 def test_run_opens_in_one_reused_viewer_process(tmp_path):
     # No local worker: the runs stay queued (no checkpoint) until this test starts one.
     svc = _start(tmp_path, workers=0)
