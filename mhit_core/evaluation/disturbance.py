@@ -28,6 +28,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -191,20 +192,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", help="write the JSON here (default: stdout)")
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, a.threads))
+    from tqdm import tqdm
+
+    bar = None
     try:
         cfg = DisturbanceConfig(_floats(a.forces), _floats(a.torques), a.directions, a.seed, a.lam)
-        from tqdm import tqdm
-
+        if not Path(a.checkpoint).exists():
+            raise FileNotFoundError(f"no such checkpoint: {a.checkpoint}")
         bar = tqdm(total=len(cfg.force_norms) * len(cfg.torque_norms), unit="cell", file=sys.stderr)
 
         def step(done: int, _total: int) -> None:
             bar.update(done - bar.n)
 
         res = disturbance_grid_checkpoint(a.checkpoint, cfg, progress=step)
-        bar.close()
     except (ValueError, FileNotFoundError, KeyError) as exc:
+        if bar is not None:
+            bar.close()
         sys.stderr.write(f"disturbance: error: {str(exc).splitlines()[0]}\n")
         return 2
+    bar.close()
     text = json.dumps(res)
     if a.out:
         with open(a.out, "w") as fh:
