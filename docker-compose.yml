@@ -17,9 +17,11 @@ services:
       MHIT_TOKEN: ${MHIT_TOKEN:-}
       MHIT_DATA: /data
       MHIT_DB: sqlite:////db/mhit.db
-      MHIT_VIEWER_URL: ${MHIT_VIEWER_URL:-http://localhost:8080/?run={run_id}}
+      # The API starts its own viewer on demand on port 8001 (API port + 1) for "Open in 3D viewer".
+      MHIT_VIEWER_PORT: "8001"
     ports:
       - "${MHIT_PORT:-8000}:8000"
+      - "${MHIT_SERVICE_VIEWER_PORT:-8001}:8001"
     volumes:
       - db:/db
       - artifacts:/data
@@ -44,11 +46,15 @@ services:
 
   viewer:
     <<: *common
-    command: ["mhit", "view", "--host", "0.0.0.0", "--port", "8080"]
+    # A standalone viewer that offers every run under the artifacts volume in its Runs dropdown.
+    command: ["mhit", "view", "--host", "0.0.0.0", "--port", "8080", "--runs-root", "/data/runs"]
     ports:
       - "${MHIT_VIEWER_PORT:-8080}:8080"
     volumes:
       - artifacts:/data:ro
+    depends_on:
+      api:
+        condition: service_healthy  # the API creates /data/runs
 
 volumes:
   db:
