@@ -368,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
     if root.exists() and not root.is_dir():
         raise UsageError(f"--out {root} is a file, not a directory")
     old = _read_json(root / "sweep.json") if root.is_dir() else None
-    if root.is_dir() and old is None and any(root.iterdir()):
+    if root.is_dir() and old is None and any(p.name != ".sweep.lock" for p in root.iterdir()):
         raise UsageError(f"--out {root} is not empty and holds no sweep.json; choose another directory")
     plan = _merge(plan, old)
     root.mkdir(parents=True, exist_ok=True)
