@@ -253,6 +253,11 @@ def test_config_is_json_serialisable_and_reaches_the_backend_through_make_env():
     assert env.config()["backend"]["sim2real"]["latency"]["sensor_steps"] == 1
     with pytest.raises(ValueError):
         s2r.Sim2RealConfig.from_dict({"latency": {"sensor_steps": -1}})
+    with pytest.raises(TypeError, match="randomize.frction"):
+        s2r.Sim2RealConfig.from_dict({"randomize": {"frction": {"enabled": True}}})
+    # a partial dict keeps the field's own defaults (friction's range), not the bare class's
+    part = s2r.Sim2RealConfig.from_dict({"randomize": {"friction": {"enabled": True}}})
+    assert (part.randomize.friction.low, part.randomize.friction.high) == (0.4, 1.2)
     with pytest.raises(ValueError):
         s2r.Sim2RealConfig.from_dict({"randomize": {"friction": {"enabled": True, "low": 2.0, "high": 1.0}}})
 

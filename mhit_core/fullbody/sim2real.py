@@ -22,7 +22,7 @@ randomisation draws); `fullbody.sim.FullBodySim` calls them at fixed points of i
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -207,10 +207,14 @@ def _coerce(obj: Any) -> None:
         typ = hints[f.name]
         val = getattr(obj, f.name)
         if is_dataclass(typ) and isinstance(val, dict):
-            try:
-                val = typ(**val)
-            except TypeError as exc:
-                raise ValueError(f"sim2real.{f.name}: {exc}") from None
+            # a partial dict overrides the field's own default (e.g. friction's range), not the class's
+            base = f.default_factory() if f.default_factory is not MISSING else typ()  # type: ignore[misc]
+            merged = {g.name: getattr(base, g.name) for g in fields(base)}
+            unknown = sorted(set(val) - set(merged))
+            if unknown:  # a wrong name is a bad keyword, like an unknown top-level key (make_env's TypeError)
+                raise TypeError(f"sim2real got an unexpected keyword argument {f.name}.{unknown[0]}")
+            merged.update(val)
+            val = typ(**merged)
             setattr(obj, f.name, val)
         if is_dataclass(val):
             _coerce(val)
