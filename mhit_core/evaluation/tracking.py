@@ -13,9 +13,9 @@ gait's command ranges collapsed to that point, no stand-still share) for `durati
   episode is dropped from that step on and counted in `falls`;
 - the achieved means (`mean_velocity`, `mean_yaw_rate`) and `samples`, so bias and scatter can be told apart.
 
-The policy comes from the checkpoint loader the viewer already has (`mhit_core.viewer.sources_env.load_actor`;
-rebuilding the actor here would be a third copy). It builds the plain MLP actor; a run whose actor is a custom
-`actor_class` (the estimator) needs that loader extended.
+The policy comes from the training's checkpoint loader (`mhit_core.training.checkpoints.load_actor`; no copy
+here). It rebuilds the plain MLP actor; a run whose actor is a custom `actor_class` (the concurrent
+estimator's actor) is tracked once that loader rebuilds it.
 """
 
 from __future__ import annotations
@@ -100,17 +100,15 @@ def tracking_rmse(
     import torch
 
     from mhit_core.rewards import heading_velocity
-    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.checkpoints import load_actor
     from mhit_core.training.runner import apply_lambda
     from mhit_core.training.vecenv import MotionVecEnv
-    from mhit_core.viewer.sources_env import load_actor
 
     tc = (cfg or TrackingConfig()).validate()
     if backend not in ("srb", "fullbody"):
         raise ValueError(f"backend: must be 'srb' or 'fullbody', got {backend!r}")
     torch.set_num_threads(max(1, int(threads)))
-    actor, run_cfg = load_actor(checkpoint)
-    rc = TrainConfig.from_dict(run_cfg)
+    actor, rc, _ckpt = load_actor(checkpoint)
     if rc.motion != "trot":
         raise ValueError(f"{checkpoint}: a {rc.motion!r} policy; velocity tracking is defined for the trot")
     env = _build_env(backend, tc, dict(rc.env), 1.0)
