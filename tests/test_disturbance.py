@@ -5,6 +5,7 @@ policy that succeeds undisturbed loses success as the force grows, never gains i
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from mhit_core.evaluation.disturbance import DisturbanceConfig, disturbance_grid, sphere_directions
@@ -99,13 +100,13 @@ def test_directions_are_unit_uniform_and_seeded():
     )
 
 
-def test_success_does_not_rise_as_the_force_grows():
+@pytest.mark.parametrize("backend", ["fullbody", "srb"])
+def test_success_does_not_rise_as_the_force_grows(backend):
     cfg = DisturbanceConfig(
-        force_norms=[0.0, 30.0, 60.0, 120.0], torque_norms=[0.0, 6.0], directions=100, seed=0
+        force_norms=[0.0, 30.0, 60.0, 120.0], torque_norms=[0.0, 6.0], directions=100, seed=0, backend=backend
     )
-    res = disturbance_grid(
-        StandController(), "trot", cfg, motion_overrides=STAND, env_overrides={"threads": 1}
-    )
+    kw = {"threads": 1} if backend == "fullbody" else {}
+    res = disturbance_grid(StandController(), "trot", cfg, motion_overrides=STAND, env_overrides=kw)
     res = json.loads(json.dumps(res))  # JSON-serialisable as returned
     s = np.array(res["success"])
     assert s.shape == (4, 2) and res["force_norms"] == cfg.force_norms and res["directions"] == 100

@@ -12,7 +12,8 @@ Choices (docs/sim2real.md, "Disturbance grid"):
 - the same `directions` direction pairs (seeded) in every cell, and the same initial states (the environment's
   generator is reseeded per cell): common random numbers, so cells differ only in the wrench's size;
 - the deterministic policy (mean action), the model at lambda = `lam` (1: the full body);
-- the full-body backend (`set_external_wrench`); the SRB backend has no external wrench.
+- the full-body backend by default (`FullBodySim.set_external_wrench`, at the trunk's CoM); `backend="srb"` runs the
+  same grid on the SRB model (`SRBSim.set_external_wrench`, at its CoM).
 
 `disturbance_grid(policy, motion)` returns a JSON-serialisable dict
 `{force_norms, torque_norms, success: [[...]] (rows: forces, columns: torques), ...}` for the report's and the
@@ -103,8 +104,9 @@ def disturbance_grid(
     )
     backend = env.backend
     if not callable(getattr(backend, "set_external_wrench", None)):
-        raise ValueError(f"the {cfg.backend} backend has no external wrench; use backend='fullbody'")
-    if callable(getattr(backend, "set_lambda", None)):
+        raise ValueError(f"the {cfg.backend} backend has no external wrench")
+    has_lam = callable(getattr(backend, "set_lambda", None))
+    if has_lam:
         backend.set_lambda(cfg.lam)
     venv = MotionVecEnv(env)
     rng = np.random.default_rng(cfg.seed)
@@ -115,7 +117,7 @@ def disturbance_grid(
     t0 = time.perf_counter()
     for i, f in enumerate(cfg.force_norms):
         for j, tq in enumerate(cfg.torque_norms):
-            backend.set_external_wrench(f * dir_f, tq * dir_t)
+            backend.set_external_wrench(_t(f * dir_f, env.device), _t(tq * dir_t, env.device))
             env.generator.manual_seed(int(cfg.seed))  # the same initial states in every cell
             per = run_episodes(policy, venv)
             success[i, j] = float(per["success"].float().mean())
@@ -123,7 +125,7 @@ def disturbance_grid(
             done += 1
             if progress is not None:
                 progress(done, total)
-    backend.set_external_wrench(np.zeros(3), np.zeros(3))
+    backend.set_external_wrench(_t(np.zeros((n, 3)), env.device), _t(np.zeros((n, 3)), env.device))
     return {
         "force_norms": list(cfg.force_norms),
         "torque_norms": list(cfg.torque_norms),
@@ -133,13 +135,22 @@ def disturbance_grid(
         "seed": cfg.seed,
         "motion": motion,
         "backend": cfg.backend,
-        "lam": cfg.lam,
+        "lam": cfg.lam if has_lam else None,
         "frame": "world",
-        "applied_at": "trunk centre of mass (xfrc_applied), continuously over the whole episode",
+        "applied_at": (
+            "trunk centre of mass (xfrc_applied)"
+            if cfg.backend == "fullbody"
+            else "the single rigid body's CoM"
+        )
+        + ", continuously over the whole episode",
         "rows": "force_norms",
         "columns": "torque_norms",
         "wall_s": time.perf_counter() - t0,
     }
+
+
+def _t(a: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=torch.float64, device=device)
 
 
 def checkpoint_policy(path: str) -> tuple[Callable[[Any], torch.Tensor], dict[str, Any]]:
@@ -188,6 +199,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--directions", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lam", type=float, default=1.0)
+    p.add_argument("--backend", choices=("fullbody", "srb"), default="fullbody")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", help="write the JSON here (default: stdout)")
     a = p.parse_args(argv)
@@ -196,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     bar = None
     try:
-        cfg = DisturbanceConfig(_floats(a.forces), _floats(a.torques), a.directions, a.seed, a.lam)
+        cfg = DisturbanceConfig(_floats(a.forces), _floats(a.torques), a.directions, a.seed, a.lam, a.backend)
         if not Path(a.checkpoint).exists():
             raise FileNotFoundError(f"no such checkpoint: {a.checkpoint}")
         bar = tqdm(total=len(cfg.force_norms) * len(cfg.torque_norms), unit="cell", file=sys.stderr)
