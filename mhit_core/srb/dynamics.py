@@ -5,9 +5,9 @@
 
 `p`, `v` are the centre of mass (CoM). The rotational equation is integrated in its momentum form
 d(I w)/dt = sum_i r_i x f_i (identical to Eq. 1: d(R I_b R^T w)/dt = I dw/dt + w x I w), so that a torque-free
-body keeps its world angular momentum exactly; the orientation follows the exponential map R <- exp([w h]x) R
-with the angular velocity taken at the middle of the step (second order: a free asymmetric body keeps its kinetic
-energy to ~2e-5 over 2 s at h = 5 ms, tests/test_srb_dynamics.py) and is re-orthonormalised after every step.
+body keeps its world angular momentum exactly; the orientation follows the exponential map R <- R exp([w h]x)
+with the body-frame angular velocity taken at the middle of the step (second order: a free asymmetric body keeps
+its kinetic energy to ~2e-5 over 2 s at h = 10 ms, tests/test_srb_dynamics.py) and is re-orthonormalised.
 Linear motion is semi-implicit Euler (v first, then p).
 
 The 3x3 algebra is written out in components (`mv`, `mtv`, `mm`, `cross`) rather than with batched matmuls:
@@ -129,8 +129,8 @@ def c_angular_velocity(r: Mat, ang_mom: Vec, inertia_inv: list[list[float]]) -> 
     return c_mv(r, c_const_mv(inertia_inv, c_mtv(r, ang_mom)))
 
 
-def c_exp_times(phi: Vec, r: Mat) -> Mat:
-    """exp([phi]x) R by Rodrigues, E = I + A [phi]x + B [phi]x^2 with A = sin t / t, B = (1 - cos t) / t^2.
+def c_exp(phi: Vec) -> Mat:
+    """exp([phi]x) by Rodrigues, E = I + A [phi]x + B [phi]x^2 with A = sin t / t, B = (1 - cos t) / t^2.
 
     A and B come from their Taylor series up to t^6 when every angle is below 0.5 rad (truncation < 1e-8,
     below float32 resolution; a 10 ms step at 50 rad/s is 0.5 rad), from sin and cos otherwise."""
@@ -149,18 +149,31 @@ def c_exp_times(phi: Vec, r: Mat) -> Mat:
         b = 0.5 + t2 * (-1.0 / 24.0 + t2 * (1.0 / 720.0 - t2 / 40320.0))
     ax, ay, az = a * x, a * y, a * z
     bxy, bxz, byz = b * x * y, b * x * z, b * y * z
-    e = [
+    return [
         [1.0 - b * (yy + zz), bxy - az, bxz + ay],
         [bxy + az, 1.0 - b * (xx + zz), byz - ax],
         [bxz - ay, byz + ax, 1.0 - b * (xx + yy)],
     ]
+
+
+def c_mm(a: Mat, b: Mat) -> Mat:
     return [
         [
-            torch.addcmul(torch.addcmul(e[i][0] * r[0][j], e[i][1], r[1][j]), e[i][2], r[2][j])
+            torch.addcmul(torch.addcmul(a[i][0] * b[0][j], a[i][1], b[1][j]), a[i][2], b[2][j])
             for j in range(3)
         ]
         for i in range(3)
     ]
+
+
+def c_exp_times(phi: Vec, r: Mat) -> Mat:
+    """exp([phi]x) R (a world-frame rotation vector)."""
+    return c_mm(c_exp(phi), r)
+
+
+def c_times_exp(r: Mat, phi: Vec) -> Mat:
+    """R exp([phi]x) (a body-frame rotation vector)."""
+    return c_mm(r, c_exp(phi))
 
 
 def c_orthonormalize(r: Mat) -> Mat:
@@ -190,16 +203,21 @@ def c_rigid_body_step(
     dt: float,
     orthonormalize: bool = True,
 ) -> tuple[Vec, Vec, Mat, Vec]:
-    """Eq. 1, one step (see the module docstring): semi-implicit Euler for (v, p), L += tau dt, and
-    R <- exp([w_half dt]x) R with w_half the angular velocity at R_half = exp([w0 dt / 2]x) R."""
+    """Eq. 1, one step (see the module docstring): semi-implicit Euler for (v, p), L += tau dt, and a
+    body-frame midpoint rotation R <- R exp([w_half dt]x)."""
     inv_m = 1.0 / mass
     v = [torch.add(v[i], force[i], alpha=inv_m * dt) + gravity[i] * dt for i in range(3)]
     p = [torch.add(p[i], v[i], alpha=dt) for i in range(3)]
     ang_mom = [torch.add(ang_mom[i], torque[i], alpha=dt) for i in range(3)]
-    w0 = c_angular_velocity(r, ang_mom, inertia_inv)
-    r_half = c_exp_times([w * (0.5 * dt) for w in w0], r)
-    w_half = c_angular_velocity(r_half, ang_mom, inertia_inv)
-    r = c_exp_times([w * dt for w in w_half], r)
+    # Body frame: L_b = R^T L, w0 = I_b^-1 L_b. At the half step the body has turned by w0 h/2, so there
+    # L_b,half = L_b + h/2 (L_b x w0) and the half-step rate, seen from the start frame, is
+    # w_half = I_b^-1 L_b,half + h/2 (w0 x I_b^-1 L_b,half); then R <- R exp([w_half h]x).
+    lb = c_mtv(r, ang_mom)
+    w0 = c_const_mv(inertia_inv, lb)
+    c1 = c_cross(lb, w0)
+    w_mid = c_const_mv(inertia_inv, [torch.add(lb[i], c1[i], alpha=0.5 * dt) for i in range(3)])
+    c2 = c_cross(w0, w_mid)
+    r = c_times_exp(r, [torch.add(w_mid[i], c2[i], alpha=0.5 * dt) * dt for i in range(3)])
     if orthonormalize:
         r = c_orthonormalize(r)
     return p, v, r, ang_mom
