@@ -272,3 +272,23 @@ def test_the_policy_sees_the_sensed_state_and_the_critic_the_truth():
     sensed_pol = policy_obs(env.backend.sensed_state(), env.phase, env.commands).float()
     assert torch.equal(obs["critic"][:, :POLICY_DIM], true_pol)
     assert torch.equal(obs["policy"], sensed_pol) and not torch.equal(obs["policy"], true_pol)
+
+
+def test_a_randomised_trunk_mass_is_the_mass_the_physics_moves():
+    """Zero gravity, the same trunk force on every copy: each copy's CoM accelerates by F over its own total mass
+    (the nominal legs plus its randomised trunk), so the draw reaches MuJoCo's dynamics, not only the model arrays."""
+    n = 4
+    sim = _sim(n, randomize=s2r.RandomizationConfig(trunk_mass=s2r.Uniform(True, 0.7, 1.3), seed=2))
+    sim.batch.expand("opt.gravity")[:] = 0.0
+    sim._qpos[:, 2] = 1.0
+    sim.batch.forward(stage=sim._stage_vel)
+    trunk = sim.model.body(go1.TRUNK_BODY).id
+    masses = np.array([sim.batch.get_model(i).body_subtreemass[trunk] for i in range(n)])
+    assert np.ptp(masses) > 0.5
+    sim.set_external_wrench(np.array([20.0, 0.0, 0.0]))
+    com0 = sim.batch.bind("subtree_com")[:, trunk, 0].copy()
+    for _ in range(10):
+        sim.step_torque(np.zeros(12))
+    k, h = 10 * sim.substeps, sim.dt
+    moved = sim.batch.bind("subtree_com")[:, trunk, 0] - com0
+    np.testing.assert_allclose(moved, 20.0 / masses * h * h * k * (k + 1) / 2, rtol=1e-3)
