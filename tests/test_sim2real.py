@@ -292,3 +292,22 @@ def test_a_randomised_trunk_mass_is_the_mass_the_physics_moves():
     k, h = 10 * sim.substeps, sim.dt
     moved = sim.batch.bind("subtree_com")[:, trunk, 0] - com0
     np.testing.assert_allclose(moved, 20.0 / masses * h * h * k * (k + 1) / 2, rtol=1e-3)
+
+
+def test_a_randomised_friction_is_the_friction_the_contacts_use():
+    """The robot lies folded on the floor (zero torques) and is pushed sideways by 50 N on its trunk: copies whose
+    drawn friction gives mu M g well below 50 N slide away, those well above it stay (Coulomb's law per copy)."""
+    n = 8
+    sim = _sim(n, randomize=s2r.RandomizationConfig(friction=s2r.Uniform(True, 0.1, 1.2), seed=0))
+    for _ in range(60):  # fold and settle on the floor
+        sim.step_torque(np.zeros(12))
+    mu = sim.batch.expand("geom_friction")[:, sim.model.geom("floor").id, 0]
+    x0 = sim._qpos[:, 0].copy()
+    sim.set_external_wrench(np.array([50.0, 0.0, 0.0]))
+    for _ in range(50):
+        sim.step_torque(np.zeros(12))
+    moved = sim._qpos[:, 0] - x0
+    ratio = mu * go1.TOTAL_MASS_M * 9.81 / 50.0  # friction limit over the push
+    slips, holds = ratio < 0.7, ratio > 1.5
+    assert slips.any() and holds.any(), ratio
+    assert (moved[slips] > 0.5).all() and (moved[holds] < 0.15).all(), (ratio, moved)
