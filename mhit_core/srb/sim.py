@@ -165,6 +165,12 @@ def project_onto_sphere_ball(points: torch.Tensor, centres: torch.Tensor, radius
     return centres + d * scale
 
 
+def _needed(mask: torch.Tensor) -> bool:
+    """Whether any entry of a 0/1 mask is set. Eager only: skipping a masked update saves ~20 ops when no foot
+    needs it; under torch.compile the update always runs (no data-dependent branch, no graph break)."""
+    return torch.compiler.is_compiling() or bool(mask.max() > 0)
+
+
 def _positive(x: torch.Tensor, ge: bool = False) -> torch.Tensor:
     """1.0 where x > 0 (x >= 0 with `ge`), else 0.0, as a float mask (sign is exact and cheaper than a bool mask)."""
     if ge:
@@ -519,19 +525,21 @@ class SRBSim:
             base = self._base(p, r)
             # stance feet that have not touched down move with the body
             free = stance * (1.0 - pinned)
-            held = self._attached(base, r, hold)
-            feet = [torch.addcmul(feet[i], free, held[i] - feet[i]) for i in range(3)]
+            if _needed(free):
+                held = self._attached(base, r, hold)
+                feet = [torch.addcmul(feet[i], free, held[i] - feet[i]) for i in range(3)]
             # leg workspace: a pinned foot the body moved away from is released onto the sphere
             sh = self._attached(base, r, self._sh)
             diff = [feet[i] - sh[i] for i in range(3)]
             d2 = torch.addcmul(torch.addcmul(diff[0] * diff[0], diff[1], diff[1]), diff[2], diff[2])
             lost = pinned * _positive(d2 - radius * radius)
             pinned = pinned - lost
-            scale = radius / torch.sqrt(d2.clamp_min(radius * radius))
-            feet = [torch.addcmul(feet[i], lost, sh[i] + diff[i] * scale - feet[i]) for i in range(3)]
-            rel = [feet[i] - base[i] for i in range(3)]
-            new_hold = [r[0][i] * rel[0] + r[1][i] * rel[1] + r[2][i] * rel[2] for i in range(3)]
-            hold = [torch.addcmul(hold[i], lost, new_hold[i] - hold[i]) for i in range(3)]
+            if _needed(lost):
+                scale = radius / torch.sqrt(d2.clamp_min(radius * radius))
+                feet = [torch.addcmul(feet[i], lost, sh[i] + diff[i] * scale - feet[i]) for i in range(3)]
+                rel = [feet[i] - base[i] for i in range(3)]
+                new_hold = [r[0][i] * rel[0] + r[1][i] * rel[1] + r[2][i] * rel[2] for i in range(3)]
+                hold = [torch.addcmul(hold[i], lost, new_hold[i] - hold[i]) for i in range(3)]
             feet, pinned, contact, n = self._touch_down(feet, pinned, stance)
             # trunk: any corner of its box inside a surface (the floor: below z = 0)
             c = self._corners
