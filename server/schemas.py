@@ -191,6 +191,7 @@ class Curve(BaseModel):
     mean: list[float | None]
     min: list[float | None]
     max: list[float | None]
+    count: list[int] = Field(default_factory=list)  # how many seeds cover each iteration (docs/evaluation.md)
 
 
 class SummaryRun(BaseModel):
@@ -198,18 +199,27 @@ class SummaryRun(BaseModel):
     job_id: int
     seed: int
     state: str
-    iterations_done: int
+    iterations_done: int  # last iteration with a stored return, plus one
     final_return: float | None
     converged_iteration: int | None
     normalized_return: float | None
     eval: dict[str, Any] | None = None
+    stored_returns: int = 0  # iterations that logged the return metric (n of the final window)
+    final_window: int = 0  # how many of the last stored returns the final mean averages
+    success_rate: float | None = None  # eval.json's, when uploaded
 
 
 class SummaryMethod(BaseModel):
+    """One method over seeds; the figures' definitions are in docs/evaluation.md."""
+
     runs: list[SummaryRun]
-    converged_iteration: dict[str, float | None]  # mean, min, max over seeds
-    normalized_return: dict[str, float | None]
-    final_return: dict[str, float | None]
+    # mean, min, max, max_min over seeds and n (how many seeds have a value)
+    converged_iteration: dict[str, float | int | None]
+    normalized_return: dict[str, float | int | None]
+    final_return: dict[str, float | int | None]
+    best_seed: int | None = None  # highest eval success rate, ties by final return
+    best_seed_metrics: dict[str, Any] = Field(default_factory=dict)  # that seed's Sec. V-B motion metrics
+    continuation_iterations: int | None = None  # MHIT: length of the lambda < 1 phase
 
 
 class ExperimentSummary(BaseModel):
@@ -218,6 +228,8 @@ class ExperimentSummary(BaseModel):
     final_window: str
     methods: dict[str, SummaryMethod]
     curves: dict[str, Curve]
+    config: dict[str, Any] = Field(default_factory=dict)  # the ComparisonConfig used (docs/evaluation.md)
+    best_method_mean_final_return: float | None = None  # the normalization's denominator
 
 
 # ----------------------------------------------------------------------- worker protocol

@@ -1,12 +1,9 @@
-"""The experiment comparison of the paper's Fig. 4: converged iteration, normalized return, learning curves.
+"""The experiment comparison of the paper's Fig. 4 (Sec. V-B), served from the database.
 
-Definitions (documented in docs/service.md):
-- final mean return of a run: the mean return over its last `window` stored iterations,
-  window = max(1, ceil(FINAL_WINDOW_FRACTION * n)) with n the run's stored iterations (the last 10 %);
-- converged iteration: the first iteration whose return reaches 99 % of that final mean
-  (return >= final - 0.01 * |final|, which is also right for negative returns);
-- normalized return: a run's final mean / the best method mean of final means over the experiment's methods;
-- curves: per method, at every iteration any seed reached, mean, min and max of the return over seeds.
+The definitions live in one place, `mhit_core.evaluation.comparison` (numpy only, no torch; documented in
+docs/evaluation.md), which `mhit report` uses too. This module only reads an experiment's runs, their return
+metric and their `eval.json` from the service's database, hands them to `compare(...)` and shapes the
+answer as the API's `ExperimentSummary`.
 """
 
 from __future__ import annotations
@@ -20,47 +17,22 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from mhit_core.evaluation.comparison import ComparisonConfig, RunSeries, compare
 from server.models import Artifact, Experiment, Job, Metric, Run
 from server.schemas import Curve, ExperimentSummary, SummaryMethod, SummaryRun
 
-FINAL_WINDOW_FRACTION = 0.1
-CONVERGED_FRACTION = 0.99
 # Candidate metric keys of the episode return, in order of preference (the first one a run has wins).
 RETURN_KEYS = ("return", "mean_return", "episode_return", "train/mean_reward", "Train/mean_reward", "reward")
 
 
 def pick_return_key(available: set[str], configured: str | None) -> str | None:
+    """The metric the summary compares: the configured one (if any run has it), else the first candidate."""
     if configured:
         return configured if configured in available else None
     for key in RETURN_KEYS:
         if key in available:
             return key
     return next((k for k in sorted(available) if "return" in k.lower()), None)
-
-
-def final_mean(values: list[float]) -> float | None:
-    if not values:
-        return None
-    window = max(1, math.ceil(FINAL_WINDOW_FRACTION * len(values)))
-    tail = values[-window:]
-    return sum(tail) / len(tail)
-
-
-def converged_iteration(iterations: list[int], values: list[float], final: float | None) -> int | None:
-    if final is None:
-        return None
-    threshold = final - (1.0 - CONVERGED_FRACTION) * abs(final)
-    for it, v in zip(iterations, values, strict=True):
-        if v >= threshold:
-            return it
-    return None
-
-
-def _stats(xs: list[float | None]) -> dict[str, float | None]:
-    vals = [x for x in xs if x is not None]
-    if not vals:
-        return {"mean": None, "min": None, "max": None}
-    return {"mean": sum(vals) / len(vals), "min": min(vals), "max": max(vals)}
 
 
 def _read_eval(s: Session, run_id: int) -> dict[str, Any] | None:
@@ -75,7 +47,7 @@ def _read_eval(s: Session, run_id: int) -> dict[str, Any] | None:
 
 
 def downsample_indices(n: int, max_points: int) -> list[int]:
-    """Evenly spaced indices into n points, always keeping the first and the last."""
+    """Evenly spaced indices into n points, always keeping the first and the last (the runs' metrics route)."""
     if n <= max_points:
         return list(range(n))
     if max_points <= 1:
@@ -84,80 +56,109 @@ def downsample_indices(n: int, max_points: int) -> list[int]:
     return sorted({round(i * step) for i in range(max_points)})
 
 
+def _number(v: Any) -> float | None:
+    """A finite number from an uploaded eval.json, else None (the file is the worker's, not validated)."""
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        return None
+    return float(v)
+
+
+def _for_ranking(ev: dict[str, Any] | None, key: str) -> dict[str, Any] | None:
+    """The eval.json without a non-numeric ranking value (which would otherwise fail the best-seed pick)."""
+    if ev is None or key not in ev or _number(ev[key]) is not None:
+        return ev
+    return {k: v for k, v in ev.items() if k != key}
+
+
+def _continuation_iterations(run: Run) -> int | None:
+    """MHIT's lambda < 1 phase from the run's stored config (marked on the curves), when it has one."""
+    if run.method != "mhit" or not isinstance(run.config, dict):
+        return None
+    sched = run.config.get("schedule")
+    try:
+        return int((sched or {}).get("continuation_iterations") or 0) or None
+    except (TypeError, ValueError, AttributeError):
+        return None
+
+
 def summarize(
     s: Session, exp: Experiment, return_key: str | None, max_points: int = 500
 ) -> ExperimentSummary:
     rows = s.execute(
         select(Job, Run).join(Run, Run.job_id == Job.id).where(Job.experiment_id == exp.id).order_by(Job.id)
     ).all()
+    rows = [(job, run) for job, run in rows if job.method in exp.methods]  # a sweep's SRB pretraining
     run_ids = [run.id for _, run in rows]
     keys = {k for (k,) in s.execute(select(Metric.key).where(Metric.run_id.in_(run_ids)).distinct())}
     key = pick_return_key(keys, return_key)
-    series: dict[int, tuple[list[int], list[float]]] = {}
+    series: dict[int, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
     if key is not None:
-        data: dict[int, tuple[list[int], list[float]]] = defaultdict(lambda: ([], []))
         q = (
             select(Metric.run_id, Metric.iteration, Metric.value)
             .where(Metric.run_id.in_(run_ids), Metric.key == key, Metric.value.is_not(None))
             .order_by(Metric.run_id, Metric.iteration)
         )
         for run_id, it, v in s.execute(q):
-            data[run_id][0].append(it)
-            data[run_id][1].append(v)
-        series = dict(data)
-
-    per_method: dict[str, list[SummaryRun]] = {m: [] for m in exp.methods}
-    for job, run in rows:
-        if job.method not in per_method:
-            continue  # the SRB pretraining of a sweep that does not compare "srb" itself
-        its, vals = series.get(run.id, ([], []))
-        fin = final_mean(vals)
-        per_method[job.method].append(
-            SummaryRun(
-                run_id=run.id,
-                job_id=job.id,
+            series[run_id][0].append(it)
+            series[run_id][1].append(v)
+    evals = {run.id: _read_eval(s, run.id) for _, run in rows}
+    cfg = ComparisonConfig(return_key=key or ComparisonConfig.return_key)
+    out = compare(
+        [
+            RunSeries(
+                method=job.method,
                 seed=job.seed,
+                iterations=series[run.id][0],
+                returns=series[run.id][1],
+                motion=run.motion,
+                eval=_for_ranking(evals[run.id], cfg.best_seed_by),
                 state=job.state,
-                iterations_done=len(its),
-                final_return=fin,
-                converged_iteration=converged_iteration(its, vals, fin),
-                normalized_return=None,
-                eval=_read_eval(s, run.id),
+                continuation_iterations=_continuation_iterations(run),
+                run_id=run.id,
             )
-        )
-    method_means = [
-        m
-        for m in (_stats([r.final_return for r in runs])["mean"] for runs in per_method.values())
-        if m is not None
-    ]
-    best = max(method_means) if method_means else None
+            for job, run in rows
+        ],
+        methods=exp.methods,
+        cfg=cfg,
+        max_points=max_points,
+    )
+    job_of = {run.id: job.id for job, run in rows}
     methods: dict[str, SummaryMethod] = {}
     curves: dict[str, Curve] = {}
-    for method, runs in per_method.items():
-        for r in runs:
-            if best not in (None, 0.0) and r.final_return is not None:
-                r.normalized_return = r.final_return / abs(best) if best < 0 else r.final_return / best
+    for method, m in out["methods"].items():
+        runs = [
+            SummaryRun(
+                run_id=r["run_id"],
+                job_id=job_of[r["run_id"]],
+                seed=r["seed"],
+                state=r["state"],
+                iterations_done=r["iterations_done"],
+                stored_returns=r["stored_returns"],
+                final_window=r["final_window"],
+                final_return=r["final_return"],
+                converged_iteration=r["converged_iteration"],
+                normalized_return=r["normalized_return"],
+                success_rate=_number(r["success_rate"]),
+                eval=evals[r["run_id"]],
+            )
+            for r in m["runs"]
+        ]
         methods[method] = SummaryMethod(
             runs=runs,
-            converged_iteration=_stats([r.converged_iteration for r in runs]),  # type: ignore[list-item]
-            normalized_return=_stats([r.normalized_return for r in runs]),
-            final_return=_stats([r.final_return for r in runs]),
+            converged_iteration=m["converged_iteration"],
+            normalized_return=m["normalized_return"],
+            final_return=m["final_return"],
+            best_seed=m["best_seed"],
+            best_seed_metrics=m["best_seed_metrics"],
+            continuation_iterations=m["continuation_iterations"],
         )
-        by_it: dict[int, list[float]] = defaultdict(list)
-        for r in runs:
-            its, vals = series.get(r.run_id, ([], []))
-            for it, v in zip(its, vals, strict=True):
-                by_it[it].append(v)
-        iters = sorted(by_it)
-        idx = downsample_indices(len(iters), max_points)
-        iters = [iters[i] for i in idx]
-        curves[method] = Curve(
-            iterations=iters,
-            mean=[sum(by_it[i]) / len(by_it[i]) for i in iters],
-            min=[min(by_it[i]) for i in iters],
-            max=[max(by_it[i]) for i in iters],
-        )
-    window = f"last max(1, ceil({FINAL_WINDOW_FRACTION} * n)) stored iterations of each run"
+        curves[method] = Curve(**m["curve"])
     return ExperimentSummary(
-        experiment_id=exp.id, return_key=key, final_window=window, methods=methods, curves=curves
+        experiment_id=exp.id,
+        return_key=key,
+        final_window=out["final_window"],
+        methods=methods,
+        curves=curves,
+        config=out["config"],
+        best_method_mean_final_return=out["best_method_mean_final_return"],
     )

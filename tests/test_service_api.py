@@ -229,12 +229,15 @@ def test_experiment_shares_srb_per_seed_and_summarizes(client):
                 by[(m, seed)]["depends_on"] == [srb["id"]] and by[(m, seed)]["from_run_id"] == srb["run_id"]
             )
         assert by[("vanilla", seed)]["depends_on"] == []
-    # finish every job with a known return curve: final mean is v, reached at iteration conv
-    curves = {"mhit": (100.0, 5), "dt": (50.0, 12), "vanilla": (25.0, 15)}
+    # finish every job with a known return curve: seed k climbs to v * (1 + 0.2 k), reached at iteration
+    # conv; the final mean averages the last max(10, ceil(0.05 * 20)) = 10 stored returns (docs/evaluation.md),
+    # all on the plateau
+    curves = {"mhit": (100.0, 3), "dt": (50.0, 7), "vanilla": (25.0, 10)}
     for _ in range(len(jobs)):
         spec = _claim(client)
         method = spec["method"]
         v, conv = curves.get(method, (10.0, 1))
+        v *= 1.0 + 0.2 * spec["seed"]
         n = spec["iterations"]
         rows = [{"iteration": i, "metrics": {"return": v * min(1.0, i / conv)}} for i in range(n)]
         client.post(
@@ -248,12 +251,21 @@ def test_experiment_shares_srb_per_seed_and_summarizes(client):
     summary = client.get(f"/api/experiments/{exp['id']}/summary").json()
     assert summary["return_key"] == "return"
     assert set(summary["methods"]) == {"mhit", "dt", "vanilla"}
+    assert summary["best_method_mean_final_return"] == pytest.approx(110.0)
+    assert summary["config"]["final_window_min"] == 10
     for method, (v, conv) in curves.items():
         entry = summary["methods"][method]
+        assert [r["seed"] for r in entry["runs"]] == [0, 1]
         assert [r["converged_iteration"] for r in entry["runs"]] == [conv, conv]
-        assert entry["normalized_return"]["mean"] == pytest.approx(v / 100.0)
+        assert [r["final_window"] for r in entry["runs"]] == [10, 10]
+        assert [r["final_return"] for r in entry["runs"]] == pytest.approx([v, 1.2 * v])
+        nr = entry["normalized_return"]
+        assert nr["mean"] == pytest.approx(1.1 * v / 110.0) and nr["n"] == 2
+        assert nr["max_min"] == pytest.approx(0.2 * v / 110.0)
+        assert nr["min"] == pytest.approx(v / 110.0) and nr["max"] == pytest.approx(1.2 * v / 110.0)
         curve = summary["curves"][method]
-        assert curve["iterations"] == list(range(20)) and curve["max"][-1] == pytest.approx(v)
+        assert curve["iterations"] == list(range(20)) and curve["count"] == [2] * 20
+        assert curve["max"][-1] == pytest.approx(1.2 * v) and curve["min"][-1] == pytest.approx(v)
     assert client.get(f"/api/experiments/{exp['id']}").json()["states"] == {"succeeded": 8}
 
 
