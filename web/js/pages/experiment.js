@@ -121,6 +121,7 @@ export async function render(root, { experimentId }) {
       onchange: (ev) => {
         curveKey = ev.target.value;
         runSeries.clear();
+        drawCurves(); // drop the previous metric's seeds at once: never show them under the new name
         refreshCurves();
       },
     },
@@ -323,6 +324,7 @@ export async function render(root, { experimentId }) {
       runsOf().map(async (r) => {
         try {
           const m = await get(withQuery(`/api/runs/${r.run_id}/metrics`, { keys: key, max_points: 500 }));
+          if ((curveKey || summary?.return_key) !== key) return; // a load for a metric no longer chosen
           runSeries.set(r.run_id, { iterations: m.iterations || [], values: (m.series || {})[key] || [] });
         } catch {
           runSeries.delete(r.run_id);
