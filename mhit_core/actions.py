@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from mhit_core.srb.dynamics import mv
+from mhit_core.srb.dynamics import _rotate_t, mv
 
 ACTION_DIM = 12
 
@@ -45,14 +45,30 @@ class ActionConverter:
         self.grf_offset = torch.tensor(offset, dtype=dtype, device=device)
         self.grf_scale = torch.tensor(cfg.grf_scale, dtype=dtype, device=device)
         self.residual_scale = float(cfg.residual_scale)
+        # the same float32 values as Python floats for the component-first path (a tensor re-assigned later is
+        # picked up: the tuple remembers which tensor it came from)
+        self._scales = (self.grf_offset, self.grf_scale, self.grf_offset.tolist(), self.grf_scale.tolist())
 
     def __call__(
         self, actions: torch.Tensor, rot: torch.Tensor, stance: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (grf (N, 4, 3) world, zero in swing; residual (N, 4, 3) world, zero in stance)."""
         a = actions.reshape(-1, 4, 3).clamp(-self.cfg.clip, self.cfg.clip).to(self.grf_offset.dtype)
-        rot4 = rot.unsqueeze(1)
-        st = stance.unsqueeze(-1).to(a.dtype)  # 0/1 masks: cheaper than torch.where on a CPU
-        grf = mv(rot4, self.grf_offset + self.grf_scale * a) * st
-        res = mv(rot4, self.residual_scale * a) * (1.0 - st)
-        return grf, res
+        if a.shape[0] != rot.shape[0] or rot.dim() != 3:
+            rot4 = rot.unsqueeze(1)
+            st = stance.unsqueeze(-1).to(a.dtype)  # 0/1 masks: cheaper than torch.where on a CPU
+            grf = mv(rot4, self.grf_offset + self.grf_scale * a) * st
+            res = mv(rot4, self.residual_scale * a) * (1.0 - st)
+            return grf, res
+        # The same arithmetic component-first ((3, 4, N), contiguous): the (N, 4, 1) mask and the (3,) scales
+        # broadcast over strided views cost ~10x more on a CPU. Returns (N, 4, 3) views.
+        at = a.permute(2, 1, 0).contiguous()
+        st = stance.T.to(a.dtype)  # (4, N) 0/1 mask
+        if self._scales[0] is not self.grf_offset or self._scales[1] is not self.grf_scale:
+            off, sc = self.grf_offset.tolist(), self.grf_scale.tolist()
+            self._scales = (self.grf_offset, self.grf_scale, off, sc)
+        off, sc = self._scales[2], self._scales[3]
+        grf_in = torch.stack([at[i] * sc[i] + off[i] for i in range(3)], 0)
+        grf = _rotate_t(rot, grf_in, transpose=False) * st
+        res = _rotate_t(rot, self.residual_scale * at, transpose=False) * (1.0 - st)
+        return grf.permute(2, 1, 0), res.permute(2, 1, 0)

@@ -31,7 +31,7 @@ from mhit_core.motions.base import StepContext, orientation_error
 from mhit_core.observations import CRITIC_DIM, POLICY_DIM, critic_obs, policy_obs
 from mhit_core.rewards import RewardInputs, heading_velocity, total_reward
 from mhit_core.robot import go1
-from mhit_core.srb.dynamics import mtv, so3_exp
+from mhit_core.srb.dynamics import mtv_rel, so3_exp
 from mhit_core.state import Backend, BodyInit, BodyState, LegCommand
 
 
@@ -131,7 +131,7 @@ class MotionEnv:
     def _phase_at(self, step: torch.Tensor) -> torch.Tensor:
         p = self.tables.period_steps
         row = step % p if self.periodic else step.clamp(max=p)
-        return self.tables.phase[row]
+        return self.tables.phase.index_select(0, row)
 
     # -- resets -------------------------------------------------------------------------------------------
 
@@ -171,9 +171,10 @@ class MotionEnv:
         )
         self.prev_stance[ids] = True
         st = self.backend.state()
-        self.liftoff_world[ids] = st.feet[ids].to(self.liftoff_world.dtype)
-        self.liftoff_base[ids] = mtv(
-            st.rot[ids].unsqueeze(1), st.feet[ids] - st.pos[ids].unsqueeze(1)
+        feet = st.feet.index_select(0, ids)  # index_select: 3-6x cheaper than advanced indexing on a CPU
+        self.liftoff_world[ids] = feet.to(self.liftoff_world.dtype)
+        self.liftoff_base[ids] = mtv_rel(
+            st.rot.index_select(0, ids), feet, st.pos.index_select(0, ids)
         ).float()
         self.tracker.reset(ids)
 
@@ -201,8 +202,9 @@ class MotionEnv:
         phase = self._phase_at(step)
         pol = policy_obs(s, phase, commands).float()
         row = self._row(step)
-        target = self.tables.kf_pos[self.tables.keyframe[row]]
-        return phase, pol, critic_obs(pol, s, self.tables.stance[row], target).float()
+        tb = self.tables
+        target = tb.kf_pos.index_select(0, tb.keyframe.index_select(0, row))
+        return phase, pol, critic_obs(pol, s, tb.stance.index_select(0, row), target).float()
 
     def get_observations(self) -> dict[str, torch.Tensor]:
         if self._obs is None:
@@ -266,18 +268,18 @@ class MotionEnv:
         """Steps 1-4 as a function of tensors (compiled with `MotionEnvConfig.compile`)."""
         tb = self.tables
         row = self._row(step)
-        stance = tb.stance[row]
-        kf = tb.keyframe[row]
+        stance = tb.stance.index_select(0, row)  # index_select: 3-6x cheaper than tb.stance[row] on a CPU
+        kf = tb.keyframe.index_select(0, row)
         rot0 = s0.rot.float()
         lift = (prev_stance & ~stance).unsqueeze(-1).float()
         feet0 = s0.feet.float()
         liftoff_world = torch.addcmul(liftoff_world, lift, feet0 - liftoff_world)
-        feet_b = mtv(rot0.unsqueeze(1), feet0 - s0.pos.float().unsqueeze(1))
+        feet_b = mtv_rel(rot0, feet0, s0.pos.float())
         liftoff_base = torch.addcmul(liftoff_base, lift, feet_b - liftoff_base)
         grf, residual = self.converter(actions, rot0, stance)
         phase_mid = ((step.float() + 0.5) * self.control_dt / self.motion.duration).clamp(0.0, 1.0)
         ctx = StepContext(
-            step=step, idx=row, state=s0, stance=stance, swing_s=tb.swing_s[row], command=commands,
+            step=step, idx=row, state=s0, stance=stance, swing_s=tb.swing_s.index_select(0, row), command=commands,
             liftoff_world=liftoff_world, liftoff_base=liftoff_base, phase=phase_mid, kf=kf,
         )  # fmt: skip
         nominal = self.motion.nominal_swing(ctx, self.shoulders_b, self.nominal_feet_b)
@@ -294,12 +296,13 @@ class MotionEnv:
         """Steps 5-6 as a function of tensors: reward, its terms, tracker increments, terminated, timeouts."""
         tb = self.tables
         row = self._row(step)
-        kf = tb.keyframe[row]
+        kf = tb.keyframe.index_select(0, row)
         inp = RewardInputs(
             pos=s1.pos.float(), rot=s1.rot.float(), lin_vel=s1.lin_vel.float(), ang_vel=s1.ang_vel.float(),
             grf=grf, residual=residual, command=commands, axis=self.axis,
-            target_pos=tb.kf_pos[kf], target_rot=tb.kf_rot[kf], target_mask=tb.kf_mask[kf],
-            air=tb.air[row], landing=tb.landing[row],
+            target_pos=tb.kf_pos.index_select(0, kf), target_rot=tb.kf_rot.index_select(0, kf),
+            target_mask=tb.kf_mask.index_select(0, kf), air=tb.air.index_select(0, row),
+            landing=tb.landing.index_select(0, row),
         )  # fmt: skip
         neg, pos = self.motion.reward_terms(inp)
         reward = torch.nan_to_num(total_reward(neg, pos), nan=0.0, posinf=0.0, neginf=0.0)

@@ -16,7 +16,7 @@ import math
 
 import torch
 
-from mhit_core.srb.dynamics import mtv
+from mhit_core.srb.dynamics import mtv, mtv_rel
 from mhit_core.state import BodyState
 
 POLICY_LAYOUT: tuple[tuple[str, int], ...] = (
@@ -66,7 +66,7 @@ def policy_obs(
     v = state.lin_vel if lin_vel is None else lin_vel
     lin_b = mtv(rot, v)
     ang_b = mtv(rot, state.ang_vel)
-    feet_b = mtv(rot.unsqueeze(1), state.feet - state.pos.unsqueeze(1)).reshape(n, 12)
+    feet_b = mtv_rel(rot, state.feet, state.pos).reshape(n, 12)
     c = (state.contact if contact is None else contact).to(rot.dtype)
     ang = 2.0 * math.pi * phase
     ph = torch.stack([torch.sin(ang), torch.cos(ang)], dim=-1).to(rot.dtype)

@@ -167,9 +167,28 @@ def heading_velocity(rot: torch.Tensor, lin_vel: torch.Tensor) -> torch.Tensor:
     return torch.stack([vx, vy, lin_vel[:, 2]], dim=-1)
 
 
+_CONSTANTS: dict[tuple, torch.Tensor] = {}
+
+
+def _upright_target(n: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(I expanded to (n, 3, 3), the R_z-column mask (n, 3)): read-only constants kept between steps instead of
+    rebuilt every step (torch.eye / torch.tensor cost ~10 us each on a CPU)."""
+    key = ("upright", n, dtype, str(device))
+    compiling = torch.compiler.is_compiling()  # the compiler folds them itself; no cache writes while tracing
+    out = None if compiling else _CONSTANTS.get(key)
+    if out is None:
+        if len(_CONSTANTS) > 64:
+            _CONSTANTS.clear()
+        z_only = torch.tensor([False, False, True], device=device).expand(n, 3)
+        eye = torch.eye(3, dtype=dtype, device=device).expand(n, 3, 3)
+        out = (eye, z_only)
+        if not compiling:
+            _CONSTANTS[key] = out
+    return out
+
+
 def gait_terms(inp: RewardInputs, cfg: GaitRewards) -> tuple[dict, dict]:
-    z_only = torch.tensor([False, False, True], device=inp.rot.device).expand(inp.rot.shape[0], 3)
-    eye = torch.eye(3, dtype=inp.rot.dtype, device=inp.rot.device).expand_as(inp.rot)
+    eye, z_only = _upright_target(inp.rot.shape[0], inp.rot.dtype, inp.rot.device)
     v_cmd = torch.zeros_like(inp.lin_vel)
     v_cmd[:, :2] = inp.command[:, :2]
     w_cmd = torch.zeros_like(inp.ang_vel)
@@ -189,8 +208,7 @@ def gait_terms(inp: RewardInputs, cfg: GaitRewards) -> tuple[dict, dict]:
 
 def flip_terms(inp: RewardInputs, cfg: FlipRewards) -> tuple[dict, dict]:
     n = inp.rot.shape[0]
-    z_only = torch.tensor([False, False, True], device=inp.rot.device).expand(n, 3)
-    eye = torch.eye(3, dtype=inp.rot.dtype, device=inp.rot.device).expand_as(inp.rot)
+    eye, z_only = _upright_target(n, inp.rot.dtype, inp.rot.device)
     target = torch.zeros_like(inp.pos)
     target[:, 2] = cfg.height
     zero = torch.zeros(n, dtype=inp.pos.dtype, device=inp.pos.device)

@@ -297,10 +297,10 @@ class Motion:
         if c.final_height is not None:
             ok = ok & ((final.pos[:, 2] - c.final_height).abs() <= c.height_tol)
         if c.final_pos is not None:
-            target = torch.tensor(c.final_pos, dtype=final.pos.dtype, device=final.pos.device)
+            target = cached_rows(self, "_final_pos_tensor", c.final_pos, final.pos.dtype, final.pos.device)
             ok = ok & ((final.pos - target).norm(dim=-1) <= c.pos_tol)
         if c.final_rot is not None:
-            target = torch.tensor(c.final_rot, dtype=final.rot.dtype, device=final.rot.device)
+            target = cached_rows(self, "_final_rot_tensor", c.final_rot, final.rot.dtype, final.rot.device)
             ok = ok & ((final.rot - target).flatten(1).norm(dim=-1) <= c.rot_tol)
         if c.require_wall_contact:
             ok = ok & tracker.wall_contact
@@ -363,10 +363,39 @@ class MotionTracker:
         }
 
 
+def cached_rows(
+    owner: object, attr: str, rows, dtype: torch.dtype, device: torch.device | str
+) -> torch.Tensor:
+    """`torch.tensor(rows)` kept on `owner` under `attr` (rebuilt when the rows, dtype or device change): the
+    hot path used to rebuild such constants every step (~10 us each on a CPU)."""
+    if torch.compiler.is_compiling():  # the compiler folds the constant itself; no cache writes while tracing
+        return torch.tensor(rows, dtype=dtype, device=device)
+    key = (tuple(tuple(r) if isinstance(r, (list, tuple)) else r for r in rows), dtype, str(device))
+    cache = getattr(owner, attr, None)
+    if cache is None or cache[0] != key:
+        cache = (key, torch.tensor(rows, dtype=dtype, device=device))
+        object.__setattr__(owner, attr, cache)
+    return cache[1]
+
+
 def quad_bezier(p0: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """Quadratic Bezier B(s) = (1-s)^2 p0 + 2 s (1-s) p1 + s^2 p2; s broadcasts against the points (..., 1)."""
     u = 1.0 - s
     return u * u * p0 + 2.0 * s * u * p1 + s * s * p2
+
+
+def quad_bezier_feet(p0: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """`quad_bezier` for per-foot points ((N, 4, 3) or (4, 3)) and progress s (N, 4), evaluated component-first
+    ((3, 4, N) contiguous; the same arithmetic, so the same values): broadcasting (N, 4, 1) against (N, 4, 3)
+    views costs ~10x more on a CPU. Returns an (N, 4, 3) view."""
+
+    def comp(p: torch.Tensor) -> torch.Tensor:
+        return p.T.unsqueeze(-1) if p.dim() == 2 else p.permute(2, 1, 0).contiguous()
+
+    st = s.T.contiguous()  # (4, N)
+    u = 1.0 - st
+    out = u * u * comp(p0) + 2.0 * st * u * comp(p1) + st * st * comp(p2)
+    return out.permute(2, 1, 0)
 
 
 def orientation_error(rot: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -23,10 +23,11 @@ from mhit_core.motions.base import (
     Motion,
     StepContext,
     SuccessConfig,
-    quad_bezier,
+    cached_rows,
+    quad_bezier_feet,
 )
 from mhit_core.rewards import FlipRewards, RewardInputs, flip_terms
-from mhit_core.srb.dynamics import mv
+from mhit_core.srb.dynamics import mv_add
 
 
 def _flip_success(min_rotation: float) -> SuccessConfig:
@@ -75,10 +76,13 @@ class Flip(Motion):
 
     def nominal_swing(self, ctx: StepContext, shoulders_b: torch.Tensor, nominal_feet_b: torch.Tensor):
         s = ctx.state
-        p1 = shoulders_b + torch.tensor(self.tuck, dtype=shoulders_b.dtype, device=shoulders_b.device)
-        p2 = shoulders_b + torch.tensor(self.extend, dtype=shoulders_b.dtype, device=shoulders_b.device)
-        local = quad_bezier(ctx.liftoff_base, p1, p2, ctx.swing_s.unsqueeze(-1))
-        return s.pos.unsqueeze(1) + mv(s.rot.unsqueeze(1), local)
+        tuck, extend = cached_rows(
+            self, "_swing_tensors", (self.tuck, self.extend), shoulders_b.dtype, shoulders_b.device
+        )
+        p1 = shoulders_b + tuck
+        p2 = shoulders_b + extend
+        local = quad_bezier_feet(ctx.liftoff_base, p1, p2, ctx.swing_s)
+        return mv_add(s.rot, local, s.pos)
 
     def reward_terms(self, inp: RewardInputs):
         return flip_terms(inp, self.rewards)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from mhit_core.motions.base import ContactPlan, Keyframe, Motion, StepContext, SuccessConfig, quad_bezier
+from mhit_core.motions.base import ContactPlan, Keyframe, Motion, StepContext, SuccessConfig, quad_bezier_feet
 from mhit_core.rewards import GaitRewards, RewardInputs, gait_terms
 from mhit_core.robot import go1
 
@@ -103,7 +103,7 @@ class Gait(Motion):
         p0 = ctx.liftoff_world
         p1 = 0.5 * (p0 + p2)
         p1[..., 2] += 2.0 * self.clearance  # the curve's apex is half the control point's lift
-        return quad_bezier(p0, p1, p2, ctx.swing_s.unsqueeze(-1))
+        return quad_bezier_feet(p0, p1, p2, ctx.swing_s)
 
     def reward_terms(self, inp: RewardInputs):
         return gait_terms(inp, self.rewards)

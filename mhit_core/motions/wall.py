@@ -31,13 +31,14 @@ from mhit_core.motions.base import (
     Motion,
     StepContext,
     SuccessConfig,
-    quad_bezier,
+    cached_rows,
+    quad_bezier_feet,
     rot_y,
     rot_z,
 )
 from mhit_core.rewards import RewardInputs, WallRewards, wall_terms
 from mhit_core.robot.scenes import SceneConfig
-from mhit_core.srb.dynamics import mv
+from mhit_core.srb.dynamics import mv_add
 
 Rot = tuple[tuple[float, ...], ...]
 IDENTITY: Rot = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -132,13 +133,13 @@ class WallMotion(Motion):
     def nominal_swing(self, ctx: StepContext, shoulders_b: torch.Tensor, nominal_feet_b: torch.Tensor):
         s = ctx.state
         dt, dev = shoulders_b.dtype, shoulders_b.device
-        c0, c1, c2 = (torch.tensor(p, dtype=dt, device=dev) for p in self.local_path)
-        local = quad_bezier(shoulders_b + c0, shoulders_b + c1, shoulders_b + c2, ctx.swing_s.unsqueeze(-1))
-        r_b = s.pos.unsqueeze(1) + mv(s.rot.unsqueeze(1), local)
+        c0, c1, c2 = cached_rows(self, "_path_tensors", self.local_path, dt, dev)
+        local = quad_bezier_feet(shoulders_b + c0, shoulders_b + c1, shoulders_b + c2, ctx.swing_s)
+        r_b = mv_add(s.rot, local, s.pos)
         tables = self._kf_cache(dt, dev)
         nxt = (ctx.kf + 1).clamp(max=tables[0].shape[0] - 1)
-        kf_pos, kf_rot = tables[0][nxt], tables[1][nxt]  # (N, 3), (N, 3, 3)
-        kf_feet = kf_pos.unsqueeze(1) + mv(kf_rot.unsqueeze(1), nominal_feet_b.expand(len(nxt), 4, 3))
+        kf_pos, kf_rot = tables[0].index_select(0, nxt), tables[1].index_select(0, nxt)  # (N, 3), (N, 3, 3)
+        kf_feet = mv_add(kf_rot, nominal_feet_b.expand(len(nxt), 4, 3), kf_pos)
         r_w = torch.where((ctx.phase < 0.5)[:, None, None], s.feet, kf_feet)
         eta = (16.0 * (ctx.phase - 0.5) ** 4)[:, None, None]
         return eta * r_b + (1.0 - eta) * r_w

@@ -37,6 +37,29 @@ def _rotate_many(r: torch.Tensor, v: torch.Tensor, transpose: bool) -> torch.Ten
     return torch.stack(out, 0).permute(2, 1, 0).reshape(n, k, 3)
 
 
+def _rotate_t(r: torch.Tensor, vt: torch.Tensor, transpose: bool) -> torch.Tensor:
+    """The 9 elementwise ops of `_rotate_many` on component-first points vt (3, K, N): (3, K, N)."""
+    rt = (r.permute(1, 2, 0) if transpose else r.permute(2, 1, 0)).contiguous()
+    out = [torch.addcmul(torch.addcmul(rt[0, i] * vt[0], rt[1, i], vt[1]), rt[2, i], vt[2]) for i in range(3)]
+    return torch.stack(out, 0)
+
+
+def mtv_rel(r: torch.Tensor, points: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+    """R^T (points - origin) for R (N, 3, 3), points (N, K, 3), origin (N, 3): the same values as
+    `mtv(r.unsqueeze(1), points - origin.unsqueeze(1))`, with the subtraction done component-first (a broadcast
+    over (N, 1, 3) costs ~100 us at N = 4,096, 10x the contiguous one). Returns an (N, K, 3) view."""
+    vt = points.permute(2, 1, 0).contiguous() - origin.T.contiguous().unsqueeze(1)
+    return _rotate_t(r, vt, transpose=True).permute(2, 1, 0)
+
+
+def mv_add(r: torch.Tensor, v: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+    """origin + R v for R (N, 3, 3), points v (N, K, 3), origin (N, 3): the same values as
+    `origin.unsqueeze(1) + mv(r.unsqueeze(1), v)`, added component-first. Returns an (N, K, 3) view."""
+    vt = v.permute(2, 1, 0).contiguous()
+    out = origin.T.contiguous().unsqueeze(1) + _rotate_t(r, vt, transpose=False)
+    return out.permute(2, 1, 0)
+
+
 def mv(r: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """R v for (..., 3, 3) and (..., 3); R of shape (N, 1, 3, 3) against points (N, K, 3) takes a fast path."""
     if r.dim() == 4 and r.shape[1] == 1 and v.dim() == 3 and v.shape[0] == r.shape[0]:

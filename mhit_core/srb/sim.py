@@ -343,7 +343,24 @@ class SRBSim:
         self._contact[:, ids] = touching.T
         self._grf[:, :, ids] = 0.0
         self.trunk_contact[ids] = False
-        self._state = None
+        prev, self._state = self._state, None
+        if prev is not None and not self.cfg.compile:
+            self._state = self._refresh_rows(prev, ids)
+
+    def _refresh_rows(self, prev: BodyState, ids: torch.Tensor) -> BodyState:
+        """The cached state with the rows `ids` recomputed (the same per-row arithmetic as a full `state()`, so
+        the values are identical): after a reset of a few environments this replaces ~90 ops over all N.
+        Fresh tensors (index_copy out of place): a caller holding the previous state keeps its values."""
+        comps = (self._p, self._v, self._rot, self._mom, self._feet, self._contact, self._grf)
+        rows = self._state_tensors(*(t.index_select(t.dim() - 1, ids) for t in comps))
+        old = (prev.pos, prev.rot, prev.lin_vel, prev.ang_vel, prev.feet, prev.contact, prev.grf)
+        pos, rot, lin_vel, ang_vel, feet, contact, grf = (
+            o.index_copy(0, ids, r) for o, r in zip(old, rows, strict=True)
+        )
+        return BodyState(
+            pos=pos, rot=rot, lin_vel=lin_vel, ang_vel=ang_vel, feet=feet, contact=contact, grf=grf,
+            trunk_contact=self.trunk_contact, nonfinite=self.nonfinite,
+        )  # fmt: skip
 
     def step(self, cmd: LegCommand) -> None:
         """Advance every environment by one control period under `cmd` (world-frame GRFs and swing targets)."""
