@@ -28,7 +28,7 @@ import torch
 from mhit_core.actions import ACTION_DIM, ActionConfig, ActionConverter
 from mhit_core.motions import Motion, MotionTracker, get_motion
 from mhit_core.motions.base import StepContext, orientation_error
-from mhit_core.observations import CRITIC_DIM, POLICY_DIM, critic_obs, policy_obs
+from mhit_core.observations import CRITIC_DIM, POLICY_DIM, POLICY_SLICES, critic_obs, policy_obs
 from mhit_core.rewards import RewardInputs, heading_velocity, total_reward
 from mhit_core.robot import go1
 from mhit_core.srb.dynamics import mtv_rel, so3_exp
@@ -117,6 +117,7 @@ class MotionEnv:
         self.phase = torch.zeros(n, dtype=f32, device=dev)  # observation phase (read by the viewer)
         self.nonfinite_total = 0
         self._obs: dict[str, torch.Tensor] | None = None
+        self._feet_b: tuple[BodyState, torch.Tensor] | None = None
         self._command_fn = _maybe_compile(self._command, self.cfg.compile)
         self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile)
         self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile)
@@ -184,6 +185,12 @@ class MotionEnv:
         s = state if state is not None else self.backend.state()
         self.phase, pol, crit = self._observe_fn(s, self.episode_length_buf, self.commands)
         obs = {"policy": pol, "critic": crit}
+        # The next step's command starts from this very state: keep a copy of the feet in the base frame that
+        # the policy group holds (the same arithmetic on the same tensors; float32 only, where they are equal).
+        self._feet_b = None
+        if s.rot.dtype == torch.float32 and pol.dtype == torch.float32:
+            feet_b = pol[:, POLICY_SLICES["feet_b"]].reshape(-1, 4, 3)
+            self._feet_b = (s, feet_b.clone(memory_format=torch.contiguous_format))
         if s.proprio is not None:
             obs["proprio"] = s.proprio.float()
         # Sim-to-real sensing (full body, docs/sim2real.md): the policy and proprio groups see the delayed, noisy
@@ -217,9 +224,10 @@ class MotionEnv:
         actions = torch.nan_to_num(actions.to(self.device, torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
         step = self.episode_length_buf
         s0 = self.backend.state()
+        feet_b = self._feet_b[1] if self._feet_b is not None and self._feet_b[0] is s0 else None
         # 1-4. plan row, lift-off bookkeeping, action conversion, nominal swing + residual
         stance, grf, residual, target, self.liftoff_world, self.liftoff_base = self._command_fn(
-            actions, step, s0, self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands
+            actions, step, s0, self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands, feet_b
         )
         self.backend.step(LegCommand(stance=stance, grf=grf, foot_target=target))
         self.prev_stance = stance
@@ -264,8 +272,10 @@ class MotionEnv:
         liftoff_world: torch.Tensor,
         liftoff_base: torch.Tensor,
         commands: torch.Tensor,
+        feet_b: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, ...]:
-        """Steps 1-4 as a function of tensors (compiled with `MotionEnvConfig.compile`)."""
+        """Steps 1-4 as a function of tensors (compiled with `MotionEnvConfig.compile`). `feet_b`: the feet of
+        `s0` in its base frame when the last observation already computed them (None: computed here)."""
         tb = self.tables
         row = self._row(step)
         stance = tb.stance.index_select(0, row)  # index_select: 3-6x cheaper than tb.stance[row] on a CPU
@@ -274,7 +284,8 @@ class MotionEnv:
         lift = (prev_stance & ~stance).unsqueeze(-1).float()
         feet0 = s0.feet.float()
         liftoff_world = torch.addcmul(liftoff_world, lift, feet0 - liftoff_world)
-        feet_b = mtv_rel(rot0, feet0, s0.pos.float())
+        if feet_b is None:
+            feet_b = mtv_rel(rot0, feet0, s0.pos.float())
         liftoff_base = torch.addcmul(liftoff_base, lift, feet_b - liftoff_base)
         grf, residual = self.converter(actions, rot0, stance)
         phase_mid = ((step.float() + 0.5) * self.control_dt / self.motion.duration).clamp(0.0, 1.0)
