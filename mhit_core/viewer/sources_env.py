@@ -11,8 +11,6 @@ with the motion's success, so the viewer shows the episode's real end and not th
 
 from __future__ import annotations
 
-import contextlib
-import io
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -41,35 +39,9 @@ class ZeroPolicy:
 
 def load_actor(path: str | Path) -> tuple[Policy, dict]:
     """The deterministic actor of a run's checkpoint (or zoo policy) and the run's config dict."""
-    from rsl_rl.models import MLPModel
-    from tensordict import TensorDict
+    from mhit_core.training.checkpoints import load_actor as load_checkpoint_actor
 
-    from mhit_core.training.checkpoints import load_checkpoint
-    from mhit_core.training.config import TrainConfig
-
-    ckpt = load_checkpoint(path)
-    cfg = TrainConfig.from_dict(dict(ckpt["config"]))
-    dims = ckpt.get("obs_dims") or cfg.resolved.get("obs_dims")
-    num_actions = int(ckpt.get("num_actions") or cfg.resolved.get("num_actions") or 12)
-    obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
-    q = cfg.policy
-    with contextlib.redirect_stdout(io.StringIO()):
-        actor = MLPModel(
-            obs,
-            {"actor": ["policy"]},
-            "actor",
-            num_actions,
-            hidden_dims=list(q.actor_hidden_dims),
-            activation=q.activation,
-            obs_normalization=q.obs_normalization,
-            distribution_cfg={
-                "class_name": "GaussianDistribution",
-                "init_std": q.init_std,
-                "std_type": q.std_type,
-            },
-        )
-    actor.load_state_dict(ckpt["actor_state_dict"])
-    actor.eval()
+    actor, _cfg, ckpt = load_checkpoint_actor(path)
     return actor, dict(ckpt["config"])
 
 
