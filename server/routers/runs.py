@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.models import Artifact, Metric
 from server.queue import safe_artifact_path
+from server.recordings import RECORDINGS, sync_recordings
 from server.routers.common import RunId, ServiceDep, json_response, run_or_404, viewer_url
 from server.schemas import ArtifactOut, MetricsOut, RunOut
 from server.summary import downsample_indices
@@ -23,6 +24,10 @@ router = APIRouter(prefix="/api/runs", tags=["runs"])
 
 @router.get("/{run_id}")
 def get_run(run_id: RunId, svc: ServiceDep) -> RunOut:
+    """The run, its config and artifacts: the worker's uploads and the viewer's recordings (`recordings/`)."""
+    with svc.db.read() as s:
+        run_dir = Path(run_or_404(s, run_id).run_dir)
+    sync_recordings(svc.db, run_id, run_dir)
     with svc.db.read() as s:
         run = run_or_404(s, run_id)
         return RunOut(
@@ -124,6 +129,10 @@ def get_artifact(run_id: RunId, name: str, svc: ServiceDep) -> FileResponse:
             path = safe_artifact_path(Path(run.run_dir), name)
         except ValueError as exc:
             raise HTTPException(status.HTTP_400_BAD_REQUEST, detail=str(exc)) from None
+        run_dir = Path(run.run_dir)
+    if name.startswith(f"{RECORDINGS}/"):
+        sync_recordings(svc.db, run_id, run_dir)
+    with svc.db.read() as s:
         art = s.scalar(select(Artifact).where(Artifact.run_id == run_id, Artifact.name == name))
     if art is None or not path.is_file():
         raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} has no artifact {name!r}")
