@@ -504,20 +504,36 @@ def _check_experiment_page(service: Service, page, methods: list[str]) -> None:
     )
     assert [m for m, _ in conv] == methods
     assert all(v is not None and 0 <= v < 6 for _, v in conv)
-    boxes = page.evaluate(
-        """() => {
-          const t = document.querySelector('#normalized-chart').data.find((t) => t.meta === 'boxes');
-          return t.x.map((m, i) => [m, t.base[i], t.y[i]]);
-        }"""
-    )
-    assert [b[0] for b in boxes] == methods
-    assert all(b[2] >= 0 for b in boxes)  # max - min
-    # The box spans exactly the seeds' normalized returns reported by the API.
+    # The box spans exactly the seeds' normalized returns reported by the API. The page refreshes its summary
+    # from the events, throttled (3 s, trailing call), so give its last refresh time to land.
     with service.client() as c:
         summary = c.get(f"/api/experiments/{exp_id}/summary").json()
+    want = {
+        m: (min(v), max(v))
+        for m in methods
+        for v in [[r["normalized_return"] for r in summary["methods"][m]["runs"]]]
+    }
+    deadline = time.monotonic() + 20
+    while True:
+        boxes = page.evaluate(
+            """() => {
+              const t = document.querySelector('#normalized-chart').data.find((t) => t.meta === 'boxes');
+              return t.x.map((m, i) => [m, t.base[i], t.y[i]]);
+            }"""
+        )
+        got = {m: (base, base + height) for m, base, height in boxes}
+        if (
+            got.keys() == want.keys()
+            and all(got[m] == pytest.approx(want[m]) for m in want)
+            or time.monotonic() > deadline
+        ):
+            break
+        time.sleep(0.5)
+    assert [b[0] for b in boxes] == methods
+    assert all(b[2] >= 0 for b in boxes)  # max - min
     for method, base, height in boxes:
-        vals = [r["normalized_return"] for r in summary["methods"][method]["runs"]]
-        assert base == pytest.approx(min(vals)) and base + height == pytest.approx(max(vals))
+        lo, hi = want[method]
+        assert base == pytest.approx(lo) and base + height == pytest.approx(hi)
     band = page.evaluate(
         """() => document.querySelector('#curves-chart').data
              .filter((t) => t.meta === 'band').map((t) => ({name: t.name, n: t.x.length, fill: t.fill}))"""
