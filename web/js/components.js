@@ -2,6 +2,7 @@
 
 import { post } from "./api.js";
 import { ACTIVE_STATES, fmtDuration, fmtTime, h, jobDuration, progressBar, stateBadge, fill } from "./format.js";
+import { MAX_WEIGHT } from "./smoothing.js";
 import { toast } from "./ui.js";
 
 export async function cancelJob(job, button) {
@@ -184,4 +185,27 @@ export function viewerControl(viewerUrl, { id, cls = "btn-ghost", text = "3D ↗
     return btn;
   }
   return h(`a.btn.${cls}${id ? `#${id}` : ""}`, { href: viewerUrl, target: "_blank", rel: "noopener", title: tip }, text);
+}
+
+const SMOOTH_KEY = "mhit.smoothing";
+
+// The smoothing slider of the curve pages: one weight, remembered across pages and visits (localStorage).
+export function smoothingControl(inputSel, outputSel, onChange) {
+  let value = Number(localStorage.getItem(SMOOTH_KEY) ?? 0.6);
+  if (!Number.isFinite(value)) value = 0.6;
+  const output = h(outputSel, value.toFixed(3));
+  const input = h(inputSel, {
+    type: "range",
+    min: "0",
+    max: String(MAX_WEIGHT),
+    step: "0.001",
+    value: String(value),
+    oninput: (ev) => {
+      value = Number(ev.target.value);
+      output.textContent = value.toFixed(3);
+      localStorage.setItem(SMOOTH_KEY, String(value));
+      onChange(value);
+    },
+  });
+  return { input, output, value };
 }

@@ -3,13 +3,11 @@
 
 import { get, withQuery } from "../api.js";
 import { bandChart, barChart, colorOf, heatmap, purge } from "../charts.js";
-import { cancelJob, jobTable, openInViewer } from "../components.js";
+import { cancelJob, jobTable, openInViewer, smoothingControl } from "../components.js";
 import { on } from "../events.js";
 import { ACTIVE_STATES, fmtNumber, fmtTime, h, throttle, fill } from "../format.js";
-import { MAX_WEIGHT } from "../smoothing.js";
 import { stateStrip } from "./experiments.js";
 
-const SMOOTH_KEY = "mhit.smoothing";
 
 /** Seeds of one method as bar rows: mean, min, max and the per-seed values of `field`. */
 function barRows(summary, field) {
@@ -90,8 +88,11 @@ export async function render(root, { experimentId }) {
     return;
   }
 
-  let smoothing = Number(localStorage.getItem(SMOOTH_KEY) ?? 0.6);
-  if (!Number.isFinite(smoothing)) smoothing = 0.6;
+  const smooth = smoothingControl("input#exp-smoothing", "output", (v) => {
+    smoothing = v;
+    drawCurves();
+  });
+  let smoothing = smooth.value;
   let summary = null;
   let jobs = [];
 
@@ -108,7 +109,6 @@ export async function render(root, { experimentId }) {
   let viewerSig = "";
   const viewerOff = new Set(); // methods the user unticked
   const table = jobTable({ empty: "This experiment has no jobs." });
-  const smoothValue = h("output", smoothing.toFixed(3));
   // The curve chart compares the summary's return by default; any other metric (or the individual seeds)
   // is aggregated here from each run's downsampled series.
   let curveKey = "";
@@ -154,20 +154,8 @@ export async function render(root, { experimentId }) {
         h(
           "label.slider",
           h("span", "Smoothing"),
-          h("input#exp-smoothing", {
-            type: "range",
-            min: "0",
-            max: String(MAX_WEIGHT),
-            step: "0.001",
-            value: String(smoothing),
-            oninput: (ev) => {
-              smoothing = Number(ev.target.value);
-              smoothValue.textContent = smoothing.toFixed(3);
-              localStorage.setItem(SMOOTH_KEY, String(smoothing));
-              drawCurves();
-            },
-          }),
-          smoothValue,
+          smooth.input,
+          smooth.output,
         ),
       ),
       curvesEl,

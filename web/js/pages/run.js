@@ -2,7 +2,7 @@
 
 import { artifactUrl, get, withQuery } from "../api.js";
 import { lineChart, purge } from "../charts.js";
-import { cancelButton, viewerControl } from "../components.js";
+import { cancelButton, smoothingControl, viewerControl } from "../components.js";
 import { on } from "../events.js";
 import {
   ACTIVE_STATES,
@@ -18,9 +18,7 @@ import {
   throttle,
 } from "../format.js";
 import { groupKeys, labelOf, returnKey, shortLabel } from "../metrics.js";
-import { MAX_WEIGHT } from "../smoothing.js";
 
-const SMOOTH_KEY = "mhit.smoothing";
 const MAX_POINTS = 500;
 const GROUP_COLORS = { Headline: "#d62728", "Reward terms": "#1f77b4" };
 
@@ -68,23 +66,14 @@ export async function render(root, { jobId, runId, query }) {
   let evalShownFor = null;
   const waiting = h("div.card.empty.waiting", "Waiting for the job to start: its curves appear here live.");
 
-  let smoothing = Number(localStorage.getItem(SMOOTH_KEY) ?? 0.6);
-  if (!Number.isFinite(smoothing)) smoothing = 0.6;
-  const smoothValue = h("output#smoothing-value", smoothing.toFixed(3));
-  const smoothInput = h("input#smoothing", {
-    type: "range",
-    min: "0",
-    max: String(MAX_WEIGHT),
-    step: "0.001",
-    value: String(smoothing),
-    oninput: (ev) => {
-      smoothing = Number(ev.target.value);
-      smoothValue.textContent = smoothing.toFixed(3);
-      localStorage.setItem(SMOOTH_KEY, String(smoothing));
-      for (const c of charts.values()) c.dirty = true;
-      drawSoon();
-    },
+  const smooth = smoothingControl("input#smoothing", "output#smoothing-value", (v) => {
+    smoothing = v;
+    for (const c of charts.values()) c.dirty = true;
+    drawSoon();
   });
+  let smoothing = smooth.value;
+  const smoothValue = smooth.output;
+  const smoothInput = smooth.input;
   let keyFilter = null;
   const filterInput = h("input#key-filter", {
     type: "search",
