@@ -47,58 +47,20 @@ class ExportError(ValueError):
 # ------------------------------------------------------------------------------------------------ the actor
 
 
-def _resolve(name: Any) -> Any:
-    if not isinstance(name, str):
-        return name
-    from rsl_rl.utils.utils import resolve_callable
+def _checkpoint_actor(ckpt: dict[str, Any]) -> tuple[nn.Module, list[str], dict[str, int]]:
+    """The checkpoint's actor (`training.checkpoints.load_actor`, the project's one loader), the observation
+    groups it reads in order, and the size of every observation group. ExportError if it cannot be rebuilt."""
+    from mhit_core.training.checkpoints import actor_spec
+    from mhit_core.training.checkpoints import load_actor as load_checkpoint_actor
 
-    if name == "MLPModel":
-        from rsl_rl.models import MLPModel
-
-        return MLPModel
-    return resolve_callable(name)
-
-
-def load_actor(ckpt: dict[str, Any]) -> tuple[nn.Module, list[str], dict[str, int]]:
-    """The checkpoint's actor model, as the runner built it (its class, groups, sizes), in eval mode.
-
-    Returns (actor, the observation groups it reads in order, the size of every observation group).
-    """
-    cfg = ckpt.get("config") or {}
-    resolved = cfg.get("resolved") or {}
-    rsl = resolved.get("rsl_rl") or {}
-    dims = ckpt.get("obs_dims") or resolved.get("obs_dims")
-    if not dims:
+    if not (ckpt.get("obs_dims") or ((ckpt.get("config") or {}).get("resolved") or {}).get("obs_dims")):
         raise ExportError("the checkpoint records no observation sizes (obs_dims)")
-    num_actions = int(ckpt.get("num_actions") or resolved.get("num_actions") or 12)
-    actor_cfg = dict(rsl.get("actor") or {})
-    obs_groups = dict(rsl.get("obs_groups") or {"actor": ["policy"], "critic": ["critic"]})
-    if not actor_cfg:  # a checkpoint without the resolved rsl-rl config: the TrainConfig's policy section
-        q = cfg.get("policy") or {}
-        actor_cfg = {
-            "class_name": "MLPModel",
-            "hidden_dims": q.get("actor_hidden_dims", [256, 128, 64]),
-            "activation": q.get("activation", "elu"),
-            "obs_normalization": q.get("obs_normalization", True),
-            "distribution_cfg": {
-                "class_name": "GaussianDistribution",
-                "init_std": q.get("init_std", 1.0),
-                "std_type": q.get("std_type", "scalar"),
-            },
-        }
-    cls = _resolve(actor_cfg.pop("class_name", "MLPModel"))
-    obs = _zeros_td({k: int(v) for k, v in dims.items()}, 1)
-    with contextlib.redirect_stdout(io.StringIO()):
-        actor = cls(obs, obs_groups, "actor", num_actions, **actor_cfg)
     try:
-        actor.load_state_dict(ckpt["actor_state_dict"])
-    except RuntimeError as exc:
-        raise ExportError(
-            f"the actor weights do not fit its recorded config: {str(exc).splitlines()[0]}"
-        ) from None
-    actor.eval()
-    groups = list(getattr(actor, "obs_groups", obs_groups["actor"]))
-    return actor, groups, {k: int(v) for k, v in dims.items()}
+        actor, _cfg, _ = load_checkpoint_actor(ckpt)
+    except (ValueError, KeyError, TypeError, ImportError, AttributeError) as exc:
+        raise ExportError(f"cannot rebuild the checkpoint's actor: {str(exc).splitlines()[0]}") from None
+    _, _, dims, _ = actor_spec(ckpt)
+    return actor, list(actor.obs_groups), dims
 
 
 def _zeros_td(dims: dict[str, int], n: int):
@@ -317,7 +279,7 @@ def export(
         raise ExportError(f"{run}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
     except Exception as exc:  # a file torch cannot unpickle
         raise ExportError(f"{run}: not a readable checkpoint ({type(exc).__name__})") from None
-    actor, groups, dims = load_actor(ckpt)
+    actor, groups, dims = _checkpoint_actor(ckpt)
     cfg = ckpt.get("config") or {}
     resolved = cfg.get("resolved") or {}
     num_actions = int(ckpt.get("num_actions") or resolved.get("num_actions") or 12)
@@ -397,4 +359,4 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
-__all__ = ["FORMATS", "TOLERANCE", "ExportError", "action_layout", "export", "input_layout", "load_actor"]
+__all__ = ["FORMATS", "TOLERANCE", "ExportError", "action_layout", "export", "input_layout"]

@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 import torch
 
-DEFAULT_FORCES = (0.0, 20.0, 40.0, 60.0, 80.0, 100.0)  # N; the robot weighs 125 N
-DEFAULT_TORQUES = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # N m
+from mhit_core.training.config import DISTURBANCE_FORCES as DEFAULT_FORCES  # N; the robot weighs 125 N
+from mhit_core.training.config import DISTURBANCE_TORQUES as DEFAULT_TORQUES  # N m
 
 
 @dataclass
@@ -86,10 +86,12 @@ def disturbance_grid(
 ) -> dict[str, Any]:
     """Success rate of `policy` (observation TensorDict -> mean action) per cell of the wrench grid.
 
-    One environment batch of `cfg.directions` copies is built once and reused for every cell.
+    One environment batch of `cfg.directions` copies is built once and reused for every cell. An actor with the
+    concurrent estimator gets its observations as in training (`checkpoints.bind_policy`).
     """
     from mhit_core.env import make_env
     from mhit_core.evaluation.evaluate import run_episodes
+    from mhit_core.training.checkpoints import bind_policy
     from mhit_core.training.vecenv import MotionVecEnv
 
     cfg = cfg or DisturbanceConfig()
@@ -108,6 +110,7 @@ def disturbance_grid(
     has_lam = callable(getattr(backend, "set_lambda", None))
     if has_lam:
         backend.set_lambda(cfg.lam)
+    env, policy = bind_policy(policy, env)
     venv = MotionVecEnv(env)
     rng = np.random.default_rng(cfg.seed)
     dir_f, dir_t = sphere_directions(n, rng), sphere_directions(n, rng)
@@ -153,36 +156,61 @@ def _t(a: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(a, dtype=torch.float64, device=device)
 
 
-def checkpoint_policy(path: str) -> tuple[Callable[[Any], torch.Tensor], dict[str, Any]]:
-    """The deterministic actor of a checkpoint (run or zoo file) and its config."""
-    from mhit_core.export import load_actor
-    from mhit_core.training.checkpoints import load_checkpoint
+def checkpoint_policy(path: str) -> tuple[Any, dict[str, Any]]:
+    """The deterministic actor of a checkpoint (run or zoo file; `checkpoints.load_actor`) and its config."""
+    from mhit_core.training.checkpoints import load_actor
 
-    ckpt = load_checkpoint(path)
-    actor, _groups, _dims = load_actor(ckpt)
+    actor, _cfg, ckpt = load_actor(path)
+    return actor, ckpt["config"]
 
-    @torch.no_grad()
-    def policy(obs: Any) -> torch.Tensor:
-        return actor(obs, stochastic_output=False)
 
-    return policy, ckpt["config"]
+def _run_env_overrides(conf: dict[str, Any], seed: int) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The run's environment settings (as its training built them) for the grid's full-body batch."""
+    from mhit_core.training.methods import METHOD_SPECS
+    from mhit_core.training.runner import sim2real_seeds
+
+    spec = METHOD_SPECS.get(conf.get("method", ""), None)
+    env_kw = {**(spec.env_overrides if spec else {}), **(conf.get("env") or {})}
+    env_kw.pop("seed", None)
+    motion_kw = env_kw.pop("motion", None)
+    return sim2real_seeds(env_kw, seed), motion_kw
 
 
 def disturbance_grid_checkpoint(
     path: str, cfg: DisturbanceConfig | None = None, progress: Callable[[int, int], None] | None = None
 ) -> dict[str, Any]:
     """`disturbance_grid` for a checkpoint, on its motion with its run's environment settings."""
-    from mhit_core.training.methods import METHOD_SPECS
-
-    policy, conf = checkpoint_policy(path)
-    spec = METHOD_SPECS.get(conf.get("method", ""), None)
-    env_kw = {**(spec.env_overrides if spec else {}), **(conf.get("env") or {})}
-    env_kw.pop("seed", None)
-    motion_kw = env_kw.pop("motion", None)
-    res = disturbance_grid(policy, conf["motion"], cfg, env_overrides=env_kw, motion_overrides=motion_kw,
-                           progress=progress)  # fmt: skip
+    cfg = cfg or DisturbanceConfig()
+    actor, conf = checkpoint_policy(path)
+    env_kw, motion_kw = _run_env_overrides(conf, cfg.seed)
+    if cfg.backend != "fullbody":
+        env_kw.pop("sim2real", None)
+    with torch.no_grad():
+        res = disturbance_grid(actor, conf["motion"], cfg, env_overrides=env_kw, motion_overrides=motion_kw,
+                               progress=progress)  # fmt: skip
     res.update({"checkpoint": str(path), "method": conf.get("method")})
     return res
+
+
+def disturbance_grid_for(
+    actor: Any, train_cfg: Any, seed: int, progress: Callable[[int, int], None] | None = None
+) -> dict[str, Any]:
+    """The grid of a run's final evaluation (`TrainConfig.disturbance`, enabled): the run's motion and env
+    settings, the full body at the run's `schedule.lam_end`, directions and initial states seeded by `seed`."""
+    d = train_cfg.disturbance
+    cfg = DisturbanceConfig(list(d.force_norms), list(d.torque_norms), int(d.directions), int(seed),
+                            float(train_cfg.schedule.lam_end), "fullbody")  # fmt: skip
+    env_kw, motion_kw = _run_env_overrides(train_cfg.to_dict(), cfg.seed)
+    was_training = getattr(actor, "training", False)
+    if hasattr(actor, "eval"):
+        actor.eval()
+    try:
+        with torch.no_grad():
+            return disturbance_grid(actor, train_cfg.motion, cfg, env_overrides=env_kw,
+                                    motion_overrides=motion_kw, progress=progress)  # fmt: skip
+    finally:
+        if hasattr(actor, "train"):
+            actor.train(was_training)
 
 
 def _floats(text: str) -> list[float]:
@@ -236,4 +264,10 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["DisturbanceConfig", "disturbance_grid", "disturbance_grid_checkpoint", "sphere_directions"]
+__all__ = [
+    "DisturbanceConfig",
+    "disturbance_grid",
+    "disturbance_grid_checkpoint",
+    "disturbance_grid_for",
+    "sphere_directions",
+]

@@ -15,6 +15,10 @@ mean over episodes (and reported with its standard deviation where useful):
 - `return`, `episode_length`.
 
 Metrics a motion does not define (no axis, no orientation keyframe, no commands) are null.
+
+The policy sees the observations it was trained on: an actor with the concurrent estimator (Sec. IV-C) gets the
+proprio-history group and its own velocity/contact estimates (`checkpoints.bind_policy`), exactly as in
+training. IT is evaluated on the plain motion env (the motion's initial states, no RSI, the motion's success).
 """
 
 from __future__ import annotations
@@ -111,8 +115,9 @@ def summarise(per_episode: dict[str, torch.Tensor], dt: float) -> dict[str, Any]
 def evaluate_policy(
     policy: Any, cfg: TrainConfig, episodes: int = 100, seed: int = 0, device: str | None = None
 ) -> dict[str, Any]:
-    """Evaluate an actor model (rsl-rl MLPModel) on `episodes` fresh environments of the run's motion."""
-    from mhit_core.training.checkpoints import rng_state, seed_everything, set_rng_state
+    """Evaluate an actor model (an rsl-rl MLPModel or the estimator's EstimatorActor) on `episodes` fresh
+    environments of the run's motion."""
+    from mhit_core.training.checkpoints import bind_policy, rng_state, seed_everything, set_rng_state
     from mhit_core.training.methods import METHOD_SPECS
     from mhit_core.training.runner import apply_lambda, build_env
     from mhit_core.training.vecenv import MotionVecEnv
@@ -129,8 +134,9 @@ def evaluate_policy(
         env = build_env(cfg, spec, num_envs=episodes, seed=seed)
         if spec.lam != "none":
             apply_lambda(env, cfg.schedule.lam_end)
+        env, bound = bind_policy(policy, env)
         venv = MotionVecEnv(env)
-        per = run_episodes(lambda o: policy(o.to(venv.device)), venv)
+        per = run_episodes(lambda o: bound(o.to(venv.device)), venv)
         # Metrics a motion does not define are reported as null, not as a misleading 0.
         if float(env.axis.norm()) == 0.0:
             for key in ("total_rotation", "rotation_rate", "cross_axis_error"):

@@ -100,7 +100,7 @@ def tracking_rmse(
     import torch
 
     from mhit_core.rewards import heading_velocity
-    from mhit_core.training.checkpoints import load_actor
+    from mhit_core.training.checkpoints import bind_policy, load_actor
     from mhit_core.training.runner import apply_lambda
     from mhit_core.training.vecenv import MotionVecEnv
 
@@ -116,6 +116,7 @@ def tracking_rmse(
     if backend == "fullbody":
         lam = tc.lam if tc.lam is not None else rc.schedule.lam_end
         apply_lambda(env, lam)
+    env, policy = bind_policy(actor, env)  # the estimator actor's history group, as in training
     venv = MotionVecEnv(env)
     dt = float(env.control_dt)
     steps = int(round(tc.duration_s / dt))
@@ -128,7 +129,7 @@ def tracking_rmse(
     with torch.inference_mode():
         obs = venv.reset()
         for t in range(steps):
-            obs, _r, done, _ = venv.step(actor(obs))
+            obs, _r, done, _ = venv.step(policy(obs))
             alive &= ~done.bool().cpu()
             s = env.backend.state()  # the state after the step (an env that ended was reset: masked out)
             v = heading_velocity(s.rot.float(), s.lin_vel.float())

@@ -77,44 +77,121 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
-def load_actor(path: str | Path, map_location: str = "cpu") -> tuple[Any, Any, dict[str, Any]]:
-    """(actor in eval mode, TrainConfig, checkpoint dict) of a run checkpoint or zoo policy.
+def _resolve_class(name: Any) -> Any:
+    """An rsl-rl `class_name` as recorded in config.json ("MLPModel", "pkg.mod:Class") -> the class."""
+    if not isinstance(name, str):
+        return name
+    if name == "MLPModel":
+        from rsl_rl.models import MLPModel
 
-    The actor is rsl-rl-lib's MLPModel rebuilt from the checkpoint's own config, normalisers included; call it on
-    a TensorDict with a `policy` group for the deterministic (mean) action.
+        return MLPModel
+    from rsl_rl.utils.utils import resolve_callable
+
+    return resolve_callable(name)
+
+
+def actor_spec(ckpt: dict[str, Any]) -> tuple[dict[str, Any], dict[str, list[str]], dict[str, int], int]:
+    """(actor config with class_name, obs_groups, obs sizes, num_actions) of the actor the runner built.
+
+    From the recorded rsl-rl train config (`config.resolved.rsl_rl`), else (older files) the config's
+    `policy` section with the plain MLP actor over the `policy` group.
+    """
+    cfg = ckpt.get("config") or {}
+    resolved = cfg.get("resolved") or {}
+    rsl = resolved.get("rsl_rl") or {}
+    dims = ckpt.get("obs_dims") or resolved.get("obs_dims") or {"policy": 30}
+    num_actions = int(ckpt.get("num_actions") or resolved.get("num_actions") or 12)
+    actor_cfg = dict(rsl.get("actor") or {})
+    obs_groups = {k: list(v) for k, v in (rsl.get("obs_groups") or {"actor": ["policy"]}).items()}
+    if not actor_cfg:
+        q = cfg.get("policy") or {}
+        actor_cfg = {
+            "class_name": "MLPModel",
+            "hidden_dims": list(q.get("actor_hidden_dims", [256, 128, 64])),
+            "activation": q.get("activation", "elu"),
+            "obs_normalization": q.get("obs_normalization", True),
+            "distribution_cfg": {
+                "class_name": "GaussianDistribution",
+                "init_std": q.get("init_std", 1.0),
+                "std_type": q.get("std_type", "scalar"),
+            },
+        }
+        obs_groups = {"actor": ["policy"]}
+    return actor_cfg, obs_groups, {k: int(v) for k, v in dims.items()}, num_actions
+
+
+def load_actor(
+    path: str | Path | dict[str, Any], map_location: str = "cpu"
+) -> tuple[Any, Any, dict[str, Any]]:
+    """(actor in eval mode, TrainConfig, checkpoint dict) of a run checkpoint, zoo policy or loaded checkpoint.
+
+    The one loader of the project (evaluation, export, tracking, disturbances, the viewer, IT's recording): the
+    actor is rebuilt as the runner built it, from the checkpoint's recorded rsl-rl config (its `class_name`,
+    e.g. the concurrent estimator's `EstimatorActor` over [policy, estimator], its sizes and normalisers).
+    Call it on a TensorDict of its `obs_groups` for the deterministic (mean) action; `bind_policy` gives the
+    environment it must see. A checkpoint whose weights do not fit its own config raises ValueError.
     """
     import contextlib
     import io
 
-    from rsl_rl.models import MLPModel
     from tensordict import TensorDict
 
     from mhit_core.training.config import TrainConfig
 
-    ckpt = load_checkpoint(path, map_location=map_location)
+    ckpt = path if isinstance(path, dict) else load_checkpoint(path, map_location=map_location)
     cfg = TrainConfig.from_dict(dict(ckpt["config"]))
-    dims = ckpt.get("obs_dims") or cfg.resolved.get("obs_dims") or {"policy": 30}
-    num_actions = int(ckpt.get("num_actions") or cfg.resolved.get("num_actions") or 12)
+    actor_cfg, obs_groups, dims, num_actions = actor_spec(ckpt)
+    kwargs = {k: v for k, v in actor_cfg.items() if k != "class_name"}
+    cls = _resolve_class(actor_cfg.get("class_name", "MLPModel"))
+    missing = [g for g in obs_groups.get("actor", []) if g not in dims]
+    if missing:
+        raise ValueError(f"the checkpoint's actor reads group {missing[0]!r}, whose size it does not record")
     obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
-    q = cfg.policy
     with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints nothing here, but stay quiet regardless
-        actor = MLPModel(
-            obs,
-            {"actor": ["policy"]},
-            "actor",
-            num_actions,
-            hidden_dims=list(q.actor_hidden_dims),
-            activation=q.activation,
-            obs_normalization=q.obs_normalization,
-            distribution_cfg={
-                "class_name": "GaussianDistribution",
-                "init_std": q.init_std,
-                "std_type": q.std_type,
-            },
-        )
-    actor.load_state_dict(ckpt["actor_state_dict"])
+        actor = cls(obs, obs_groups, "actor", num_actions, **kwargs)
+    try:
+        actor.load_state_dict(ckpt["actor_state_dict"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0][:300]
+        raise ValueError(f"the actor weights do not fit its recorded config: {first}") from None
+    actor.to(map_location)
     actor.eval()
     return actor, cfg, ckpt
+
+
+class PrivilegedPolicy(torch.nn.Module):
+    """An estimator actor driven by the true velocity and contacts, for an env without proprioception (the SRB):
+    the actor's normaliser and MLP on the `policy` group as that env reports it (true values)."""
+
+    def __init__(self, actor: Any) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: Any) -> torch.Tensor:
+        a = self.actor
+        out = a.mlp(a.obs_normalizer(obs[a.estimator_cfg.policy_group]))
+        return a.distribution.deterministic_output(out) if a.distribution is not None else out
+
+
+def bind_policy(actor: Any, env: Any) -> tuple[Any, Any]:
+    """(env, policy): the environment an actor must see to get the observations it was trained on, and the
+    callable (TensorDict -> mean action) to drive it with.
+
+    A plain actor: the env and the actor unchanged. An actor with the concurrent estimator: on an env with the
+    full-body `proprio` group, the env wrapped with the estimator's history group (`estimator.wrap_env`, as in
+    training); on one without (the SRB), the actor's policy network on the true values (`PrivilegedPolicy`).
+    `actor=None` or a plain callable passes through.
+    """
+    est_cfg = getattr(actor, "estimator_cfg", None)
+    if actor is None or est_cfg is None:
+        return env, actor
+    from mhit_core.training import estimator as est
+
+    if isinstance(env, est.EstimatorObservations):
+        return env, actor
+    if "proprio" not in env.get_observations():
+        return env, PrivilegedPolicy(actor)
+    return est.wrap_env(env, est_cfg), actor
 
 
 def export_policy(ckpt: dict[str, Any], dst: str | Path, extra: dict[str, Any] | None = None) -> Path:

@@ -72,6 +72,158 @@ class ScheduleConfig:
     segments: list[list[float]] = field(default_factory=lambda: [[0.6, 0.01], [0.8, 0.005], [1.0, 0.0025]])
 
 
+# ---------------------------------------------------------------------- method sections
+# Numbers per control step of the full-body `proprio` group and the non-privileged part of the policy group;
+# `training.estimator` checks them against `mhit_core.observations` (this module stays torch-free).
+PROPRIO_PER_STEP = 36
+NONPRIVILEGED_POLICY_DIM = 23
+
+
+@dataclass
+class EstimatorConfig:
+    """The concurrent estimator of Sec. IV-C (docs/estimator.md gives the reason for each default).
+
+    Used by the full-body methods (mhit, dt, it, vanilla); ignored by `srb`. Passed as the actor's `estimator`
+    dict to `training.estimator.EstimatorActor`.
+    """
+
+    enabled: bool = True  # false: a plain MLP actor on the true values and no estimator at all
+    history: int = 5  # control steps of proprio in the window (0.1 s at 50 Hz), newest first
+    hidden_dims: list[int] = field(default_factory=lambda: [128, 64])  # "two-layer MLP"
+    activation: str = "elu"
+    # ablation: the policy sees the true velocity/contacts (the estimator still trains and reports its error)
+    privileged: bool = False
+    # the policy sees the true values for this many iterations while the estimator trains on their rollouts,
+    # then the estimate (0 = the paper's plain concurrent training from the first iteration)
+    warmup_iterations: int = 0
+    contact_threshold: float = 0.5  # paper: discrete contact = p > 0.5
+    contact_loss: str = "mse"  # "mse": the paper's ||c_hat - c||^2 on probabilities; "bce": cross-entropy
+    contact_weight: float = 1.0
+    learning_rate: float = 1.0e-3
+    num_learning_epochs: int = 8  # the PPO defaults: same passes over the same rollout
+    num_mini_batches: int = 4
+    max_grad_norm: float = 1.0
+    obs_normalization: bool = True  # joint velocities (rad/s) and torques (N m) dwarf positions (rad)
+    policy_group: str = "policy"
+    history_group: str = "estimator"
+    target_group: str = "critic"  # the true lin_vel_b / contact are read from the critic's (true) policy part
+
+    def __post_init__(self) -> None:
+        if isinstance(self.history, bool) or not (isinstance(self.history, int) and self.history >= 1):
+            raise ValueError(f"estimator.history must be an integer >= 1, got {self.history!r}")
+        if self.contact_loss not in ("mse", "bce"):
+            raise ValueError(f"estimator.contact_loss must be 'mse' or 'bce', got {self.contact_loss!r}")
+        if not 0.0 < self.contact_threshold < 1.0:
+            raise ValueError(f"estimator.contact_threshold must be in (0, 1), got {self.contact_threshold}")
+        if not self.hidden_dims or any(int(h) <= 0 for h in self.hidden_dims):
+            raise ValueError(f"estimator.hidden_dims must be positive sizes, got {self.hidden_dims}")
+        self.hidden_dims = [int(h) for h in self.hidden_dims]
+        for name in ("num_learning_epochs", "num_mini_batches"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"estimator.{name} must be >= 1, got {getattr(self, name)}")
+        if self.warmup_iterations < 0:
+            raise ValueError(f"estimator.warmup_iterations must be >= 0, got {self.warmup_iterations}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"estimator.learning_rate must be > 0, got {self.learning_rate}")
+
+    @classmethod
+    def from_any(cls, value: EstimatorConfig | dict | None) -> EstimatorConfig:
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(value) - known)
+        if unknown:
+            raise ValueError(f"estimator.{unknown[0]}: unknown estimator setting")
+        return cls(**value)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @property
+    def history_dim(self) -> int:
+        return self.history * PROPRIO_PER_STEP
+
+    @property
+    def input_dim(self) -> int:
+        return self.history_dim + NONPRIVILEGED_POLICY_DIM
+
+
+@dataclass
+class DeepMimicConfig:
+    """Method `it`: DeepMimic's reward weights and error scales (Peng et al. 2018, Eq. 7-11), ET, RSI and the
+    recording of the reference (docs/imitation.md)."""
+
+    w_pose: float = 0.65
+    w_velocity: float = 0.1
+    w_end_effector: float = 0.15
+    w_root: float = 0.1
+    k_pose: float = 2.0
+    k_velocity: float = 0.1
+    k_end_effector: float = 40.0
+    k_root: float = 10.0
+    pose_includes_base_orientation: bool = True  # DeepMimic's pose error includes the root joint's rotation
+    velocity_includes_base_angular: bool = True  # ... and its velocity error the root's angular velocity
+    # early termination (ET)
+    et_trunk_contact: bool = True  # DeepMimic: the torso/head touching the ground ends the episode
+    et_max_height_error: float | None = 0.25  # m, |z_base - z_ref|
+    et_max_orientation_error: float | None = 1.0  # rad, angle of R_ref^T R
+    et_max_position_error: float | None = None  # m, ||p_base - p_ref|| (off by default)
+    # reference state initialisation (RSI)
+    rsi_max_step_fraction: float = 0.9  # sample steps in [0, fraction * T): leave at least a few steps to act
+    # the reference: SRB episodes rolled from the --from policy (the best one is kept), seeded by the run seed
+    reference_episodes: int = 16
+
+    def __post_init__(self) -> None:
+        for f in ("k_pose", "k_velocity", "k_end_effector", "k_root"):
+            if not getattr(self, f) > 0:
+                raise ValueError(f"imitation.{f} must be > 0, got {getattr(self, f)}")
+        if not 0.0 < self.rsi_max_step_fraction <= 1.0:
+            raise ValueError(
+                f"imitation.rsi_max_step_fraction must be in (0, 1], got {self.rsi_max_step_fraction}"
+            )
+        if int(self.reference_episodes) < 1:
+            raise ValueError(f"imitation.reference_episodes must be >= 1, got {self.reference_episodes}")
+
+    @classmethod
+    def from_any(cls, value: DeepMimicConfig | dict | None) -> DeepMimicConfig:
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        unknown = sorted(set(value) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"imitation.{unknown[0]}: unknown imitation setting")
+        return cls(**value)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+DISTURBANCE_FORCES = (0.0, 20.0, 40.0, 60.0, 80.0, 100.0)  # N; the robot weighs 125 N
+DISTURBANCE_TORQUES = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # N m
+
+
+@dataclass
+class DisturbanceEvalConfig:
+    """The disturbance grid of the final evaluation (Sec. V-B; `evaluation.disturbance`), off by default: with
+    the paper's 100 directions a 6 x 6 grid is 3,600 full-body episodes."""
+
+    enabled: bool = False
+    force_norms: list[float] = field(default_factory=lambda: list(DISTURBANCE_FORCES))
+    torque_norms: list[float] = field(default_factory=lambda: list(DISTURBANCE_TORQUES))
+    directions: int = 100  # episodes (direction pairs) per cell
+
+    def __post_init__(self) -> None:
+        if not self.force_norms or not self.torque_norms:
+            raise ValueError("disturbance: needs at least one force norm and one torque norm")
+        if min(self.force_norms) < 0 or min(self.torque_norms) < 0:
+            raise ValueError("disturbance: force and torque norms must be >= 0")
+        if int(self.directions) < 1:
+            raise ValueError(f"disturbance.directions must be >= 1, got {self.directions}")
+
+
 @dataclass
 class TrainConfig:
     """Everything that determines a training run."""
@@ -97,6 +249,11 @@ class TrainConfig:
     # Keyword overrides passed to `mhit_core.env.make_env` (action scales, reward or scene settings ...).
     # The environment validates these names itself, when it is built.
     env: dict[str, Any] = field(default_factory=dict)
+    # The concurrent estimator of the full-body methods (Sec. IV-C), IT's imitation settings, and the
+    # disturbance grid of the final evaluation.
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    imitation: DeepMimicConfig = field(default_factory=DeepMimicConfig)
+    disturbance: DisturbanceEvalConfig = field(default_factory=DisturbanceEvalConfig)
     # Written by the trainer, informational: values derived when the run starts (steps per rollout, control
     # period, the environment's resolved settings, the rsl-rl-lib train config). Ignored as input.
     resolved: dict[str, Any] = field(default_factory=dict)
@@ -264,7 +421,12 @@ def _from_dict(cls: type, data: dict[str, Any], prefix: str) -> Any:
     if unknown:
         raise ConfigError(f"{prefix}{unknown[0]}: unknown config key (known: {', '.join(names)})")
     kwargs = {k: _coerce(v, hints[k], f"{prefix}{k}") for k, v in data.items()}
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # a section's own check (its message names the field)
+        raise ConfigError(str(exc).splitlines()[0]) from None
 
 
 def parse_value(text: str) -> Any:

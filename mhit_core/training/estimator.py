@@ -24,7 +24,6 @@ See docs/estimator.md for every choice and the runner's wiring (`estimator_train
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass, field, fields
 from itertools import chain
 from typing import Any
 
@@ -38,6 +37,7 @@ from rsl_rl.utils import resolve_optimizer
 from tensordict import TensorDict
 
 from mhit_core.observations import CRITIC_SLICES, POLICY_DIM, POLICY_SLICES, PROPRIO_DIM
+from mhit_core.training.config import NONPRIVILEGED_POLICY_DIM, PROPRIO_PER_STEP, EstimatorConfig
 
 HISTORY_GROUP = "estimator"
 VEL_DIM, CONTACT_DIM = 3, 4
@@ -51,59 +51,8 @@ NONPRIVILEGED_INDEX: tuple[int, ...] = tuple(
 )  # 23 numbers: gravity, angular velocity, feet, phase, command
 
 
-@dataclass
-class EstimatorConfig:
-    """The estimator's choices (JSON-serialisable; docs/estimator.md gives the reason for each default)."""
-
-    history: int = 5  # control steps of proprio in the window (0.1 s at 50 Hz), newest first
-    hidden_dims: list[int] = field(default_factory=lambda: [128, 64])  # "two-layer MLP"
-    activation: str = "elu"
-    privileged: bool = (
-        False  # ablation: the policy sees the true velocity/contacts (the estimator still trains)
-    )
-    contact_threshold: float = 0.5  # paper: discrete contact = p > 0.5
-    contact_loss: str = "mse"  # "mse": the paper's ||c_hat - c||^2 on probabilities; "bce": cross-entropy
-    contact_weight: float = 1.0
-    learning_rate: float = 1.0e-3
-    num_learning_epochs: int = 8  # the PPO defaults: same passes over the same rollout
-    num_mini_batches: int = 4
-    max_grad_norm: float = 1.0
-    obs_normalization: bool = True  # joint velocities (rad/s) and torques (N m) dwarf positions (rad)
-    policy_group: str = "policy"
-    history_group: str = HISTORY_GROUP
-    target_group: str = "critic"  # the true lin_vel_b / contact are read from the critic's (true) policy part
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.history, int) and self.history >= 1):
-            raise ValueError(f"estimator.history must be an integer >= 1, got {self.history!r}")
-        if self.contact_loss not in ("mse", "bce"):
-            raise ValueError(f"estimator.contact_loss must be 'mse' or 'bce', got {self.contact_loss!r}")
-        if not 0.0 < self.contact_threshold < 1.0:
-            raise ValueError(f"estimator.contact_threshold must be in (0, 1), got {self.contact_threshold}")
-        self.hidden_dims = [int(h) for h in self.hidden_dims]
-
-    @classmethod
-    def from_any(cls, value: EstimatorConfig | dict | None) -> EstimatorConfig:
-        if value is None:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(value) - known)
-        if unknown:
-            raise ValueError(f"estimator.{unknown[0]}: unknown estimator setting")
-        return cls(**value)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @property
-    def history_dim(self) -> int:
-        return self.history * PROPRIO_DIM
-
-    @property
-    def input_dim(self) -> int:
-        return self.history_dim + len(NONPRIVILEGED_INDEX)
+# The config is torch-free (the API validates `--set estimator.*` without the science): its sizes must agree.
+assert len(NONPRIVILEGED_INDEX) == NONPRIVILEGED_POLICY_DIM and PROPRIO_DIM == PROPRIO_PER_STEP
 
 
 # ---------------------------------------------------------------------------------------------- observations

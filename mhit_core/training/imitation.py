@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,55 +29,9 @@ import torch
 
 from mhit_core.robot import go1
 from mhit_core.state import BodyInit, BodyState
+from mhit_core.training.config import DeepMimicConfig
 
 FORMAT = "mhit-imitation-reference/1"
-
-
-# --------------------------------------------------------------------------------------------- configuration
-@dataclass
-class DeepMimicConfig:
-    """DeepMimic's reward weights and error scales (Peng et al. 2018, Eq. 7-11) and the IT choices."""
-
-    w_pose: float = 0.65
-    w_velocity: float = 0.1
-    w_end_effector: float = 0.15
-    w_root: float = 0.1
-    k_pose: float = 2.0
-    k_velocity: float = 0.1
-    k_end_effector: float = 40.0
-    k_root: float = 10.0
-    pose_includes_base_orientation: bool = True  # DeepMimic's pose error includes the root joint's rotation
-    velocity_includes_base_angular: bool = True  # ... and its velocity error the root's angular velocity
-    # early termination (ET)
-    et_trunk_contact: bool = True  # DeepMimic: the torso/head touching the ground ends the episode
-    et_max_height_error: float | None = 0.25  # m, |z_base - z_ref|
-    et_max_orientation_error: float | None = 1.0  # rad, angle of R_ref^T R
-    et_max_position_error: float | None = None  # m, ||p_base - p_ref|| (off by default)
-    # reference state initialisation (RSI)
-    rsi_max_step_fraction: float = 0.9  # sample steps in [0, fraction * T): leave at least a few steps to act
-
-    def __post_init__(self) -> None:
-        for f in ("k_pose", "k_velocity", "k_end_effector", "k_root"):
-            if not getattr(self, f) > 0:
-                raise ValueError(f"imitation.{f} must be > 0, got {getattr(self, f)}")
-        if not 0.0 < self.rsi_max_step_fraction <= 1.0:
-            raise ValueError(
-                f"imitation.rsi_max_step_fraction must be in (0, 1], got {self.rsi_max_step_fraction}"
-            )
-
-    @classmethod
-    def from_any(cls, value: DeepMimicConfig | dict | None) -> DeepMimicConfig:
-        if value is None:
-            return cls()
-        if isinstance(value, cls):
-            return value
-        unknown = sorted(set(value) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"imitation.{unknown[0]}: unknown imitation setting")
-        return cls(**value)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 # ------------------------------------------------------------------------------------------------ kinematics
@@ -626,46 +580,39 @@ def record_reference(
 
 
 def policy_from_checkpoint(path: str | Path) -> Any:
-    """The deterministic actor of an SRB run's checkpoint (as `mhit eval` rebuilds it)."""
-    import contextlib
-    import io
+    """The deterministic actor of an SRB run's checkpoint, as `mhit eval` rebuilds it (`checkpoints.load_actor`);
+    an actor with the concurrent estimator runs on the SRB's true velocity and contacts."""
+    from mhit_core.training.checkpoints import PrivilegedPolicy, load_actor
 
-    from rsl_rl.models import MLPModel
-    from tensordict import TensorDict
-
-    from mhit_core.training.checkpoints import load_checkpoint
-    from mhit_core.training.config import TrainConfig
-
-    ckpt = load_checkpoint(str(path))
-    cfg = TrainConfig.from_dict(dict(ckpt["config"]))
-    dims = ckpt.get("obs_dims") or cfg.resolved.get("obs_dims")
-    obs = TensorDict({k: torch.zeros(1, d) for k, d in dims.items()}, batch_size=[1])
-    q = cfg.policy
-    dist = {"class_name": "GaussianDistribution", "init_std": q.init_std, "std_type": q.std_type}
-    with contextlib.redirect_stdout(io.StringIO()):
-        actor = MLPModel(obs, {"actor": ["policy"]}, "actor", int(ckpt.get("num_actions") or 12),
-                         hidden_dims=list(q.actor_hidden_dims), activation=q.activation,
-                         obs_normalization=q.obs_normalization, distribution_cfg=dist)  # fmt: skip
-    actor.load_state_dict(ckpt["actor_state_dict"])
-    actor.eval()
-    return actor
+    actor, _cfg, _ckpt = load_actor(str(path))
+    return PrivilegedPolicy(actor) if getattr(actor, "estimator_cfg", None) is not None else actor
 
 
 def record_from_checkpoint(
-    checkpoint: str | Path, out: str | Path, motion: str | None = None, episodes: int = 16, seed: int = 0
+    checkpoint: str | Path,
+    out: str | Path | None,
+    motion: str | None = None,
+    episodes: int = 16,
+    seed: int = 0,
 ) -> ImitationReference:
-    """Record the reference of an SRB checkpoint's policy and save it to `out` (npz)."""
+    """Record the reference of an SRB checkpoint's policy and save it to `out` (npz; None: not saved)."""
     from mhit_core.training.checkpoints import load_checkpoint
 
     ckpt = load_checkpoint(str(checkpoint))
     cfg = ckpt["config"]
+    if motion is not None and cfg.get("motion") not in (None, motion):
+        raise ValueError(f"the checkpoint is a {cfg.get('motion')!r} policy, not {motion!r}")
     motion = motion or cfg["motion"]
     actor = policy_from_checkpoint(checkpoint)
+    env_overrides = dict(cfg.get("env") or {})
+    if (cfg.get("method") or "srb") != "srb":  # a full-body run's settings need not exist on the SRB
+        env_overrides = {}
     ref = record_reference(
-        actor, motion, episodes=episodes, seed=seed, env_overrides=dict(cfg.get("env") or {}),
+        actor, motion, episodes=episodes, seed=seed, env_overrides=env_overrides,
         meta={"source": str(checkpoint), "source_iteration": int(ckpt.get("next_iteration", 0))},
     )  # fmt: skip
-    ref.save(out)
+    if out is not None:
+        ref.save(out)
     return ref
 
 

@@ -2,12 +2,16 @@
 
 Each method is a `MethodSpec`: the physics backend it trains on, whether it starts from an SRB checkpoint,
 how lambda evolves (none for the SRB, the Sec. IV-A schedule for MHIT, fixed at 1 for DT, IT and vanilla), and
-the rsl-rl-lib `class_name` hooks of its algorithm and models. The concurrent estimator of Sec. IV-C plugs in
-here as a PPO subclass (`algorithm_class`) plus an actor model subclass (`actor_class`); imitation (IT) as a
-different reward set selected by `env_overrides`. The runner never branches on a method's name.
+the rsl-rl-lib `class_name` hooks of its algorithm and models, and two capabilities:
 
-Status: `srb`, `mhit`, `dt` and `vanilla` train (the full-body ones with privileged velocity and contact
-inputs until the estimator lands); `it` waits for its imitation reward.
+- `estimator`: the concurrent estimator of Sec. IV-C (every full-body method). The runner then swaps in
+  `training.estimator`'s PPO subclass (`EstimatorPPO`, algorithm `class_name`) and actor model
+  (`EstimatorActor`, actor `class_name`) and adds the proprio-history observation group; `TrainConfig.estimator`
+  configures it (`enabled=false` keeps the plain MLP actor on the true values, `privileged=true` the ablation).
+- `imitation`: IT's DeepMimic training env (`training.imitation`): a reference recorded from the `--from` SRB
+  policy, DeepMimic's reward, RSI and ET; the policy itself starts random (`init_policy=False`).
+
+The runner never branches on a method's name. All five methods train.
 """
 
 from __future__ import annotations
@@ -34,7 +38,10 @@ class MethodSpec:
     actor_class: Any = "MLPModel"
     critic_class: Any = "MLPModel"
     env_overrides: dict[str, Any] = field(default_factory=dict)
+    init_policy: bool = True  # with --from: start from the checkpoint's actor (IT only records from it)
     load_critic: bool = True  # with --from: also load the critic (value function) of the checkpoint
+    estimator: bool = False  # the concurrent estimator (Sec. IV-C) feeds the policy's velocity and contacts
+    imitation: bool = False  # train on IT's DeepMimic env (reference from --from, RSI, ET)
 
 
 METHOD_SPECS: dict[str, MethodSpec] = {
@@ -45,15 +52,21 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         True,
         "schedule",
         "fine-tune the SRB policy along the lambda path, then at lambda = 1 (Sec. IV)",
+        estimator=True,
     ),
-    "dt": MethodSpec("dt", "fullbody", True, "one", "fine-tune the SRB policy directly at lambda = 1"),
+    "dt": MethodSpec(
+        "dt", "fullbody", True, "one", "fine-tune the SRB policy directly at lambda = 1", estimator=True
+    ),
     "it": MethodSpec(
         "it",
         "fullbody",
         True,
         "one",
         "DeepMimic imitation of a trajectory recorded from the SRB policy, from a random policy",
-        implemented=False,
+        init_policy=False,
+        load_critic=False,
+        estimator=True,
+        imitation=True,
     ),
     "vanilla": MethodSpec(
         "vanilla",
@@ -61,6 +74,7 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         False,
         "one",
         "motion rewards at lambda = 1 from a random policy",
+        estimator=True,
     ),
 }
 assert tuple(METHOD_SPECS) == METHODS
@@ -71,7 +85,5 @@ def get_method(name: str) -> MethodSpec:
         raise KeyError(f"unknown method {name!r} (choose from {', '.join(METHOD_SPECS)})")
     spec = METHOD_SPECS[name]
     if not spec.implemented:
-        raise MethodNotImplemented(
-            f"method {name!r} is not implemented yet (its imitation reward belongs to issue 4)"
-        )
+        raise MethodNotImplemented(f"method {name!r} is not implemented yet")
     return spec

@@ -11,7 +11,15 @@ followed by what a service needs between iterations:
 2. one `metrics.jsonl` line with exactly this iteration's statistics, and `status.json`;
 3. a checkpoint every `checkpoint_every` iterations, at the end, and on SIGTERM/SIGINT (then status
    `cancelled` and exit code 143/130);
-4. at the end, the evaluation of the deterministic policy into `eval.json`.
+4. at the end, the evaluation of the deterministic policy into `eval.json` (and, when enabled, the
+   disturbance grid of Sec. V-B).
+
+The environment of a run is built in one place (`Trainer._setup`), innermost first: the method's MotionEnv
+(`build_env`), IT's DeepMimic wrapper (`training.imitation`: RSI, ET, the imitation reward) for a method with
+`imitation`, then the concurrent estimator's history group (`training.estimator.wrap_env`, Sec. IV-C) for a
+method with `estimator`, whose actor (`EstimatorActor`) and PPO subclass (`EstimatorPPO`) enter through
+rsl-rl-lib's `class_name` hooks. Evaluation, export and the viewer rebuild the same observations from the
+checkpoint's recorded actor (`checkpoints.load_actor` + `checkpoints.bind_policy`).
 """
 
 from __future__ import annotations
@@ -58,17 +66,37 @@ def resolve_threads(threads: int | None) -> int:
     return max(1, int(threads))
 
 
+def sim2real_seeds(env_overrides: dict[str, Any], seed: int) -> dict[str, Any]:
+    """The full-body env overrides with the sim-to-real generators seeded from the run (or evaluation) seed.
+
+    Domain randomisation draws from `sim2real.randomize.seed` and sensor noise from `sim2real.noise.seed`; they
+    become `2 * seed` and `2 * seed + 1` (seed 0 keeps the backend's defaults 0 and 1), so runs with different
+    seeds see different draws. A seed the user set explicitly (`--set env.sim2real.noise.seed=7`) is kept.
+    """
+    out = dict(env_overrides)
+    s2r = dict(out.get("sim2real") or {})
+    for section, value in (("randomize", 2 * int(seed)), ("noise", 2 * int(seed) + 1)):
+        sec = dict(s2r.get(section) or {})
+        sec.setdefault("seed", value)
+        s2r[section] = sec
+    out["sim2real"] = s2r
+    return out
+
+
 def build_env(
     cfg: TrainConfig, spec: MethodSpec, num_envs: int | None = None, seed: int | None = None
 ) -> Any:
     """The MotionEnv of a run: its motion on its method's backend, with the run's env overrides."""
     from mhit_core.env import make_env
 
+    run_seed = cfg.seed if seed is None else seed
     kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
+    if spec.backend == "fullbody":
+        kwargs = sim2real_seeds(kwargs, run_seed)
     params = inspect.signature(make_env).parameters
     takes_kwargs = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     if "seed" in params and "seed" not in kwargs:
-        kwargs["seed"] = cfg.seed if seed is None else seed
+        kwargs["seed"] = run_seed
     if not takes_kwargs:
         unknown = [k for k in kwargs if k not in params]
         if unknown:
@@ -202,10 +230,26 @@ class Trainer:
         self.rollout_threads = min(self.update_threads, cfg.rollout_threads or self.update_threads)
         torch.set_num_threads(self.update_threads)
         seed_everything(cfg.seed)
+        self.use_estimator = self._uses_estimator()
         self.env = build_env(cfg, self.spec)
+        self.reference = None
+        if self.spec.imitation:  # IT: the DeepMimic env around the motion env (innermost wrapper)
+            from mhit_core.training.imitation import make_imitation_env
+
+            self.reference = self._imitation_reference()
+            self.env = make_imitation_env(self.env, self.reference, cfg.imitation)
+        if self.use_estimator:  # the proprio-history group the estimator reads (Sec. IV-C)
+            from mhit_core.training import estimator as est
+
+            self.env = est.wrap_env(self.env, cfg.estimator)
         self.venv = MotionVecEnv(self.env, cfg={"motion": cfg.motion, "method": cfg.method})
         self.num_steps = max(1, round(cfg.rollout_s / self.venv.control_dt))
         self.train_cfg = rsl_train_cfg(cfg, self.spec, self.num_steps)
+        if self.use_estimator:
+            self.train_cfg = est.estimator_train_cfg(self.train_cfg, cfg.estimator)
+        from mhit_core.training.vecenv import return_upper_bound
+
+        self.return_bound = return_upper_bound(self.env, self.venv.max_episode_length)
         from rsl_rl.runners import OnPolicyRunner
 
         # rsl-rl prints the models on construction; keep stdout for what the user asked for.
@@ -224,15 +268,58 @@ class Trainer:
             "threads": self.update_threads,
             "rollout_threads": self.rollout_threads,
             "backend": self.spec.backend,
+            "estimator": self.use_estimator,
+            "return_upper_bound": self.return_bound,
             "env": env_settings(self.env),
             "rsl_rl": _jsonable(self.train_cfg),
         }
+        if self.reference is not None:
+            cfg.resolved["imitation_reference"] = {"file": "reference.npz", **self.reference.summary()}
+
+    def _uses_estimator(self) -> bool:
+        """The method's estimator, unless `estimator.enabled` is off; a resumed run keeps the actor it was built
+        with (a full-body run recorded before the estimator existed continues with its plain MLP actor)."""
+        if not (self.spec.estimator and self.cfg.estimator.enabled):
+            return False
+        if self.resume:
+            recorded = ((self.cfg.resolved.get("rsl_rl") or {}).get("actor") or {}).get("class_name")
+            if recorded is not None:
+                return "EstimatorActor" in str(recorded)
+        return True
+
+    def _imitation_reference(self) -> Any:
+        """IT's reference: the run's own `reference.npz` (resume), else recorded from the --from SRB policy."""
+        from mhit_core.training import imitation as im
+
+        path = self.run_dir.root / "reference.npz"
+        if self.resume and path.is_file():
+            return im.ImitationReference.load(path, device=self.cfg.device)
+        src = self.cfg.init_checkpoint
+        if not src:
+            raise TrainingError("method it records its reference from an SRB checkpoint: --from CHECKPOINT")
+        saved = rng_state()  # the recording must not shift the run's random stream
+        try:
+            ref = im.record_from_checkpoint(
+                src, None, motion=self.cfg.motion, episodes=self.cfg.imitation.reference_episodes,
+                seed=self.cfg.seed,
+            )  # fmt: skip
+        except (ValueError, KeyError, FileNotFoundError) as exc:
+            raise TrainingError(f"--from {src}: cannot record the imitation reference ({exc})") from None
+        finally:
+            set_rng_state(saved)
+        return ref
 
     def _init_from(self, path: str) -> None:
-        """`--from`: start from another run's policy (weights and normalisers; fresh optimizer, iteration 0)."""
+        """`--from`: start from another run's policy (weights and normalisers; fresh optimizer, iteration 0).
+
+        An SRB actor loads into the estimator actor's policy network (its estimator starts fresh). IT only
+        records its reference from the checkpoint: its policy starts random (`MethodSpec.init_policy`)."""
+        if not (self.spec.init_policy or self.spec.load_critic):
+            return
         ckpt = load_checkpoint(path, map_location=self.cfg.device)
         try:
-            self.alg.get_policy().load_state_dict(ckpt["actor_state_dict"])
+            if self.spec.init_policy:
+                self.alg.get_policy().load_state_dict(ckpt["actor_state_dict"])
             if self.spec.load_critic and "critic_state_dict" in ckpt:
                 self.alg.critic.load_state_dict(ckpt["critic_state_dict"])
         except RuntimeError as exc:
@@ -290,6 +377,15 @@ class Trainer:
     def _save(self, next_iteration: int) -> Path:
         return self.run_dir.save_checkpoint(self.checkpoint_state(next_iteration), next_iteration - 1)
 
+    def set_privileged_for(self, iteration: int | None) -> None:
+        """The estimator actor's input for this iteration: the true values during `estimator.warmup_iterations`
+        (and always with `estimator.privileged`), else the estimate. None: the recorded setting (evaluation)."""
+        if not self.use_estimator:
+            return
+        c = self.cfg.estimator
+        warm = iteration is not None and iteration < c.warmup_iterations
+        self.alg.get_policy().estimator_cfg.privileged = bool(c.privileged or warm)
+
     # ------------------------------------------------------------------ signals
     def _on_signal(self, signum: int, _frame: Any) -> None:
         self._signal = signum
@@ -311,6 +407,15 @@ class Trainer:
             lam = self.schedule.lam(iteration)
         else:
             lam = self.cfg.schedule.lam_end
+        if lam is None:
+            if getattr(self, "dt", None) is None:  # the SRB: its fixed physics step
+                backend = getattr(self.env, "backend", None)
+                dt = getattr(backend, "dt", None)
+                sub = getattr(getattr(backend, "cfg", None), "substeps", None)
+                if dt is None and sub:
+                    dt = self.venv.control_dt / float(sub)
+                self.dt = float(dt) if dt is not None else None
+            return
         if lam != self.lam:
             apply_lambda(self.env, lam)
             self.lam = lam
@@ -320,6 +425,7 @@ class Trainer:
     def iteration(self, it: int) -> dict[str, float]:
         alg, venv = self.alg, self.venv
         self.set_lambda_for(it)
+        self.set_privileged_for(it)
         t0 = time.perf_counter()
         obs = venv.get_observations()
         torch.set_num_threads(self.rollout_threads)
@@ -341,6 +447,11 @@ class Trainer:
         if st.returns:
             m["return"] = sum(st.returns) / len(st.returns)
             m["episode_length"] = sum(st.lengths) / len(st.lengths)
+            if self.return_bound:
+                m["return_normalized"] = m["return"] / self.return_bound
+        if st.train_returns:  # IT: the return of the reward PPO optimises (the imitation reward)
+            m["train_return"] = sum(st.train_returns) / len(st.train_returns)
+        m["reward_mean"] = st.reward_sum / max(st.steps, 1)
         if st.successes:
             m["success_rate"] = sum(st.successes) / len(st.successes)
         m["episodes"] = float(len(st.returns))
@@ -356,6 +467,11 @@ class Trainer:
         for k, v in losses.items():
             if v is not None:
                 m[f"loss/{k}"] = float(v)
+        extra = getattr(self.alg, "extra_metrics", None)
+        if callable(extra):  # the concurrent estimator: estimator/loss, vel_rmse, contact_accuracy, ...
+            m.update({k: float(v) for k, v in extra().items()})
+        if self.use_estimator:
+            m["estimator/privileged"] = float(self.alg.get_policy().estimator_cfg.privileged)
         m["policy/learning_rate"] = float(self.alg.learning_rate)
         with contextlib.suppress(Exception):
             m["policy/action_std"] = float(self.alg.get_policy().output_std.detach().mean())
@@ -379,6 +495,9 @@ class Trainer:
                 )  # a source that does not fit fails before anything is written
             rd.create()
             try:
+                ref_path = rd.root / "reference.npz"
+                if self.reference is not None and not ref_path.is_file():
+                    self.reference.save(ref_path)
                 if self.resume:
                     self._restore()
                 it = self.start_iteration
@@ -391,13 +510,7 @@ class Trainer:
                 it = cfg.iterations
                 if self.evaluate_at_end:
                     rd.write_status("running", it, cfg.iterations, "evaluating")
-                    from mhit_core.evaluation.evaluate import evaluate_policy
-
-                    result = evaluate_policy(
-                        self.alg.get_policy(), cfg, episodes=cfg.eval_episodes, seed=cfg.seed + 1_000_003
-                    )
-                    result["iteration"] = it
-                    rd.write_eval(result)
+                    rd.write_eval(self.final_evaluation(it))
                 rd.write_status("succeeded", it, cfg.iterations, "done")
                 return 0
             except BaseException as exc:
@@ -410,6 +523,28 @@ class Trainer:
                 if not isinstance(exc, TrainingError | KeyboardInterrupt):
                     traceback.print_exc(file=sys.stderr)
                 raise
+
+    def final_evaluation(self, iteration: int) -> dict[str, Any]:
+        """eval.json: the deterministic policy on `eval_episodes` fresh episodes of the plain motion env (IT
+        too: no RSI), observations built as in training; plus the disturbance grid when enabled."""
+        from mhit_core.evaluation.evaluate import evaluate_policy
+
+        cfg = self.cfg
+        seed = cfg.seed + 1_000_003
+        self.set_privileged_for(None)
+        actor = self.alg.get_policy()
+        threads = torch.get_num_threads()
+        torch.set_num_threads(self.rollout_threads)
+        try:
+            result = evaluate_policy(actor, cfg, episodes=cfg.eval_episodes, seed=seed)
+            result["iteration"] = iteration
+            if cfg.disturbance.enabled:
+                from mhit_core.evaluation.disturbance import disturbance_grid_for
+
+                result["disturbances"] = disturbance_grid_for(actor, cfg, seed=seed)
+        finally:
+            torch.set_num_threads(threads)
+        return result
 
     def _loop(self) -> int:
         rd, cfg = self.run_dir, self.cfg

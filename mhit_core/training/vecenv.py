@@ -34,11 +34,13 @@ EPISODE_METRICS = (
 class IterationStats:
     """What the environment saw between two `pop_stats` calls."""
 
-    returns: list[float] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)  # the motion's return (Table II) of each ended episode
+    train_returns: list[float] = field(default_factory=list)  # ... of the trained reward, where it differs
     lengths: list[float] = field(default_factory=list)
     successes: list[float] = field(default_factory=list)
     term_sums: dict[str, Any] = field(default_factory=dict)  # name -> sum over steps of the mean over envs
     steps: int = 0
+    reward_sum: Any = 0.0  # sum over steps of the mean over envs of the reward PPO optimised
     nonfinite: Any = 0  # summed as tensors (no sync per step), ints after pop_stats
     timeouts: Any = 0
     episode_sums: dict[str, float] = field(default_factory=dict)  # motion metrics of the episodes that ended
@@ -85,6 +87,7 @@ class MotionVecEnv(VecEnv):
         if self._own_len:
             self._len_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
         self._ret = torch.zeros(self.num_envs, device=self.device)
+        self._train_ret = torch.zeros(self.num_envs, device=self.device)
         self._elen = torch.zeros(self.num_envs, device=self.device)
         self.stats = IterationStats()
         self.recent_returns: deque[float] = deque(maxlen=100)
@@ -124,6 +127,7 @@ class MotionVecEnv(VecEnv):
             obs = self._query_observations()
         self._obs = self._wrap(obs)
         self._ret.zero_()
+        self._train_ret.zero_()
         self._elen.zero_()
         if self._own_len:
             self._len_buf.zero_()
@@ -149,17 +153,25 @@ class MotionVecEnv(VecEnv):
     def pop_stats(self) -> IterationStats:
         out, self.stats = self.stats, IterationStats()
         out.term_sums = {k: float(v) for k, v in out.term_sums.items()}
+        out.reward_sum = float(out.reward_sum)
         out.nonfinite, out.timeouts = int(out.nonfinite), int(out.timeouts)
         return out
 
     def _count(self, reward: torch.Tensor, done: torch.Tensor, time_outs: torch.Tensor, info: dict) -> None:
         s = self.stats
-        self._ret += reward
+        motion_reward = info.get("motion_reward")  # IT: the motion's own reward beside the imitation reward
+        separate = isinstance(motion_reward, torch.Tensor)
+        if separate:
+            self._ret += motion_reward.to(self.device).float().reshape(self.num_envs)
+            self._train_ret += reward
+        else:
+            self._ret += reward
+        s.reward_sum += reward.mean()
         self._elen += 1
         if self._own_len:
             self._len_buf += 1
         s.steps += 1
-        for name, value in reward_terms_of(info).items():
+        for name, value in self._terms(info).items():
             s.term_sums[name] = s.term_sums.get(name, 0.0) + value.detach().float().mean()
         nonfinite = info.get("nonfinite")
         if isinstance(nonfinite, torch.Tensor):
@@ -169,6 +181,9 @@ class MotionVecEnv(VecEnv):
             ids = done.nonzero(as_tuple=False).flatten()
             rets = self._ret[ids].tolist()
             s.returns += rets
+            if separate:
+                s.train_returns += self._train_ret[ids].tolist()
+                self._train_ret[ids] = 0.0
             s.lengths += self._elen[ids].tolist()
             self.recent_returns.extend(rets)
             success = info.get("success")
@@ -195,6 +210,15 @@ class MotionVecEnv(VecEnv):
     def _step_log(self, info: dict) -> dict[str, torch.Tensor]:
         log = {f"reward/{k}": v.float().mean() for k, v in reward_terms_of(info).items()}
         return log
+
+    def _terms(self, info: dict) -> dict[str, torch.Tensor]:
+        """Every reward term of the step: the trained reward's and (IT) the motion's own Table II terms."""
+        terms = dict(reward_terms_of(info))
+        motion_terms = info.get("motion_reward_terms")
+        if isinstance(motion_terms, dict):
+            for k, v in motion_terms.items():
+                terms.setdefault(k, v)
+        return terms
 
     # ------------------------------------------------------------------ helpers
     def _defined_episode_metrics(self) -> tuple[str, ...]:
@@ -229,3 +253,45 @@ class MotionVecEnv(VecEnv):
             if callable(fn):
                 return self._wrap(fn())
         return self.reset()
+
+
+def return_upper_bound(env: Any, max_episode_length: int) -> float | None:
+    """The largest return the motion's reward allows in one episode: `max_episode_length` steps of
+    `(1 + sum max r_pos) * (sum max r_neg)` (Table II; an exponential term's maximum is its weight a, r_rot's is
+    a * u). The per-iteration `return_normalized` divides by it: a method-independent fraction for one motion.
+    None when the motion's terms cannot be matched to its reward parameters."""
+    import dataclasses
+
+    from mhit_core.rewards import ExpTerm, LinTerm, RewardInputs
+
+    motion = getattr(env, "motion", None)
+    params = getattr(motion, "rewards", None)
+    if motion is None or not dataclasses.is_dataclass(params):
+        return None
+    try:
+        z3 = torch.zeros(1, 3)
+        eye = torch.eye(3).unsqueeze(0)
+        inp = RewardInputs(
+            pos=z3, rot=eye, lin_vel=z3, ang_vel=z3, grf=torch.zeros(1, 4, 3), residual=torch.zeros(1, 4, 3),
+            command=z3, axis=torch.as_tensor(motion.axis, dtype=torch.float32), target_pos=z3, target_rot=eye,
+            target_mask=torch.ones(1, 3, dtype=torch.bool), air=torch.ones(1, dtype=torch.bool),
+            landing=torch.ones(1, dtype=torch.bool),
+        )  # fmt: skip
+        neg, pos = motion.reward_terms(inp)
+    except Exception:  # a motion whose terms need inputs this probe does not give: no bound
+        return None
+
+    def peak(name: str) -> float | None:
+        t = getattr(params, name.removeprefix("r_"), None)
+        if isinstance(t, ExpTerm):
+            return float(t.a)
+        if isinstance(t, LinTerm):
+            return float(t.a * t.u)
+        return None
+
+    neg_max = [peak(k) for k in neg]
+    pos_max = [peak(k) for k in pos]
+    if not neg_max or any(v is None for v in neg_max + pos_max):
+        return None
+    per_step = (1.0 + sum(pos_max)) * sum(neg_max)  # type: ignore[arg-type]
+    return per_step * int(max_episode_length) if per_step > 0 else None

@@ -96,11 +96,13 @@ class EnvLane:
         env_overrides: dict | None = None,
         seed: int = 0,
     ) -> None:
+        from mhit_core.training.checkpoints import bind_policy
         from mhit_core.training.vecenv import MotionVecEnv
 
         self.kind = "fullbody" if backend == "fullbody" else "srb"
         self.seed = seed
-        self.env = _make_env(motion, backend, 1, env_overrides)
+        # an actor with the concurrent estimator gets its history group (full body) or the true values (SRB)
+        self.env, policy = bind_policy(policy, _make_env(motion, backend, 1, env_overrides))
         self.venv = MotionVecEnv(self.env)
         self.backend = self.env.backend
         self.control_dt = float(self.venv.control_dt)
@@ -236,11 +238,12 @@ def make_sweep(motion: str, policy: Policy | None, num_envs: int = 8, env_overri
     """A λ sweep of `policy` on the full body: `num_envs` episodes per λ, mean return and success rate."""
 
     def sweep(lams: np.ndarray, progress: Callable[[float], None]) -> tuple[np.ndarray, np.ndarray]:
+        from mhit_core.training.checkpoints import bind_policy
         from mhit_core.training.vecenv import MotionVecEnv
 
-        env = _make_env(motion, "fullbody", num_envs, env_overrides)
+        env, pol = bind_policy(policy, _make_env(motion, "fullbody", num_envs, env_overrides))
         venv = MotionVecEnv(env)
-        pol = policy or ZeroPolicy(venv.num_actions)
+        pol = pol or ZeroPolicy(venv.num_actions)
         rets, succ = [], []
         for i, lam in enumerate(lams):
             _set_lambda(env, float(lam))
