@@ -2,6 +2,7 @@
 
 import contextlib
 import io
+import json
 
 import numpy as np
 import pytest
@@ -192,3 +193,82 @@ def test_needs_proprio_and_history_group():
         wrap_env(make_env("trot", backend="srb", num_envs=2))
     with pytest.raises(ValueError, match="history"):
         EstimatorConfig(history=0)
+
+
+# ------------------------------------------------------------------------------------- wired into the runner
+def _train(out, *args: str) -> list[dict]:
+    """A real `mhit train` (subprocess, one thread); the metrics lines."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "MHIT_TORCH_THREADS": "1", "GIT_PYTHON_REFRESH": "quiet"}
+    cmd = [
+        sys.executable,
+        "-m",
+        "jobs.cli",
+        "train",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--out",
+        str(out),
+        *args,
+    ]
+    res = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return [json.loads(line) for line in (Path(out) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_runner_trains_the_estimator_concurrently_and_logs_it(tmp_path):
+    """`mhit train --method vanilla` (full body): the estimator is the actor's, its held-out loss on each new
+    rollout falls >= 3x within 10 iterations, its velocity RMSE is in every metrics line and falls, the warm-up
+    hands the policy the estimate after `warmup_iterations`, and checkpoints carry it for --resume."""
+    run = tmp_path / "run"
+    lines = _train(run, "--motion", "trot", "--method", "vanilla", "--iterations", "10", "--envs", "16",
+                   "--set", "rollout_s=1.0", "--set", "eval_episodes=4", "--set", "estimator.warmup_iterations=2",
+                   "--set", "policy.actor_hidden_dims=[64,64]", "--set", "policy.critic_hidden_dims=[64,64]")  # fmt: skip
+    m = [x["metrics"] for x in lines]
+    keys = ("estimator/loss", "estimator/vel_rmse", "estimator/contact_accuracy", "loss/estimator")
+    assert all(k in x for x in m for k in keys)
+    first, best_last = m[0]["estimator/loss"], min(x["estimator/loss"] for x in m[-3:])
+    rmse = [x["estimator/vel_rmse"] for x in m]
+    print(f"runner: estimator loss {first:.3f} -> {best_last:.3f} ({first / best_last:.1f}x); vel RMSE "
+          f"{rmse[0]:.3f} -> {rmse[-1]:.3f} m/s; contact acc {m[-1]['estimator/contact_accuracy']:.3f}")  # fmt: skip
+    assert first / best_last >= 3.0, (first, best_last)
+    assert min(rmse[-3:]) < 0.5 * rmse[0]
+    assert [x["estimator/privileged"] for x in m] == [1.0, 1.0] + [0.0] * 8  # warm-up, then the estimate
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["resolved"]["rsl_rl"]["actor"]["class_name"].endswith(":EstimatorActor")
+    assert cfg["resolved"]["rsl_rl"]["obs_groups"]["actor"] == ["policy", "estimator"]
+    assert cfg["resolved"]["obs_dims"]["estimator"] == 36 * 5
+    ckpt = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
+    assert "estimator_optimizer_state_dict" in ckpt and any(
+        k.startswith("estimator.") for k in ckpt["actor_state_dict"]
+    )
+    # resume: the estimator and its optimizer come back (its loss continues from where it was, not from scratch)
+    more = _train(run, "--resume", str(run), "--iterations", "11")
+    assert [x["iteration"] for x in more] == list(range(11))
+    assert more[-1]["metrics"]["estimator/loss"] < 0.5 * first
+
+
+def test_privileged_ablation_switch_in_a_run(tmp_path):
+    """`--set estimator.privileged=true`: the policy reads the true values every iteration, the estimator still
+    trains and reports its error; a checkpoint's actor evaluates with the same setting."""
+    from mhit_core.training.checkpoints import bind_policy, load_actor
+    from mhit_core.training.methods import get_method
+    from mhit_core.training.runner import build_env
+
+    run = tmp_path / "run"
+    lines = _train(run, "--motion", "trot", "--method", "dt", "--from", "zoo/trot/policy.pt", "--iterations", "2",
+                   "--envs", "8", "--set", "rollout_s=0.5", "--no-eval", "--set", "estimator.privileged=true")  # fmt: skip
+    assert all(
+        x["metrics"]["estimator/privileged"] == 1.0 and "estimator/vel_rmse" in x["metrics"] for x in lines
+    )
+    actor, cfg, _ = load_actor(run)
+    assert isinstance(actor, EstimatorActor) and actor.estimator_cfg.privileged
+    env, policy = bind_policy(actor, build_env(cfg, get_method("dt"), num_envs=3))
+    obs = MotionVecEnv(env).get_observations()
+    assert torch.equal(actor.policy_input(obs), obs["policy"])

@@ -94,8 +94,8 @@ class EstimatorConfig:
     # ablation: the policy sees the true velocity/contacts (the estimator still trains and reports its error)
     privileged: bool = False
     # the policy sees the true values for this many iterations while the estimator trains on their rollouts,
-    # then the estimate (0 = the paper's plain concurrent training from the first iteration)
-    warmup_iterations: int = 0
+    # then the estimate (0: the estimate from the first iteration; docs/estimator.md gives the measurement)
+    warmup_iterations: int = 20
     contact_threshold: float = 0.5  # paper: discrete contact = p > 0.5
     contact_loss: str = "mse"  # "mse": the paper's ||c_hat - c||^2 on probabilities; "bce": cross-entropy
     contact_weight: float = 1.0
