@@ -173,3 +173,99 @@ def test_bad_input_exits_2_with_one_line(run_dir, tmp_path):
         code, _, err = _cli("export", *args)
         assert code == 2, args
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
+# --------------------------------------------------------------- a real full-body run with the concurrent estimator
+@pytest.fixture(scope="module")
+def estimator_run(tmp_path_factory) -> Path:
+    """`mhit train --method dt` from the zoo trot: the runner's EstimatorActor, a real checkpoint and eval.json
+    (with a tiny disturbance grid)."""
+    out = tmp_path_factory.mktemp("export_est") / "run"
+    env = {**os.environ, "MHIT_TORCH_THREADS": "1", "GIT_PYTHON_REFRESH": "quiet"}
+    cmd = [sys.executable, "-m", "jobs.cli", "train", "--motion", "trot", "--method", "dt", "--from",
+           str(ROOT / "zoo" / "trot" / "policy.pt"), "--iterations", "2", "--envs", "8", "--threads", "1",
+           "--no-progress", "--set", "rollout_s=0.5", "--set", "eval_episodes=6",
+           "--set", "estimator.warmup_iterations=0", "--set", "disturbance.enabled=true",
+           "--set", "disturbance.force_norms=[0,400]", "--set", "disturbance.torque_norms=[0]",
+           "--set", "disturbance.directions=4", "--out", str(out)]  # fmt: skip
+    res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return out
+
+
+def _real_observations(run: Path, steps: int = 20) -> torch.Tensor:
+    """Concatenated [policy, estimator] inputs the policy sees in its own (wrapped) full-body env."""
+    from mhit_core.training.checkpoints import bind_policy, load_actor
+    from mhit_core.training.methods import get_method
+    from mhit_core.training.runner import build_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    actor, cfg, _ = load_actor(run)
+    env, policy = bind_policy(actor, build_env(cfg, get_method(cfg.method), num_envs=4, seed=5))
+    venv = MotionVecEnv(env)
+    obs, rows = venv.get_observations(), []
+    with torch.no_grad():
+        for _ in range(steps):
+            rows.append(torch.cat([obs["policy"], obs["estimator"]], -1))
+            obs, *_ = venv.step(policy(obs))
+    return torch.cat(rows)
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_a_trained_estimator_checkpoint_exports_matching_pytorch(estimator_run, tmp_path, fmt):
+    from mhit_core.training.estimator import EstimatorActor
+
+    code, out, err = _cli("export", str(estimator_run), "--format", fmt, "--out", str(tmp_path), "--json")
+    assert code == 0, err
+    layout = json.loads(out)
+    inp = layout["policy"]["input"]
+    assert inp["groups"] == ["policy", "estimator"] and inp["dim"] == POLICY_DIM + 36 * 5
+    assert layout["estimator"]["exported"] and layout["estimator"]["config"]["history"] == 5
+    # the reference: the actor rebuilt from the recorded rsl-rl config by rsl-rl's own constructor path
+    ckpt = torch.load(estimator_run / "checkpoints" / "latest.pt", weights_only=False)
+    a = dict(ckpt["config"]["resolved"]["rsl_rl"]["actor"])
+    assert a.pop("class_name").endswith(":EstimatorActor")
+    obs = TensorDict({k: torch.zeros(1, d) for k, d in ckpt["obs_dims"].items()}, batch_size=[1])
+    groups = ckpt["config"]["resolved"]["rsl_rl"]["obs_groups"]
+    with contextlib.redirect_stdout(io.StringIO()):
+        actor = EstimatorActor(obs, groups, "actor", 12, **a)
+    actor.load_state_dict(ckpt["actor_state_dict"])
+    actor.eval()
+    assert actor.estimator_normalizer._mean.abs().max() > 1e-3  # trained normaliser statistics
+    x = torch.cat([_real_observations(estimator_run), torch.randn(100, inp["dim"]) * 2.0])
+    td = TensorDict({"policy": x[:, :POLICY_DIM], "estimator": x[:, POLICY_DIM:]}, batch_size=[len(x)])
+    with torch.no_grad():
+        want_a = actor(td).numpy()
+        want_e = torch.cat(actor.estimate(td), -1).numpy()
+    got = []
+    for name in ("policy", "estimator"):
+        f = tmp_path / f"{name}.{'onnx' if fmt == 'onnx' else 'pt'}"
+        if fmt == "onnx":
+            got.append(
+                ort.InferenceSession(str(f), providers=["CPUExecutionProvider"]).run(
+                    None, {"obs": x.numpy()}
+                )[0]
+            )
+        else:
+            with torch.no_grad():
+                got.append(torch.jit.load(str(f))(x).numpy())
+    assert np.abs(got[0] - want_a).max() <= 1e-5 and got[0].shape == (len(x), 12)
+    assert np.abs(got[1] - want_e).max() <= 1e-5 and got[1].shape == (len(x), 7)
+
+
+def test_a_trained_estimator_checkpoint_round_trips_through_eval(estimator_run):
+    """`mhit eval` rebuilds the estimator actor and its observations as training did: at the final evaluation's
+    seed it reproduces eval.json exactly; eval.json holds the disturbance grid that was enabled."""
+    ev = json.loads((estimator_run / "eval.json").read_text())
+    code, out, err = _cli("eval", str(estimator_run), "--episodes", str(ev["episodes"]), "--seed", str(ev["seed"]),
+                          "--json", "--threads", "1")  # fmt: skip
+    assert code == 0, err
+    again = json.loads(out)
+    for key in ("success_rate", "return", "episode_length", "velocity_error", "yaw_rate_error"):
+        assert again[key] == ev[key], key
+    grid = ev["disturbances"]
+    assert grid["force_norms"] == [0.0, 400.0] and grid["torque_norms"] == [0.0] and grid["directions"] == 4
+    assert len(grid["success"]) == 2 and len(grid["success"][0]) == 1
+    assert all(0.0 <= v <= 1.0 for row in grid["success"] for v in row)
+    # 400 N (over 3 body weights) shortens the episodes of the same initial states and directions
+    assert grid["episode_length_s"][1][0] < grid["episode_length_s"][0][0]
