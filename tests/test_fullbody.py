@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from mhit_core.control import ControlConfig
 from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
 from mhit_core.homotopy import nominal_composite
 from mhit_core.robot import go1
@@ -217,32 +218,146 @@ def test_wall_contact_uses_the_wall_normal():
     assert a[0] < 0 and abs(a[2]) <= sim.cfg.control.mu * (-a[0]) + 1e-4
 
 
+def _random_run(
+    conversion: str, steps: int = 30, n: int = 6, **cfg
+) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+    """`steps` control periods of seeded random stance/GRF/target commands from a spun start 0.3 m up; returns the
+    torque command of every period (N, 12 each), the final qpos and the final applied GRFs."""
+    cfg = {"num_envs": n, "lam": 0.3, "threads": 1, **cfg}
+    sim = FullBodySim(FullBodyConfig(conversion=conversion, **cfg))
+    assert sim.conversion == conversion
+    g = torch.Generator().manual_seed(5)
+    sim.reset(torch.arange(n), _init(n, 0.3, (torch.rand(n, 3, generator=g) - 0.5)))
+    taus = []
+    for _ in range(steps):
+        s = sim.state()
+        stance = torch.rand(n, 4, generator=g) < 0.6
+        grf = (torch.rand(n, 4, 3, generator=g) - 0.5) * torch.tensor([80.0, 80.0, 160.0]) + torch.tensor(
+            [0, 0, 40.0]
+        )
+        target = s.feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.2
+        sim.step(LegCommand(stance, grf, target))
+        taus.append(sim._tau.copy())
+    return np.array(taus), sim.batch.bind("qpos").copy(), sim.state().grf.clone()
+
+
 def test_kernel_equals_numpy_reference_path():
     """The fused numba substep (`fullbody.kernels`) and the numpy reference of `control` give the same run."""
     from mhit_core.fullbody import kernels
 
     if not kernels.HAVE_NUMBA:
         pytest.skip("numba not installed")
-    n = 6
-    runs = []
-    for use_kernel in (True, False):
-        sim = FullBodySim(FullBodyConfig(num_envs=n, lam=0.3, threads=1, use_kernel=use_kernel))
-        g = torch.Generator().manual_seed(5)
-        sim.reset(torch.arange(n), _init(n, 0.3, (torch.rand(n, 3, generator=g) - 0.5)))
-        taus = []
-        for _ in range(30):
-            s = sim.state()
-            stance = torch.rand(n, 4, generator=g) < 0.6
-            grf = (torch.rand(n, 4, 3, generator=g) - 0.5) * torch.tensor([80.0, 80.0, 160.0]) + torch.tensor(
-                [0, 0, 40.0]
-            )
-            target = s.feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.2
-            sim.step(LegCommand(stance, grf, target))
-            taus.append(sim._tau.copy())
-        runs.append((np.array(taus), sim.batch.bind("qpos").copy(), sim.state().grf.clone()))
-    np.testing.assert_allclose(runs[0][0], runs[1][0], atol=1e-9)
-    np.testing.assert_allclose(runs[0][1], runs[1][1], atol=1e-9)
-    torch.testing.assert_close(runs[0][2], runs[1][2])
+    a, b = _random_run("kernel"), _random_run("numpy")
+    np.testing.assert_allclose(a[0], b[0], atol=1e-9)
+    np.testing.assert_allclose(a[1], b[1], atol=1e-9)
+    torch.testing.assert_close(a[2], b[2])
+
+
+_S2R = {
+    "torque_speed": {"enabled": True},
+    "randomize": {"motor_strength": {"enabled": True, "low": 0.8, "high": 1.1}, "seed": 2},
+    "latency": {"command_steps": 1},
+}
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        {},
+        {"lam": 1.0, "control": {"stance_no_contact": "zero", "gravity_compensation": False, "kp": 300.0}},
+        {"lam": 0.01, "sim2real": _S2R},
+    ],
+    ids=["lam0.3", "zero_rule_no_gravcomp", "lam0.01_sim2real"],
+)
+def test_in_step_conversion_equals_the_kernel(cfg):
+    """The conversion inside MuJoCo's step (`fullbody.in_step`, one Batch.step(nstep) per period) and the
+    per-substep kernel give the same torques and trajectories: stated tolerance 1e-9 (N m, and m / rad on qpos)
+    over 30 periods (0.6 s) of random commands; in practice they are bit-identical (the same operations)."""
+    from mhit_core.fullbody import in_step
+
+    if not in_step.HAVE_IN_STEP:
+        pytest.skip("numba not installed")
+    cfg = {k: (ControlConfig(**v) if k == "control" else v) for k, v in cfg.items()}
+    a, b = _random_run("in_step", **cfg), _random_run("kernel", **cfg)
+    assert np.abs(a[0]).max() > 1.0  # the runs do drive the legs
+    np.testing.assert_allclose(a[0], b[0], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(a[1], b[1], atol=1e-9, rtol=0)
+    torch.testing.assert_close(a[2], b[2], atol=1e-9, rtol=0)
+
+
+def _walk_into_wall(conversion: str) -> tuple[FullBodySim, list[np.ndarray], list[np.ndarray]]:
+    """Zero gravity, the robot pitched so its feet point at a wall 5 mm ahead, drifting toward it at 0.4-0.5 m/s,
+    all feet in stance pushing on the wall: they start touching nothing (so their GRFs are projected onto the
+    floor's cone) and meet the wall halfway through the first period."""
+    from mhit_core.fullbody import in_step
+
+    scene = SceneConfig(kind="wall", wall_distance=0.5)
+    sim = FullBodySim(FullBodyConfig(num_envs=2, threads=1, conversion=conversion, scene=scene))
+    sim.batch.expand("opt.gravity")[:] = 0.0
+    x = 0.5 - go1.HOME_FOOT_DEPTH - go1.FOOT_RADIUS - 0.005
+    rot = torch.tensor([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]]).repeat(
+        2, 1, 1
+    )  # pitched -90 deg: base -z = world +x
+    vel = torch.tensor([[0.5, 0.0, 0.0], [0.4, 0.05, 0.0]])
+    sim.reset(torch.arange(2), BodyInit(torch.tensor([[x, 0.0, 0.6]] * 2), rot, vel, torch.zeros(2, 3)))
+    assert not sim.state().contact.any()
+    grf = torch.tensor([-30.0, 0.0, 20.0]).repeat(2, 4, 1)  # into the wall and up: outside the wall's cone
+    taus, normals = [], []
+    for _ in range(4):
+        sim.step(LegCommand(torch.ones(2, 4, dtype=torch.bool), grf, sim.state().feet))
+        taus.append(sim._tau.copy())
+        if conversion == "in_step":
+            normals.append(in_step.view(sim._user, "used_normal").reshape(2, 4, 3).copy())
+    return sim, taus, normals
+
+
+def test_in_step_reprojects_a_grf_when_the_foot_meets_another_surface():
+    """A stance foot that touches the wall mid-period gets its GRF projected onto the wall's cone at that substep,
+    inside MuJoCo's step as in the kernel (there: a second kernel pass after a torch projection); same run."""
+    from mhit_core.fullbody import in_step
+
+    if not in_step.HAVE_IN_STEP:
+        pytest.skip("numba not installed")
+    a, ta, normals = _walk_into_wall("in_step")
+    b, tb, _ = _walk_into_wall("kernel")
+    # first period: projected on the floor cone at its start, on the wall's (normal -x) once the feet touched
+    np.testing.assert_allclose(normals[0], np.broadcast_to([-1.0, 0.0, 0.0], (2, 4, 3)), atol=1e-9)
+    s = a.state()
+    assert s.contact.all()
+    g = s.grf
+    assert (g[..., 0] < -1.0).all() and (
+        g[..., 1:].norm(dim=-1) <= a.cfg.control.mu * (-g[..., 0]) + 1e-4
+    ).all()
+    np.testing.assert_allclose(np.array(ta), np.array(tb), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(a._qpos, b._qpos, atol=1e-9, rtol=0)
+    torch.testing.assert_close(s.grf, b.state().grf, atol=1e-9, rtol=0)
+
+
+def test_in_step_callback_acts_only_inside_step():
+    """The callback is process-wide (MuJoCo has one mjcb_control): outside `FullBodySim.step` a bare Batch.step, a
+    `step_torque` and any other model's mj_step keep their controls."""
+    import mujoco
+
+    sim = FullBodySim(FullBodyConfig(num_envs=2, threads=1))
+    assert sim.conversion == "in_step"
+    mg = nominal_composite().mass * 9.81
+    s = sim.state()
+    sim.step(
+        LegCommand(
+            torch.ones(2, 4, dtype=torch.bool), torch.tensor([0.0, 0.0, mg / 4]).repeat(2, 4, 1), s.feet
+        )
+    )
+    assert np.abs(sim._ctrl).max() > 0.5
+    sim._ctrl[:] = 1.5
+    sim.batch.step(nstep=3)
+    np.testing.assert_array_equal(sim._ctrl, 1.5)
+    sim.step_torque(np.full(12, -2.0))
+    np.testing.assert_array_equal(sim._ctrl, -2.0)
+    m = sim.batch.get_model(0)
+    d = mujoco.MjData(m)
+    d.ctrl[:] = 0.25
+    mujoco.mj_step(m, d, 5)
+    np.testing.assert_array_equal(d.ctrl, 0.25)
 
 
 def test_backend_under_motion_env():

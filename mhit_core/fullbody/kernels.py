@@ -159,6 +159,159 @@ def _substep_torques(
 _kernel = numba.njit(cache=True, nogil=True)(_substep_torques) if HAVE_NUMBA else None
 
 
+def _cone(f0: float, f1: float, f2: float, n0: float, n1: float, n2: float, mu: float, f_max: float):
+    """`control.project_friction_cone` for one force (the same operations, scalar)."""
+    fn = f0 * n0 + f1 * n1 + f2 * n2
+    t0, t1, t2 = f0 - fn * n0, f1 - fn * n1, f2 - fn * n2
+    ft = np.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    if ft <= mu * fn:
+        o0, o1, o2 = f0, f1, f2
+    elif mu * ft <= -fn:
+        o0, o1, o2 = 0.0, 0.0, 0.0
+    else:
+        a = (mu * ft + fn) / (1.0 + mu * mu)
+        inv = 1.0 / max(ft, 1e-12)
+        o0 = a * n0 + mu * a * (t0 * inv)
+        o1 = a * n1 + mu * a * (t1 * inv)
+        o2 = a * n2 + mu * a * (t2 * inv)
+    norm = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
+    if norm > f_max:
+        s = f_max / max(norm, 1e-12)
+        o0, o1, o2 = o0 * s, o1 * s, o2 * s
+    return o0, o1, o2
+
+
+_cone_jit = numba.njit(cache=True, nogil=True, inline="always")(_cone) if HAVE_NUMBA else _cone
+
+
+def _in_step_torques(
+    qpos: np.ndarray,  # (19,) this copy's MjData arrays
+    qvel: np.ndarray,  # (18,)
+    bias: np.ndarray,  # (18,)
+    sens: np.ndarray,  # (>= 16,)
+    ud: np.ndarray,  # (in_step.NUSERDATA,) the copy's command block (layout: in_step.SLOT)
+    ctrl: np.ndarray,  # (12,) out
+    hip: np.ndarray,
+    side_y: np.ndarray,
+    limits: np.ndarray,
+    l1: float,
+    l2: float,
+) -> None:
+    """One copy, one substep, called by MuJoCo (`fullbody.in_step`): the arithmetic of `_substep_torques`, plus the
+    re-projection of a GRF whose foot met another surface and the drive model of `FullBodySim._drive`."""
+    kp, kd, mu, f_max = ud[1], ud[2], ud[3], ud[4]
+    zero_rule, gravity_comp = ud[5] > 0.5, ud[6] > 0.5
+    ts_on, strength_on = ud[7] > 0.5, ud[8] > 0.5
+    for leg in range(4):
+        touch = ud[10 + leg] > 0.5 and sens[4 * leg] > 0.5
+        ud[102 + leg] = 1.0 if touch else 0.0
+        if touch:
+            dn = 0.0
+            for k in range(3):  # the sensor's normal points from the foot into the surface
+                dn += abs(-sens[4 * leg + 1 + k] - ud[42 + 3 * leg + k])
+            if dn > 1e-6:  # a stance foot met another surface (floor -> wall): its cone changes
+                n0, n1, n2 = -sens[4 * leg + 1], -sens[4 * leg + 2], -sens[4 * leg + 3]
+                c = 18 + 3 * leg
+                g0, g1, g2 = _cone_jit(ud[c], ud[c + 1], ud[c + 2], n0, n1, n2, mu, f_max)
+                ud[30 + 3 * leg], ud[31 + 3 * leg], ud[32 + 3 * leg] = g0, g1, g2
+                ud[42 + 3 * leg], ud[43 + 3 * leg], ud[44 + 3 * leg] = n0, n1, n2
+    w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
+    r00 = 1 - 2 * (y * y + z * z)
+    r01 = 2 * (x * y - w * z)
+    r02 = 2 * (x * z + w * y)
+    r10 = 2 * (x * y + w * z)
+    r11 = 1 - 2 * (x * x + z * z)
+    r12 = 2 * (y * z - w * x)
+    r20 = 2 * (x * z - w * y)
+    r21 = 2 * (y * z + w * x)
+    r22 = 1 - 2 * (x * x + y * y)
+    vb0 = r00 * qvel[0] + r10 * qvel[1] + r20 * qvel[2]
+    vb1 = r01 * qvel[0] + r11 * qvel[1] + r21 * qvel[2]
+    vb2 = r02 * qvel[0] + r12 * qvel[1] + r22 * qvel[2]
+    w0, w1, w2 = qvel[3], qvel[4], qvel[5]
+    for leg in range(4):
+        j0 = 7 + 3 * leg
+        a, t, c = qpos[j0], qpos[j0 + 1], qpos[j0 + 2]
+        sa, ca = np.sin(a), np.cos(a)
+        st, ct = np.sin(t), np.cos(t)
+        stc, ctc = np.sin(t + c), np.cos(t + c)
+        px = -l1 * st - l2 * stc
+        pz = -l1 * ct - l2 * ctc
+        py = side_y[leg]
+        p0 = px + hip[leg, 0]
+        p1 = ca * py - sa * pz + hip[leg, 1]
+        p2 = sa * py + ca * pz + hip[leg, 2]
+        j10 = -sa * py - ca * pz
+        j20 = ca * py - sa * pz
+        j01 = pz
+        j11 = sa * px
+        j21 = -ca * px
+        j02 = -l2 * ctc
+        j12 = -sa * l2 * stc
+        j22 = ca * l2 * stc
+        in_contact = ud[102 + leg] > 0.5
+        zero_leg = zero_rule and ud[10 + leg] > 0.5 and not in_contact
+        if zero_leg:
+            f0 = 0.0
+            f1 = 0.0
+            f2 = 0.0
+        elif in_contact:
+            g0, g1, g2 = ud[30 + 3 * leg], ud[31 + 3 * leg], ud[32 + 3 * leg]
+            f0 = -(r00 * g0 + r10 * g1 + r20 * g2)
+            f1 = -(r01 * g0 + r11 * g1 + r21 * g2)
+            f2 = -(r02 * g0 + r12 * g1 + r22 * g2)
+        else:
+            if ud[14 + leg] > 0.5:
+                h = 66 + 3 * leg
+                q0, q1, q2 = ud[h], ud[h + 1], ud[h + 2]
+            else:
+                h = 54 + 3 * leg
+                d0 = ud[h] - qpos[0]
+                d1 = ud[h + 1] - qpos[1]
+                d2 = ud[h + 2] - qpos[2]
+                q0 = r00 * d0 + r10 * d1 + r20 * d2
+                q1 = r01 * d0 + r11 * d1 + r21 * d2
+                q2 = r02 * d0 + r12 * d1 + r22 * d2
+            qd0, qd1, qd2 = qvel[j0 - 1], qvel[j0], qvel[j0 + 1]
+            s0 = vb0 + (w1 * p2 - w2 * p1) + 0.0 * qd0 + j01 * qd1 + j02 * qd2
+            s1 = vb1 + (w2 * p0 - w0 * p2) + j10 * qd0 + j11 * qd1 + j12 * qd2
+            s2 = vb2 + (w0 * p1 - w1 * p0) + j20 * qd0 + j21 * qd1 + j22 * qd2
+            f0 = kp * (q0 - p0) - kd * s0
+            f1 = kp * (q1 - p1) - kd * s1
+            f2 = kp * (q2 - p2) - kd * s2
+        for j in range(3):
+            if j == 0:
+                tau = 0.0 * f0 + j10 * f1 + j20 * f2
+            elif j == 1:
+                tau = j01 * f0 + j11 * f1 + j21 * f2
+            else:
+                tau = j02 * f0 + j12 * f1 + j22 * f2
+            dof = j0 - 1 + j
+            if gravity_comp and not zero_leg:
+                tau += bias[dof]
+            lim = limits[j]
+            if tau > lim:
+                tau = lim
+            elif tau < -lim:
+                tau = -lim
+            elif tau != tau:  # NaN from a corrupted copy: the guard resets it after the period
+                tau = 0.0
+            k = 3 * leg + j
+            ud[106 + k] = tau
+            out = tau
+            if ts_on:  # the DC-motor envelope at this substep's joint speed (sim2real.torque_speed_bounds)
+                ratio = qvel[dof] / ud[78 + k]
+                hi = min(lim, lim * (1.0 - ratio))
+                lo = max(-lim, -lim * (1.0 + ratio))
+                out = min(max(out, lo), hi)
+            if strength_on:
+                out = out * ud[90 + k]
+            ctrl[k] = out
+
+
+in_step_torques = numba.njit(cache=True, nogil=True)(_in_step_torques) if HAVE_NUMBA else None
+
+
 def substep_torques(
     qpos: np.ndarray,
     qvel: np.ndarray,

@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
@@ -37,7 +37,7 @@ from mhit_core.control import (
     project_friction_cone,
     quat_to_rot,
 )
-from mhit_core.fullbody import kernels
+from mhit_core.fullbody import in_step, kernels
 from mhit_core.fullbody import sim2real as s2r
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig, build_model, environment_geom_names
@@ -45,6 +45,7 @@ from mhit_core.state import BodyInit, BodyState, LegCommand
 from mhit_core.timestep import TimestepConfig, substeps
 
 _FLOOR_NORMAL = np.array([0.0, 0.0, 1.0])
+CONVERSIONS: tuple[str, ...] = ("in_step", "kernel", "numpy")
 log = logging.getLogger("mhit.fullbody")
 
 
@@ -67,8 +68,15 @@ class FullBodyConfig:
       (architecture.md), else all cores of this machine.
     adaptive_dt: use the dt(lambda) rule of `timestep`; False keeps the nominal step at every lambda.
     max_qvel: a copy whose joint or base speed exceeds this (rad/s or m/s) counts as blown up.
-    use_kernel: run the substep conversion as one compiled loop (`fullbody.kernels`, numba) instead of the numpy
-      reference of `control`; identical results, about 10x less time per substep at N = 256.
+    conversion: where the Sec. IV-B conversion runs at every physics substep.
+      "in_step" (default): inside MuJoCo's step, as its control callback (`fullbody.in_step`), so one control
+      period is one `Batch.step(nstep=substeps)` call on the batch's threads;
+      "kernel": the same arithmetic as one numba pass per substep from Python (`fullbody.kernels`), one
+      `Batch.step()` call per substep; "numpy": the numpy reference of `control`, per substep. All three give the
+      same torques (tests/test_fullbody.py); they differ in speed only (docs/benchmarks.md, fullbody).
+      "in_step" falls back to "kernel" (logged) if numba is missing or another `mjcb_control` is installed.
+    use_kernel: the older switch; False selects conversion "numpy" (kept so configs written before `conversion`
+      load unchanged).
     sim2real: the Sec. V-C options (rotor inertia, latency, torque-speed limits, domain randomisation, sensor noise),
       all off by default (`fullbody.sim2real`, docs/sim2real.md).
     """
@@ -82,6 +90,7 @@ class FullBodyConfig:
     adaptive_dt: bool = True
     threads: int = 0
     max_qvel: float = 1.0e3
+    conversion: Literal["in_step", "kernel", "numpy"] = "in_step"
     use_kernel: bool = True
     device: str = "cpu"
     sim2real: s2r.Sim2RealConfig = field(default_factory=s2r.Sim2RealConfig)
@@ -94,6 +103,10 @@ class FullBodyConfig:
         homotopy.check_lam(self.lam)
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
+        if self.conversion not in CONVERSIONS:
+            raise ValueError(f"conversion must be one of {CONVERSIONS}, got {self.conversion!r}")
+        if not self.use_kernel:
+            self.conversion = "numpy"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -175,7 +188,16 @@ class FullBodySim:
         self._nonfinite = np.zeros(n, dtype=bool)
         self._in_contact = np.zeros((n, 4), dtype=bool)
         self._moved = np.zeros((n, 4), dtype=bool)
-        self._use_kernel = cfg.use_kernel and kernels.HAVE_NUMBA
+        self.conversion = cfg.conversion
+        if self.conversion == "in_step" and not in_step.install():
+            log.warning(
+                "in-step conversion unavailable (numba missing or another mjcb_control): using the kernel"
+            )
+            self.conversion = "kernel"
+        if self.conversion == "kernel" and not kernels.HAVE_NUMBA:
+            self.conversion = "numpy"
+        self._use_kernel = self.conversion == "kernel"
+        self._user = self.batch.bind("userdata")
         self.nonfinite_total = 0
         self.lam = cfg.lam
         self.substeps = cfg.timestep.nominal_substeps
@@ -399,6 +421,52 @@ class FullBodySim:
             out = out * self._rand.motor_strength
         return out
 
+    def _substeps_in_step(
+        self,
+        stance: np.ndarray,
+        grf_cmd: np.ndarray,
+        grf: np.ndarray,
+        used_normal: np.ndarray,
+        target: np.ndarray,
+        use_hold: np.ndarray,
+        hold_b: np.ndarray,
+    ) -> None:
+        """The period's command into every copy's userdata block, then one `Batch.step(nstep=substeps)`: MuJoCo
+        calls `fullbody.in_step`'s conversion at each substep; the outputs come back through the same block."""
+        c, n = self.cfg.control, self.num_envs
+        u, v = self._user, in_step.view
+        u[:, 0] = in_step.MAGIC
+        v(u, "params")[:] = (
+            c.kp,
+            c.kd,
+            c.mu,
+            c.grf_max,
+            float(c.stance_no_contact == "zero"),
+            float(c.gravity_compensation),
+            float(self._ts_on),
+            float(self._strength_on),
+            0.0,
+        )
+        v(u, "stance")[:] = stance
+        v(u, "use_hold")[:] = use_hold
+        v(u, "grf_cmd")[:] = grf_cmd.reshape(n, 12)
+        v(u, "grf")[:] = grf.reshape(n, 12)
+        v(u, "used_normal")[:] = used_normal.reshape(n, 12)
+        v(u, "target")[:] = target.reshape(n, 12)
+        v(u, "hold_b")[:] = hold_b.reshape(n, 12)
+        if self._ts_on:
+            v(u, "qd_max")[:] = self._qd_max
+        if self._strength_on:
+            v(u, "strength")[:] = self._rand.motor_strength
+        try:
+            self.batch.step(nstep=self.substeps, stage=self._stage_vel)
+        finally:
+            u[:, 0] = 0.0  # the callback acts only inside this call (a bare Batch.step stays a bare step)
+        self._tau[:] = v(u, "tau")
+        self._in_contact[:] = v(u, "in_contact") > 0.5
+        grf = v(u, "grf").reshape(n, 4, 3)
+        self._grf_applied[:] = np.where(self._in_contact[..., None], grf, 0.0)
+
     def _substeps(
         self,
         stance: np.ndarray,
@@ -412,6 +480,9 @@ class FullBodySim:
         c = self.cfg.control
         n = self.num_envs
         qpos, qvel = self._qpos, self._qvel
+        if self.conversion == "in_step":
+            self._substeps_in_step(stance, grf_cmd, grf, used_normal, target, use_hold, hold_b)
+            return
         if self._use_kernel:
             self._substeps_kernel(stance, grf_cmd, grf, used_normal, target, use_hold, hold_b)
             return

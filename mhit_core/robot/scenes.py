@@ -23,6 +23,7 @@ SCENE_KINDS: tuple[str, ...] = ("flat", "wall", "wall_platform")
 FLOOR_GEOM = "floor"
 WALL_GEOM = "wall"
 PLATFORM_GEOM = "platform"
+USERDATA_SIZE = 120  # mjData.userdata numbers per copy: the in-step conversion's block (fullbody/in_step.py)
 
 
 @dataclass
@@ -123,6 +124,8 @@ def scene_xml(cfg: SceneConfig | None = None, sensors: bool = True) -> str:
     cfg = cfg or SceneConfig()
     xml = go1.MJCF_PATH.read_text()
     xml = xml.replace('<option timestep="0.002"', f'<option timestep="{cfg.timestep:.12g}"', 1)
+    if sensors:  # the per-copy block of the in-step conversion (fullbody.in_step)
+        xml = xml.replace("  <option", f'  <size nuserdata="{USERDATA_SIZE}"/>\n  <option', 1)
     if cfg.self_collision:
         xml = xml.replace('contype="1" conaffinity="0"', 'contype="1" conaffinity="1"', 1)
     light = '    <light name="sun" pos="0 0 3" dir="0 0 -1" directional="true"/>'

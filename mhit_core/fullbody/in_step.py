@@ -1,0 +1,183 @@
+"""The Sec. IV-B conversion run inside MuJoCo's own step (paper Sec. IV-B; docs/physics.md "In-step conversion").
+
+Why: the torques must be recomputed at every physics substep from the state of that substep (stance -J^T f with
+the current Jacobian, the swing PD on the current foot position and velocity, the contact of that substep), and
+doing it in Python means one `Batch.step()` call per substep, each a round trip through the batch's thread pool.
+Here the same arithmetic as `fullbody.kernels` runs as a C function that MuJoCo calls in every `mj_step`
+(`mjcb_control`: after the position and velocity stages, so the contact sensors and `qfrc_bias` of this substep are
+current, before the actuation stage reads `ctrl`). One control period is then one `Batch.step(nstep=substeps)` call,
+executed on the batch's worker threads with no Python in between.
+
+How the C function finds its inputs: MuJoCo passes only (mjModel*, mjData*). Everything the conversion needs per
+copy -- the period's command (stance, projected GRF, swing targets, hold points), the gains and switches, the
+sim-to-real drive parameters -- lives in that copy's `mjData.userdata` (a state field of the batch, written once per
+control period through `Batch.bind("userdata")`); outputs (the torque command before the drive model, the feet in
+stance contact, re-projected GRFs) are written back there. The field offsets of `qpos`, `qvel`, `qfrc_bias`,
+`sensordata`, `userdata`, `ctrl` in the `mjData` struct and of `nuserdata` in `mjModel` are found once per process by
+locating those arrays' addresses in the structs' memory (checked against two models, so a MuJoCo build with another
+layout fails loudly at import instead of computing garbage).
+
+The callback is process-global (MuJoCo has one `mjcb_control`). It acts only on models with exactly `NUSERDATA`
+user numbers whose copy carries `MAGIC` in `userdata[0]`; every other model and every copy whose block is cleared (a
+reset zeroes userdata; `step_torque` clears the flag) is left untouched, at the cost of two loads.
+
+Userdata layout per copy (float64), `SLOT` names each block.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+
+import mujoco
+import numpy as np
+
+from mhit_core.fullbody import kernels
+from mhit_core.robot.scenes import USERDATA_SIZE
+
+MAGIC = 7.130151e22  # userdata[0] of a copy whose conversion runs in the step
+SLOT = {
+    "magic": (0, 1),
+    "params": (1, 9),  # kp, kd, mu, grf_max, zero_rule, gravity_comp, torque_speed_on, strength_on
+    "stance": (10, 4),
+    "use_hold": (14, 4),
+    "grf_cmd": (18, 12),  # the commanded world GRF before the cone (re-projected if the surface changes)
+    "grf": (30, 12),  # projected world GRF (in/out)
+    "used_normal": (42, 12),  # surface normal each GRF was projected with (in/out)
+    "target": (54, 12),  # world swing targets
+    "hold_b": (66, 12),  # base-frame hold points
+    "qd_max": (78, 12),  # no-load speeds of the torque-speed envelope
+    "strength": (90, 12),  # motor strength factors
+    "in_contact": (102, 4),  # out: stance and touching, last substep
+    "tau": (106, 12),  # out: torque command before the drive model, last substep
+}
+NUSERDATA = USERDATA_SIZE  # scenes.scene_xml gives every scene this many user numbers
+HAVE_IN_STEP = kernels.HAVE_NUMBA
+
+
+def _scan(addr: int, targets: dict[str, int], limit: int = 1 << 21) -> dict[str, int]:
+    """Byte offsets inside the struct at `addr` holding each target pointer value (8-byte aligned)."""
+    found: dict[str, int] = {}
+    off, chunk = 0, 4096
+    while len(found) < len(targets) and off < limit:
+        words = np.frombuffer(ctypes.string_at(addr + off, chunk), dtype=np.uint64)
+        for name, value in targets.items():
+            if name not in found:
+                hit = np.flatnonzero(words == np.uint64(value))
+                if hit.size:
+                    found[name] = off + int(hit[0]) * 8
+        off += chunk
+    return found
+
+
+_DATA_FIELDS = ("qpos", "qvel", "qfrc_bias", "sensordata", "userdata", "ctrl")
+
+
+def _probe_model(nuser: int) -> mujoco.MjModel:
+    xml = (
+        f'<mujoco><size nuserdata="{nuser}"/><worldbody><body><freejoint/><geom size=".1"/>'
+        '<site name="s"/></body></worldbody><actuator><motor site="s" gear="1 0 0 0 0 0"/></actuator>'
+        '<sensor><framepos objtype="site" objname="s"/></sensor></mujoco>'
+    )
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def _offsets() -> tuple[dict[str, int], int]:
+    """Offsets of the mjData pointers and of mjModel.nuserdata, each confirmed on two different models."""
+    data_offs, nuser_offs = [], []
+    for nuser in (987_653, 31_337):
+        m = _probe_model(nuser)
+        d = mujoco.MjData(m)
+        ptrs = {k: getattr(d, k).ctypes.data for k in _DATA_FIELDS}
+        if len(set(ptrs.values())) != len(ptrs):
+            raise RuntimeError("in-step conversion: mjData arrays share addresses; cannot locate them")
+        data_offs.append(_scan(d._address, ptrs))
+        ints = np.frombuffer(ctypes.string_at(m._address, 8192), dtype=np.int32)
+        nuser_offs.append({int(i) * 4 for i in np.flatnonzero(ints == nuser)})
+    common = nuser_offs[0] & nuser_offs[1]
+    if data_offs[0] != data_offs[1] or len(data_offs[0]) != len(_DATA_FIELDS) or len(common) != 1:
+        raise RuntimeError(
+            "in-step conversion: could not locate the mjData / mjModel fields of this MuJoCo build"
+        )
+    return data_offs[0], common.pop()
+
+
+_lock = threading.Lock()
+_callback = None  # the compiled numba cfunc (kept alive while installed)
+
+
+def _build() -> object:
+    import numba
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
+
+    offs, off_nuser = _offsets()
+    o_qpos, o_qvel, o_bias = offs["qpos"], offs["qvel"], offs["qfrc_bias"]
+    o_sens, o_user, o_ctrl = offs["sensordata"], offs["userdata"], offs["ctrl"]
+    hip, side_y, limits = kernels._HIP, kernels._SIDE_Y, kernels._LIMITS
+    l1, l2 = kernels._L1, kernels._L2
+    i64 = ir.IntType(64)
+
+    @intrinsic
+    def _f64_at(typingctx, base, offset):  # the double* stored at (char*)base + offset
+        sig = types.CPointer(types.float64)(types.voidptr, types.intp)
+
+        def codegen(context, builder, sig, args):
+            addr = builder.add(builder.ptrtoint(args[0], i64), args[1])
+            slot = builder.inttoptr(addr, ir.PointerType(context.get_value_type(sig.return_type)))
+            return builder.load(slot)
+
+        return sig, codegen
+
+    @intrinsic
+    def _i32_at(typingctx, base, offset):  # the int stored at (char*)base + offset
+        sig = types.int32(types.voidptr, types.intp)
+
+        def codegen(context, builder, sig, args):
+            addr = builder.add(builder.ptrtoint(args[0], i64), args[1])
+            return builder.load(builder.inttoptr(addr, ir.PointerType(ir.IntType(32))))
+
+        return sig, codegen
+
+    carray = numba.carray
+
+    @numba.cfunc(types.void(types.voidptr, types.voidptr), nogil=True, error_model="numpy")
+    def control(m, d):  # pragma: no cover - runs inside MuJoCo
+        if _i32_at(m, off_nuser) != NUSERDATA:
+            return
+        ud = carray(_f64_at(d, o_user), (NUSERDATA,))
+        if ud[0] != MAGIC:
+            return
+        qpos = carray(_f64_at(d, o_qpos), (19,))
+        qvel = carray(_f64_at(d, o_qvel), (18,))
+        bias = carray(_f64_at(d, o_bias), (18,))
+        sens = carray(_f64_at(d, o_sens), (16,))
+        ctrl = carray(_f64_at(d, o_ctrl), (12,))
+        kernels.in_step_torques(qpos, qvel, bias, sens, ud, ctrl, hip, side_y, limits, l1, l2)
+
+    return control
+
+
+def install() -> bool:
+    """Install the conversion as MuJoCo's control callback (idempotent). False if numba is missing or another
+    callback is installed (then the backend falls back to the per-substep kernel)."""
+    global _callback
+    if not HAVE_IN_STEP:
+        return False
+    with _lock:
+        if _callback is None:
+            _callback = _build()
+        current = mujoco.get_mjcb_control()
+        if current is _callback.ctypes:
+            return True
+        if current is not None:
+            return False
+        mujoco.set_mjcb_control(_callback.ctypes)
+        return True
+
+
+def view(userdata: np.ndarray, name: str) -> np.ndarray:
+    """The (N, k) columns of block `name` of a bound (N, NUSERDATA) userdata array (a view: writes go through)."""
+    start, size = SLOT[name]
+    return userdata[:, start : start + size]
