@@ -41,15 +41,19 @@ def test_trot_plan_diagonal_pairs_of_0p2_s():
         ("yawspin", [(0.5, 0.9)] * 4),
     ],
 )
-def test_flip_plans_are_table_one(name, air):
-    m = get_motion(name)
+@pytest.mark.parametrize("gate", ["flight", "swing"])
+def test_flip_plans_are_table_one(name, air, gate):
+    m = get_motion(name, gate=gate)
     t = m.tables(DT)
     assert m.duration == 2.0 and t.episode_steps == 100
     mid = (torch.arange(100, dtype=torch.float64) + 0.5) * DT - 1e-9
     for foot, (a, b) in enumerate(air):
         swing = (mid >= a) & (mid < b)
         assert torch.equal(~t.stance[:, foot], swing), (name, foot)
-    a0, a1 = min(a for a, _ in air), max(b for _, b in air)
+    if gate == "flight":  # every foot in the air; landing from the first touch-down
+        a0, a1 = max(a for a, _ in air), min(b for _, b in air)
+    else:  # any foot in the air; landing after the last touch-down
+        a0, a1 = min(a for a, _ in air), max(b for _, b in air)
     assert torch.equal(t.air, (mid >= a0) & (mid < a1))
     assert torch.equal(t.landing, mid >= a1)
 

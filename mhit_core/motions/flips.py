@@ -50,6 +50,12 @@ class Flip(Motion):
     axis: tuple[float, float, float] = (0.0, -1.0, 0.0)
     tuck: tuple[float, float, float] = (0.0, 0.0, -0.2)  # m, middle control point, local (shoulder) frame
     extend: tuple[float, float, float] = (0.0, 0.0, -0.3)  # m, end control point, local (shoulder) frame
+    # How Table II's "(air)" and "(landing)" gates read the plan (docs/motions.md, "Flip gates"):
+    # "flight": takeoff until the last lift-off, air while every foot is planned in the air, landing from the
+    #           first touch-down (backflip: takeoff [0, 0.3), air [0.3, 0.7), landing [0.7, 2));
+    # "swing":  air from the first lift-off to the last touch-down, landing after it ([0.15, 0.85), [0.85, 2)).
+    # The two agree for the yaw spin, whose legs lift and land together.
+    gate: str = "flight"
     rewards: FlipRewards = field(default_factory=FlipRewards)
     success_cfg: SuccessConfig = field(default_factory=lambda: _flip_success(2 * math.pi - 0.5))
 
@@ -57,11 +63,18 @@ class Flip(Motion):
         ivs = tuple(((0.0, s), (e, self.duration)) for s, e in self.air)
         return ContactPlan(stance=ivs, duration=self.duration, periodic=False)
 
+    def __post_init__(self) -> None:
+        if self.gate not in ("flight", "swing"):
+            raise ValueError(f"gate must be 'flight' or 'swing', got {self.gate!r}")
+
     def air_interval(self) -> Interval:
+        """The "(air)" gate of Table II, by `gate`: all feet in the air, or any foot in the air."""
+        if self.gate == "flight":
+            return (max(s for s, _ in self.air), min(e for _, e in self.air))
         return (min(s for s, _ in self.air), max(e for _, e in self.air))
 
     def gates(self, t_mid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """air: from the first lift-off to the last touch-down; landing: after the last touch-down."""
+        """air: the `air_interval`; landing: from its end (flight: the first touch-down) to the end."""
         a0, a1 = self.air_interval()
         return (t_mid >= a0) & (t_mid < a1), t_mid >= a1
 
