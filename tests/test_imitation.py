@@ -236,3 +236,59 @@ def test_imitation_env_rewards_resets_by_rsi_and_terminates_early(reference):
             assert torch.allclose(st.pos[d], ref.pos, atol=1e-5)
             assert torch.allclose(st.proprio[d, :12], ref.joints, atol=1e-6)
     assert ended > 0 and et_seen > 0  # a random policy leaves the reference: ET fires and resets by RSI
+
+
+# ------------------------------------------------------------------------------------------- method `it` end to end
+def _it_run(out: Path, *extra: str) -> list[dict]:
+    import json
+    import os
+
+    env = {**os.environ, "MHIT_TORCH_THREADS": "1", "GIT_PYTHON_REFRESH": "quiet"}
+    cmd = [sys.executable, "-m", "jobs.cli", "train", "--motion", "trot", "--method", "it", "--from",
+           str(ROOT / "zoo" / "trot" / "policy.pt"), "--iterations", "12", "--envs", "16", "--threads", "1",
+           "--no-progress", "--set", "rollout_s=1.0", "--set", "policy.actor_hidden_dims=[64,64]",
+           "--set", "policy.critic_hidden_dims=[64,64]", "--out", str(out), *extra]  # fmt: skip
+    res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return [json.loads(line)["metrics"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_method_it_trains_end_to_end_and_its_imitation_return_rises(tmp_path):
+    """`mhit train --method it --from SRB`: the reference is recorded into the run, PPO (from a random policy)
+    optimises DeepMimic's reward with RSI and ET, and its imitation return rises; a control run with a frozen
+    policy (learning rate 1e-8) on the same seed does not rise as much. The run directory is complete."""
+    import json
+
+    run = tmp_path / "it"
+    m = _it_run(run, "--set", "eval_episodes=8")
+    frozen = _it_run(tmp_path / "frozen", "--no-eval", "--set", "ppo.schedule=fixed", "--set",
+                     "ppo.learning_rate=1e-8")  # fmt: skip
+    ret = [x["train_return"] for x in m]
+    ctl = [x["train_return"] for x in frozen]
+    late, late_ctl = sum(ret[-3:]) / 3, sum(ctl[-3:]) / 3
+    print(f"IT imitation return {ret[0]:.3f} -> {late:.3f} (frozen policy {ctl[0]:.3f} -> {late_ctl:.3f}); "
+          f"episode length {m[0]['episode_length']:.1f} -> {m[-1]['episode_length']:.1f}")  # fmt: skip
+    assert ret[0] == pytest.approx(ctl[0])  # same seed, same first rollout
+    assert late >= 1.15 * ret[0], (ret[0], late)
+    assert late >= 1.1 * late_ctl, (late, late_ctl)
+    # metrics: the imitation terms PPO optimises and the motion's own terms and return
+    for x in m:
+        assert {"reward/imitation_pose", "reward/imitation_velocity", "reward/imitation_end_effector",
+                "reward/imitation_root", "reward/r_v", "reward/r_p", "return", "return_normalized",
+                "estimator/loss", "lam"} <= set(x)  # fmt: skip
+        assert x["lam"] == 1.0
+    # the run directory: reference, config, checkpoints, status, eval (on the plain motion env)
+    ref = ImitationReference.load(run / "reference.npz")
+    cfg = json.loads((run / "config.json").read_text())
+    assert ref.motion == "trot" and ref.meta["source"].endswith("policy.pt") and ref.meta["seed"] == 0
+    assert cfg["resolved"]["imitation_reference"]["num_steps"] == ref.num_steps
+    assert (run / "checkpoints" / "latest.pt").is_file()
+    assert json.loads((run / "status.json").read_text())["state"] == "succeeded"
+    ev = json.loads((run / "eval.json").read_text())
+    assert ev["method"] == "it" and ev["episodes"] == 8 and 0.0 <= ev["success_rate"] <= 1.0
+
+
+def test_method_it_needs_an_srb_checkpoint(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "jobs.cli", "train", "--motion", "trot", "--method", "it",
+                          "--out", str(tmp_path / "r")], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert res.returncode == 2 and "--from" in res.stderr and len(res.stderr.strip().splitlines()) == 1
