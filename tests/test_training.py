@@ -103,3 +103,98 @@ def test_zoo_entry_reproduces_its_recorded_success_rate(entry):
     )
     assert res["success_rate"] == pytest.approx(recorded["success_rate"], abs=0.011)
     assert recorded["success_rate"] >= 0.9
+
+
+# ------------------------------------------------------------------------ metrics every iteration, every method
+def _short_run(tmp_path, method: str) -> tuple[list[dict], dict]:
+    """Two in-process iterations whose episodes all end (0.2 s episodes, 0.3 s rollouts): every key is due."""
+    import torch
+
+    from mhit_core.training.runner import Trainer
+
+    torch.set_num_threads(1)
+    sets = ["motion=trot", f"method={method}", "iterations=2", "num_envs=6", "rollout_s=0.3", "threads=1",
+            "env.episode_length_s=0.2", "policy.actor_hidden_dims=[32,32]", "policy.critic_hidden_dims=[32,32]",
+            "estimator.warmup_iterations=1"]  # fmt: skip
+    if method in ("mhit", "dt", "it"):
+        sets.append(f"init_checkpoint={ZOO_TROT}")
+        sets += [
+            "policy.actor_hidden_dims=[128,128]",
+            "policy.critic_hidden_dims=[128,128]",
+        ]  # the zoo's nets
+    cfg = apply_overrides(TrainConfig(), sets)
+    out = tmp_path / method
+    assert Trainer(cfg, out, progress=False, evaluate=False).run() == 0
+    lines = [json.loads(x)["metrics"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    return lines, json.loads((out / "config.json").read_text())
+
+
+ZOO_TROT = str(__import__("pathlib").Path(__file__).parents[1] / "zoo" / "trot" / "policy.pt")
+
+
+@pytest.mark.parametrize("method", ["srb", "mhit", "dt", "it", "vanilla"])
+def test_every_method_logs_every_metric_every_iteration(tmp_path, method):
+    """Issue 4 point 4: mean return, normalized return, episode length, success rate, lambda, dt, estimator
+    loss, non-finite resets, every reward term, samples per second -- in every line, for every method."""
+    import torch
+
+    from mhit_core.env import make_env
+    from mhit_core.training.schedule import dt_for_lambda
+
+    lines, cfg = _short_run(tmp_path, method)
+    probe = make_env("trot", backend="srb", num_envs=1)
+    _, _, _, info = probe.step(torch.zeros(1, 12))
+    terms = {f"reward/{k}" for k in info["reward_terms"]}  # Table II's terms of the trot
+    assert terms == {"reward/r_p", "reward/r_o", "reward/r_grf", "reward/r_res", "reward/r_v", "reward/r_w"}
+    want = {"return", "return_normalized", "episode_length", "success_rate", "dt", "nonfinite_resets",
+            "perf/samples_per_s", "reward_mean", "loss/value", "loss/surrogate"} | terms  # fmt: skip
+    if method != "srb":
+        want |= {"lam", "loss/estimator", "estimator/loss", "estimator/vel_rmse", "estimator/privileged"}
+    if method == "it":
+        want |= {"train_return", "reward/imitation_pose", "reward/imitation_velocity",
+                 "reward/imitation_end_effector", "reward/imitation_root"}  # fmt: skip
+    bound = cfg["resolved"]["return_upper_bound"]
+    # trot: (1 + max r_v + max r_w) (max r_p + r_o + r_grf + r_res) = 1.6 per step, 10 steps of 0.02 s
+    assert bound == pytest.approx(1.6 * 10)
+    for m in lines:
+        assert want <= set(m), sorted(want - set(m))
+        assert m["return_normalized"] == pytest.approx(m["return"] / bound)
+        assert m["episodes"] >= 6 and 0.0 <= m["success_rate"] <= 1.0
+        if method == "srb":
+            assert m["dt"] == pytest.approx(0.01)  # 2 substeps of the 50 Hz control period
+        else:
+            assert m["lam"] == (0.01 if method == "mhit" else 1.0)
+            assert m["dt"] == pytest.approx(dt_for_lambda(m["lam"], None))  # the adaptive dt(lambda) rule
+    if method != "srb":  # the estimator's warm-up: true inputs for 1 iteration, then the estimate
+        assert [m["estimator/privileged"] for m in lines] == [1.0, 0.0]
+
+
+def test_sim2real_seeds_derive_from_the_run_seed():
+    from mhit_core.training.methods import get_method
+    from mhit_core.training.runner import build_env
+
+    cfg = apply_overrides(TrainConfig(), ["motion=trot", "method=vanilla", "seed=3"])
+    s2r = build_env(cfg, get_method("vanilla"), num_envs=1).backend.cfg.sim2real
+    assert (s2r.randomize.seed, s2r.noise.seed) == (6, 7)
+    other = build_env(cfg, get_method("vanilla"), num_envs=1, seed=4).backend.cfg.sim2real  # e.g. evaluation
+    assert (other.randomize.seed, other.noise.seed) == (8, 9)
+    cfg = apply_overrides(cfg, ["env.sim2real.noise.seed=42", "env.sim2real.randomize.friction.enabled=true"])
+    s2r = build_env(cfg, get_method("vanilla"), num_envs=1).backend.cfg.sim2real
+    assert (s2r.randomize.seed, s2r.noise.seed) == (6, 42) and s2r.randomize.friction.enabled
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("estimator.histroy=3", "estimator.histroy"),
+        ("estimator.history=0", "estimator.history"),
+        ("estimator.contact_loss=l1", "estimator.contact_loss"),
+        ("imitation.k_pose=0", "imitation.k_pose"),
+        ("imitation.w_posee=1", "imitation.w_posee"),
+        ("disturbance.directions=0", "disturbance.directions"),
+    ],
+)
+def test_method_sections_validate_by_name(override, field):
+    with pytest.raises(ConfigError) as err:
+        apply_overrides(TrainConfig(), [override])
+    assert field in str(err.value) and "\n" not in str(err.value)
