@@ -630,6 +630,11 @@ def run_one_job(
     api_url: str, token: str | None, job_id: int, lease_token: str, threads: int, work_dir: Path
 ) -> int:
     """`mhit worker --job ID --lease-token T`: the job runner of an already claimed job (remote executors)."""
+    try:
+        executor = LocalExecutor()  # the job's CPU priority from MHIT_JOB_NICE / MHIT_JOB_SCHED
+    except ValueError as exc:
+        sys.stderr.write(f"mhit worker: {exc}\n")
+        return 2
     api = ApiClient(api_url, token)
     try:
         resp = api.request(
@@ -641,7 +646,7 @@ def run_one_job(
         if resp.status_code != 200:
             sys.stderr.write(f"mhit worker: job {job_id} not found\n")
             return 1
-        runner = JobRunner(api, resp.json(), work_dir=work_dir, executor=LocalExecutor(), threads=threads)
+        runner = JobRunner(api, resp.json(), work_dir=work_dir, executor=executor, threads=threads)
         signal.signal(signal.SIGTERM, lambda *_: runner.interrupt.set())
         runner.start()
         runner.thread.join()

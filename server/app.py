@@ -18,10 +18,11 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from server import migrate, queue
+from server.cache import CachedPathsMiddleware
 from server.db import connect
 from server.events import EventBus
 from server.reaper import reaper_loop
-from server.routers import events, experiments, jobs, meta, runs, viewer, worker
+from server.routers import docs, events, experiments, jobs, meta, runs, viewer, worker
 from server.routers.common import Service
 from server.settings import Settings
 from server.viewer import ViewerProcess, ViewerUnavailable
@@ -70,8 +71,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             svc.bus.close()
             db.dispose()
 
-    app = FastAPI(title="mhit", version="0.1.0", description=API_DESCRIPTION, lifespan=lifespan)
-    for module in (meta, jobs, experiments, runs, viewer, events, worker):
+    app = FastAPI(
+        title="mhit",
+        version="0.1.0",
+        description=API_DESCRIPTION,
+        lifespan=lifespan,
+        docs_url=None,  # served by server/routers/docs.py from the installed Swagger UI: no CDN
+        redoc_url=None,
+    )
+    app.add_middleware(CachedPathsMiddleware)  # hot GETs answered from server/cache.py before routing
+    for module in (meta, jobs, experiments, runs, viewer, events, worker, docs):
         app.include_router(module.router)
     # The dashboard's third-party JavaScript from installed packages (written with the dashboard).
     with contextlib.suppress(ImportError):

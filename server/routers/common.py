@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import hmac
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request, Response, status
 from fastapi.exceptions import RequestValidationError
@@ -14,46 +12,15 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel
 from sqlalchemy import select
 
+from server.cache import ResponseCache
 from server.db import Database
 from server.events import EventBus
 from server.models import Job, Run
 from server.queue import dependencies
 from server.schemas import JobOut
+from server.series import SeriesStore
 from server.settings import Settings
 from server.viewer import ViewerProcess
-
-
-class ResponseCache:
-    """Small LRU of computed responses keyed by (run, version, query); versions bump on new metrics."""
-
-    def __init__(self, size: int = 256) -> None:
-        self._lock = threading.Lock()
-        self._items: OrderedDict[tuple, Any] = OrderedDict()
-        self._versions: dict[int, int] = {}
-        self._size = size
-
-    JOBS = -1  # the version key of the job table (bumped on every job change and heartbeat)
-
-    def version(self, run_id: int) -> int:
-        return self._versions.get(run_id, 0)
-
-    def bump(self, run_id: int) -> None:
-        with self._lock:
-            self._versions[run_id] = self._versions.get(run_id, 0) + 1
-
-    def get(self, key: tuple) -> Any:
-        with self._lock:
-            if key in self._items:
-                self._items.move_to_end(key)
-                return self._items[key]
-        return None
-
-    def put(self, key: tuple, value: Any) -> None:
-        with self._lock:
-            self._items[key] = value
-            self._items.move_to_end(key)
-            while len(self._items) > self._size:
-                self._items.popitem(last=False)
 
 
 @dataclass
@@ -63,6 +30,10 @@ class Service:
     bus: EventBus
     cache: ResponseCache = field(default_factory=ResponseCache)
     viewer: ViewerProcess | None = None  # the 3D viewer process (server/viewer.py); None when off
+    series: SeriesStore = field(init=False)  # the runs' metrics in memory (server/series.py)
+
+    def __post_init__(self) -> None:
+        self.series = SeriesStore(self.db, self.cache)
 
 
 def json_response(model: BaseModel) -> Response:
@@ -126,12 +97,16 @@ def viewer_url(settings: Settings, run_id: int | None) -> str | None:
     return f"/api/runs/{run_id}/viewer"
 
 
-def progress_of(job: Job) -> float:
-    if job.state == "succeeded":
+def progress(state: str, iteration: int | None, iterations: int) -> float:
+    if state == "succeeded":
         return 1.0
-    if job.iteration is None or job.iterations <= 0:
+    if iteration is None or iterations <= 0:
         return 0.0
-    return max(0.0, min(1.0, (job.iteration + 1) / job.iterations))
+    return max(0.0, min(1.0, (iteration + 1) / iterations))
+
+
+def progress_of(job: Job) -> float:
+    return progress(job.state, job.iteration, job.iterations)
 
 
 def job_out(job: Job, deps: list[int], settings: Settings) -> JobOut:

@@ -4,24 +4,24 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, Response, status
+import pydantic_core
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from sqlalchemy import func, select
-from starlette.concurrency import run_in_threadpool
 
 from mhit_core.names import METHODS_FROM_SRB
 from server import queue
+from server.cache import ResponseCache, cached_json
 from server.models import Job, Run
 from server.routers.common import (
     Authorized,
     JobId,
-    ResponseCache,
     ServiceDep,
     field_error,
     job_or_404,
     job_out,
-    jobs_out,
-    json_response,
+    progress,
     publish_jobs,
+    viewer_url,
 )
 from server.schemas import JobCreate, JobList, JobOut, JobState, MethodName, MotionName
 
@@ -60,6 +60,7 @@ def submit_job(body: JobCreate, svc: ServiceDep) -> JobOut:
 
 @router.get("", response_model=JobList)
 async def list_jobs(
+    request: Request,
     svc: ServiceDep,
     state: JobState | None = None,
     motion: MotionName | None = None,
@@ -69,15 +70,46 @@ async def list_jobs(
     offset: Annotated[int, Query(ge=0, le=2**53)] = 0,
 ) -> Response:
     """Newest first. Answers come from a cache keyed by the job table's version (bumped on every change)."""
-    key = ("jobs", svc.cache.version(ResponseCache.JOBS), state, motion, method, experiment_id, limit, offset)
-    cached = svc.cache.get(key)
-    if cached is None:
-        cached = await run_in_threadpool(_list_jobs, svc, state, motion, method, experiment_id, limit, offset)
-        svc.cache.put(key, cached)
-    return cached
+    key = ("jobs", state, motion, method, experiment_id, limit, offset)
+    return await cached_json(
+        svc.cache,
+        request.scope,
+        ResponseCache.JOBS,
+        key,
+        lambda: _list_jobs(svc, state, motion, method, experiment_id, limit, offset),
+    )
 
 
-def _list_jobs(svc, state, motion, method, experiment_id, limit: int, offset: int) -> Response:
+# The listing's columns, in JobOut's order (tests/test_service_api.py checks the two agree).
+_LIST_COLUMNS = (
+    Job.id,
+    Job.state,
+    Run.id.label("run_id"),
+    Job.experiment_id,
+    Job.motion,
+    Job.method,
+    Job.seed,
+    Job.iterations,
+    Job.num_envs,
+    Job.priority,
+    Job.iteration,
+    Job.attempt,
+    Job.max_attempts,
+    Job.message,
+    Job.created_at,
+    Job.started_at,
+    Job.finished_at,
+    Job.from_run_id,
+    Job.overrides,
+    Job.worker_id,
+    Job.executor,
+    Job.executor_ref,
+    Job.heartbeat_at,
+)
+
+
+def _list_jobs(svc, state, motion, method, experiment_id, limit: int, offset: int) -> bytes:
+    """One Core SELECT of the listed columns (no ORM objects, no run configs), serialized in one call."""
     filters = []
     if state is not None:
         filters.append(Job.state == state)
@@ -87,14 +119,50 @@ def _list_jobs(svc, state, motion, method, experiment_id, limit: int, offset: in
         filters.append(Job.method == method)
     if experiment_id is not None:
         filters.append(Job.experiment_id == experiment_id)
+    settings = svc.settings
     with svc.db.read() as s:
-        total = s.scalar(select(func.count(Job.id)).where(*filters)) or 0
-        jobs = list(
-            s.scalars(
-                select(Job).where(*filters).order_by(Job.id.desc()).limit(limit).offset(offset)
-            ).unique()
-        )
-        return json_response(JobList(items=jobs_out(s, jobs, svc.settings), total=total))
+        total = s.scalar(select(func.count()).select_from(Job).where(*filters)) or 0
+        rows = s.execute(
+            select(*_LIST_COLUMNS)
+            .outerjoin(Run, Run.job_id == Job.id)
+            .where(*filters)
+            .order_by(Job.id.desc())
+            .limit(limit)
+            .offset(offset)
+        ).all()
+        deps = queue.dependencies(s, [r.id for r in rows])
+    items = [
+        {
+            "id": r.id,
+            "state": r.state,
+            "run_id": r.run_id,
+            "experiment_id": r.experiment_id,
+            "motion": r.motion,
+            "method": r.method,
+            "seed": r.seed,
+            "iterations": r.iterations,
+            "num_envs": r.num_envs,
+            "priority": r.priority,
+            "progress": progress(r.state, r.iteration, r.iterations),
+            "iteration": r.iteration,
+            "attempt": r.attempt,
+            "max_attempts": r.max_attempts,
+            "depends_on": deps[r.id],
+            "message": r.message or "",
+            "created_at": r.created_at,
+            "started_at": r.started_at,
+            "finished_at": r.finished_at,
+            "viewer_url": viewer_url(settings, r.run_id),
+            "from_run_id": r.from_run_id,
+            "overrides": r.overrides or {},
+            "worker_id": r.worker_id,
+            "executor": r.executor,
+            "executor_ref": r.executor_ref,
+            "heartbeat_at": r.heartbeat_at,
+        }
+        for r in rows
+    ]
+    return pydantic_core.to_json({"items": items, "total": total})
 
 
 @router.get("/{job_id}")

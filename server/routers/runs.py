@@ -7,17 +7,17 @@ import io
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.responses import FileResponse, StreamingResponse
 from sqlalchemy import select
-from starlette.concurrency import run_in_threadpool
 
+from server.cache import cached_json
 from server.models import Artifact, Metric
 from server.queue import safe_artifact_path
 from server.recordings import RECORDINGS, sync_recordings
-from server.routers.common import RunId, ServiceDep, json_response, run_or_404, viewer_url
+from server.routers.common import RunId, ServiceDep, run_or_404, viewer_url
 from server.schemas import ArtifactOut, MetricsOut, RunOut
-from server.summary import downsample_indices
+from server.series import RunNotFound
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 
@@ -54,6 +54,7 @@ def _keys(s, run_id: RunId) -> list[str]:
 
 @router.get("/{run_id}/metrics", response_model=MetricsOut)
 async def get_metrics(
+    request: Request,
     run_id: RunId,
     svc: ServiceDep,
     keys: Annotated[
@@ -62,40 +63,24 @@ async def get_metrics(
     max_points: Annotated[int, Query(ge=2, le=100000)] = 500,
 ) -> Response:
     """Learning curves downsampled to at most `max_points` iterations (evenly spaced, first and last kept).
-    Cached per run until new metrics arrive."""
+
+    Served from the run's metrics in memory (server/series.py), synced with the rows new since the last
+    read, and cached as bytes until the next metrics batch of the run."""
     wanted = tuple(sorted({k.strip() for k in keys.split(",") if k.strip()})) if keys else None
-    cache_key = ("metrics", run_id, svc.cache.version(run_id), wanted, max_points)
-    cached = svc.cache.get(cache_key)
-    if cached is None:
-        cached = await run_in_threadpool(_metrics, svc, run_id, wanted, max_points)
-        svc.cache.put(cache_key, cached)
-    return cached
+    return await cached_json(
+        svc.cache,
+        request.scope,
+        run_id,
+        ("metrics", run_id, wanted, max_points),
+        lambda: _metrics(svc, run_id, wanted, max_points),
+    )
 
 
-def _metrics(svc, run_id: int, wanted: tuple[str, ...] | None, max_points: int) -> Response:
-    with svc.db.read() as s:
-        run_or_404(s, run_id)
-        all_keys = _keys(s, run_id)
-        chosen = [k for k in (wanted or all_keys) if k in all_keys]
-        iterations = sorted(
-            i for (i,) in s.execute(select(Metric.iteration).where(Metric.run_id == run_id).distinct())
-        )
-        idx = downsample_indices(len(iterations), max_points)
-        picked = [iterations[i] for i in idx]
-        pos = {it: n for n, it in enumerate(picked)}
-        series: dict[str, list[float | None]] = {k: [None] * len(picked) for k in chosen}
-        if chosen and picked:
-            q = select(Metric.key, Metric.iteration, Metric.value).where(
-                Metric.run_id == run_id, Metric.key.in_(chosen)
-            )
-            if len(picked) < len(iterations):
-                q = q.where(Metric.iteration.in_(picked))
-            for key, it, value in s.execute(q):
-                n = pos.get(it)
-                if n is not None:
-                    series[key][n] = value
-        out = MetricsOut(iterations=picked, series=series, keys=all_keys, total_iterations=len(iterations))
-    return json_response(out)
+def _metrics(svc, run_id: int, wanted: tuple[str, ...] | None, max_points: int) -> bytes:
+    try:
+        return svc.series.answer(run_id, wanted, max_points)
+    except RunNotFound:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"run {run_id} not found") from None
 
 
 @router.get("/{run_id}/metrics.csv", response_class=StreamingResponse)

@@ -17,12 +17,12 @@ from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
 from server import queue
+from server.cache import ResponseCache
 from server.models import Artifact, Job
 from server.queue import LeaseLost
 from server.routers.common import (
     Authorized,
     JobId,
-    ResponseCache,
     Service,
     ServiceDep,
     job_or_404,
@@ -110,8 +110,9 @@ def heartbeat(job_id: JobId, body: HeartbeatIn, svc: ServiceDep) -> HeartbeatOut
             job = queue.heartbeat(s, job_id, body.lease_token, svc.settings.lease_s, body.executor_ref)
         except LeaseLost as exc:
             raise _lease_lost(exc) from None
-        svc.cache.bump(ResponseCache.JOBS)  # heartbeat_at is part of the job's JSON
-        return HeartbeatOut(cancel=job.cancel_requested, lease_expires_at=job.lease_expires_at)
+        out = HeartbeatOut(cancel=job.cancel_requested, lease_expires_at=job.lease_expires_at)
+    svc.cache.bump(ResponseCache.JOBS)  # after the commit: heartbeat_at is part of the job's JSON
+    return out
 
 
 @router.post("/jobs/{job_id}/metrics")
@@ -130,7 +131,7 @@ def post_metrics(job_id: JobId, body: MetricsBatch, svc: ServiceDep) -> MetricsB
             job.iteration = max(job.iteration if job.iteration is not None else -1, top)
         iteration = job.iteration
     if rows:
-        svc.cache.bump(run_id)
+        svc.cache.bump(run_id, min(it for it, _ in rows))  # after the commit; series.py re-reads from there
         for it, metrics in sorted(rows, key=lambda r: r[0]):
             svc.bus.publish("metrics", {"run_id": run_id, "iteration": it, "metrics": metrics})
         publish_jobs(svc, [job_id])
