@@ -69,6 +69,8 @@ def _wait_lines(run: Path, n: int, proc: subprocess.Popen, timeout: float = 120)
         (["--motion", "backflip", "--set", "ppo.lr=1"], "ppo.lr"),
         (["--motion", "backflip", "--method", "dt", "--from", "/no/such.pt"], "/no/such.pt"),
         (["--motion", "backflip", "--set", "env.bogus=1"], "bogus"),
+        (["--motion", "trot", "--method", "vanilla", "--set", "estimator.histroy=3"], "estimator.histroy"),
+        (["--motion", "trot", "--method", "vanilla", "--set", "estimator.history=0"], "estimator.history"),
     ],
 )
 def test_bad_input_is_one_line_exit_2(tmp_path, args, word):
