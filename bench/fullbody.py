@@ -2,13 +2,14 @@
 
 For each N the backend first runs a standing command (even copies on four feet, odd copies on three with the
 fourth foot swinging to a PD target, so both branches of the conversion run), including the `state()` read an
-environment makes every step. Then the same start states are restored and raw physics steps
-them for the same number of control periods, substeps and threads: `Batch.step(nstep=substeps)` holding the
-torques of the run (the baseline of the ratio), plus per-substep `Batch.step` calls and `mujoco.rollout` with the
-same thread count for the Batch-vs-rollout comparison. The ratio env / raw is the figure of merit (target >= 0.75
-at N = 256 on 2 cores); env / per-substep calls isolates the conversion's own cost (a closed-loop controller must
-call the physics once per substep). The measurements are interleaved and the fastest of `--repeats` is kept, since
-other processes on a shared machine slow them unevenly.
+environment makes every step, with the conversion of `--conversion` (default: the backend's default, "in_step":
+inside MuJoCo's step) and, for comparison, the per-substep numba kernel ("kernel") on the same batch from the
+same start states. Then the same start states are restored and raw physics steps them for the same number of
+control periods, substeps and threads: `Batch.step(nstep=substeps)` holding the torques of the run (the baseline
+of the ratio; the in-step callback is installed but inactive there, so it costs two loads per substep), plus
+per-substep `Batch.step` calls and `mujoco.rollout` with the same thread count for the Batch-vs-rollout comparison.
+The ratio env / raw is the figure of merit (target >= 0.75 at N = 256 on 2 cores). The measurements are
+interleaved and the fastest of `--repeats` is kept, since other processes on a shared machine slow them unevenly.
 """
 
 from __future__ import annotations
@@ -32,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=5,
         help="interleaved measurements per figure; the fastest is kept (default 5)",
+    )
+    parser.add_argument(
+        "--conversion",
+        choices=("in_step", "kernel", "numpy"),
+        default="in_step",
+        help="where the env's Sec. IV-B conversion runs (default in_step); the kernel is measured alongside",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
@@ -62,7 +69,7 @@ def _command(sim, mg: float):
     return LegCommand(stance, grf, target)
 
 
-def _measure(n: int, threads: int, steps: int, lam: float, repeats: int) -> dict:
+def _measure(n: int, threads: int, steps: int, lam: float, repeats: int, conversion: str = "in_step") -> dict:
     import torch
     from mujoco import rollout
 
@@ -70,13 +77,19 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int) -> dict
     from mhit_core.homotopy import nominal_composite
 
     torch.set_num_threads(1)
-    sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=threads))
+    sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=threads, conversion=conversion))
+    conversion = sim.conversion  # after a fallback, the one that really runs
     mg = nominal_composite().mass * 9.81
     cmd = _command(sim, mg)  # built once: the task's work is not the backend's
     cmds = [cmd] * steps
-    for k in range(5):  # warm-up (and numba's first call)
-        sim.step(cmds[k])
-        sim.state()
+    compare = "kernel" if conversion != "kernel" else "in_step"
+    for conv in (compare, conversion):  # warm-up of both paths (and numba's first calls)
+        sim.set_conversion(conv)
+        for k in range(3):
+            sim.step(cmds[k])
+            sim.state()
+    compare = sim.set_conversion(compare)
+    sim.set_conversion(conversion)
     b = sim.batch
     names = ("qpos", "qvel", "act", "qacc_warmstart", "ctrl", "time")
     start = {k: b.bind(k).copy() for k in names}
@@ -86,15 +99,21 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int) -> dict
             b.bind(k)[:] = v
         b.forward(stage=sim._stage_vel)
 
-    env_t, raw_t, sub_t = [], [], []
-    taus = np.zeros((steps, n, 12))
-    for _ in range(repeats):
+    def env_run() -> float:
         restore()
         t0 = time.perf_counter()
         for k in range(steps):
             sim.step(cmds[k])
             sim.state()
-        env_t.append(time.perf_counter() - t0)
+        return time.perf_counter() - t0
+
+    env_t, cmp_t, raw_t, sub_t = [], [], [], []
+    taus = np.zeros((steps, n, 12))
+    for _ in range(repeats):
+        env_t.append(env_run())
+        sim.set_conversion(compare)
+        cmp_t.append(env_run())
+        sim.set_conversion(conversion)
         restore()
         for k in range(steps):  # record the torques per period for the raw runs (untimed)
             sim.step(cmds[k])
@@ -136,12 +155,17 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int) -> dict
 
     env = n * steps / min(env_t)
     raw = n * steps / min(raw_t)
+    cmp = n * steps / min(cmp_t)
     return {
         "num_envs": n,
         "substeps": sim.substeps,
+        "conversion": conversion,
         "env_steps_per_s": env,
         "raw_steps_per_s": raw,
         "ratio": env / raw,
+        "compare_conversion": compare,
+        "compare_env_steps_per_s": cmp,
+        "compare_ratio": cmp / raw,
         "raw_per_substep_call_steps_per_s": n * steps / min(sub_t),
         "ratio_vs_per_substep_calls": env / (n * steps / min(sub_t)),
         "rollout_steps_per_s": n * steps / min(roll_t),
@@ -237,13 +261,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--lam must be in (0, 1], got {args.lam}")
     rows = []
     for n in args.envs:
-        rows.append(_measure(n, args.threads, args.steps, args.lam, args.repeats))
+        rows.append(_measure(n, args.threads, args.steps, args.lam, args.repeats, args.conversion))
         if not args.json:
             r = rows[-1]
             print(
-                f"N={n:4d} substeps={r['substeps']:2d} threads={args.threads}: env {r['env_steps_per_s']:9.0f} "
-                f"steps/s, raw Batch.step {r['raw_steps_per_s']:9.0f} steps/s, ratio {r['ratio']:.3f}  "
-                f"(raw per-substep calls {r['raw_per_substep_call_steps_per_s']:.0f}, "
+                f"N={n:4d} substeps={r['substeps']:2d} threads={args.threads}: env ({r['conversion']}) "
+                f"{r['env_steps_per_s']:9.0f} steps/s, raw Batch.step {r['raw_steps_per_s']:9.0f} steps/s, ratio "
+                f"{r['ratio']:.3f}  (env with {r['compare_conversion']} {r['compare_env_steps_per_s']:.0f} steps/s, "
+                f"ratio {r['compare_ratio']:.3f}; raw per-substep calls {r['raw_per_substep_call_steps_per_s']:.0f}, "
                 f"ratio to them {r['ratio_vs_per_substep_calls']:.3f}, "
                 f"rollout {r['rollout_steps_per_s']:.0f}; physics {r['physics_steps_per_s']:.0f} mj_steps/s)"
             )
@@ -253,6 +278,7 @@ def run(args: argparse.Namespace) -> int:
         "lam": args.lam,
         "threads": args.threads,
         "control_steps": args.steps,
+        "conversion": main["conversion"],
         "num_envs": main["num_envs"],
         "env_steps_per_s": main["env_steps_per_s"],
         "raw_steps_per_s": main["raw_steps_per_s"],

@@ -415,3 +415,25 @@ def test_bench_fullbody_json_contract():
     doc = json.loads(out.stdout)
     assert {"env_steps_per_s", "raw_steps_per_s", "ratio"} <= set(doc)
     assert doc["env_steps_per_s"] > 0 and doc["raw_steps_per_s"] > 0 and doc["results"][0]["nonfinite"] == 0
+
+
+def test_conversion_is_validated_and_falls_back_when_another_callback_is_installed():
+    import ctypes
+
+    import mujoco
+
+    with pytest.raises(ValueError, match="conversion"):
+        FullBodyConfig(conversion="gpu")
+    assert FullBodyConfig(use_kernel=False).conversion == "numpy"  # configs written before `conversion`
+    sim = FullBodySim(FullBodyConfig(num_envs=1, threads=1))
+    with pytest.raises(ValueError, match="conversion"):
+        sim.set_conversion("actuators")
+    assert sim.set_conversion("numpy") == "numpy" and sim.set_conversion("in_step") == "in_step"
+    ours = mujoco.get_mjcb_control()
+    foreign = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(lambda m, d: None)
+    mujoco.set_mjcb_control(foreign)
+    try:  # someone else's control callback: never replaced; the backend uses the kernel instead
+        assert FullBodySim(FullBodyConfig(num_envs=1, threads=1)).conversion == "kernel"
+        assert mujoco.get_mjcb_control() is foreign
+    finally:
+        mujoco.set_mjcb_control(ours)

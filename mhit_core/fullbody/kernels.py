@@ -10,6 +10,9 @@ to MuJoCo's), the foot's world velocity in base axes s_b = R^T v + omega_b x p_b
   in contact and stance: F_b = -R^T f
   otherwise:             F_b = Kp (r_hat_b - p_b) - Kd s_b, r_hat_b = R^T (target - base) or the hold point,
 tau = J_b^T F_b (+ the leg rows of MuJoCo's bias forces if gravity compensation is on), clipped to the limits.
+
+`in_step_torques` is the same arithmetic for one copy, called from inside MuJoCo's step by `fullbody.in_step`
+(the default conversion); it also re-projects a GRF whose foot met another surface and applies the drive model.
 """
 
 from __future__ import annotations

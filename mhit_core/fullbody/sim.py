@@ -6,8 +6,11 @@ One control period, in the order it runs:
      `control.project_friction_cone`, the function the SRB backend uses;
   2. for each of n(lambda) physics substeps: analytic leg kinematics from qpos -> tau = -J^T f (stance, in
      contact), J^T [Kp (r_hat - r) - Kd s] (swing; and stance-not-in-contact per `ControlConfig`), plus the legs'
-     own gravity/Coriolis torques if `gravity_compensation`, clip to the motor limits, write ctrl, `Batch.step(stage=mjSTAGE_VEL)` (the contact sensors are then current for the next
-     substep at no extra cost in a persistent batch);
+     own gravity/Coriolis torques if `gravity_compensation`, clip to the motor limits, write ctrl, step. By default
+     (`conversion = "in_step"`) this runs inside MuJoCo's step as its control callback (`fullbody.in_step`), so the
+     whole period is one `Batch.step(nstep=substeps, stage=mjSTAGE_VEL)` call on the batch's threads; "kernel" /
+     "numpy" run it from Python between per-substep `Batch.step` calls (the contact sensors and bias forces are
+     current for the next substep at no extra cost in a persistent batch);
   3. non-finite guard: a copy with a non-finite or runaway state, or one MuJoCo reset itself (its time went
      back), is reset to its last initial state, flagged in `BodyState.nonfinite` and counted; never raises.
 
@@ -188,16 +191,8 @@ class FullBodySim:
         self._nonfinite = np.zeros(n, dtype=bool)
         self._in_contact = np.zeros((n, 4), dtype=bool)
         self._moved = np.zeros((n, 4), dtype=bool)
-        self.conversion = cfg.conversion
-        if self.conversion == "in_step" and not in_step.install():
-            log.warning(
-                "in-step conversion unavailable (numba missing or another mjcb_control): using the kernel"
-            )
-            self.conversion = "kernel"
-        if self.conversion == "kernel" and not kernels.HAVE_NUMBA:
-            self.conversion = "numpy"
-        self._use_kernel = self.conversion == "kernel"
         self._user = self.batch.bind("userdata")
+        self.set_conversion(cfg.conversion)
         self.nonfinite_total = 0
         self.lam = cfg.lam
         self.substeps = cfg.timestep.nominal_substeps
@@ -287,6 +282,23 @@ class FullBodySim:
         self._wrench[:, 3:] = arr(torque)
         self._wrench_on = bool(np.any(self._wrench))
         self._xfrc[:, self._trunk_id, :] = self._wrench
+
+    def set_conversion(self, conversion: str) -> str:
+        """Choose where the Sec. IV-B conversion runs from the next step on (`FullBodyConfig.conversion`); the
+        physics is the same for all three. Returns the one in use: "in_step" falls back to "kernel" (logged) if
+        numba is missing or another mjcb_control is installed, "kernel" to "numpy" without numba."""
+        if conversion not in CONVERSIONS:
+            raise ValueError(f"conversion must be one of {CONVERSIONS}, got {conversion!r}")
+        if conversion == "in_step" and not in_step.install():
+            log.warning(
+                "in-step conversion unavailable (numba missing or another mjcb_control): using the kernel"
+            )
+            conversion = "kernel"
+        if conversion == "kernel" and not kernels.HAVE_NUMBA:
+            conversion = "numpy"
+        self.conversion = conversion
+        self._use_kernel = conversion == "kernel"
+        return conversion
 
     # ----------------------------------------------------------------------------------------------- lambda
     def set_lambda(self, lam: float) -> None:
