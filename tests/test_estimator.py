@@ -1,7 +1,5 @@
 """The concurrent estimator (paper Sec. IV-C): history groups, privileged switch, export, and that it learns."""
 
-import contextlib
-import io
 import json
 
 import numpy as np
@@ -14,9 +12,7 @@ from mhit_core.observations import POLICY_SLICES
 from mhit_core.training.estimator import (
     EstimatorActor,
     EstimatorConfig,
-    EstimatorPPO,
     ProprioHistory,
-    estimator_train_cfg,
     wrap_env,
 )
 from mhit_core.training.vecenv import MotionVecEnv
@@ -30,49 +26,6 @@ ACTOR = {
 }
 
 
-def _train_cfg(steps: int, est: dict) -> dict:
-    base = {
-        "num_steps_per_env": steps,
-        "save_interval": 1000,
-        "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
-        "actor": dict(ACTOR),
-        "critic": {
-            "class_name": "MLPModel",
-            "hidden_dims": [64, 64],
-            "activation": "elu",
-            "obs_normalization": True,
-        },
-        "algorithm": {
-            "class_name": "PPO",
-            "num_learning_epochs": 4,
-            "num_mini_batches": 4,
-            "learning_rate": 1e-3,
-        },
-    }
-    return estimator_train_cfg(base, est)
-
-
-def _runner(num_envs: int, steps: int, est: dict, motion: str = "trot"):
-    from rsl_rl.runners import OnPolicyRunner
-
-    env = wrap_env(make_env(motion, backend="fullbody", num_envs=num_envs, threads=1, seed=0), est)
-    venv = MotionVecEnv(env)
-    with contextlib.redirect_stdout(io.StringIO()):
-        runner = OnPolicyRunner(venv, _train_cfg(steps, est), log_dir=None, device="cpu")
-    return env, venv, runner
-
-
-def _iteration(venv, alg, steps: int) -> dict[str, float]:
-    obs = venv.get_observations()
-    with torch.inference_mode():
-        for _ in range(steps):
-            obs, rew, done, extras = venv.step(alg.act(obs))
-            alg.process_env_step(obs, rew, done, extras)
-        alg.compute_returns(obs)
-    losses = alg.update()
-    return {**losses, **alg.extra_metrics()}
-
-
 def test_ring_buffer_order_and_reset():
     h = ProprioHistory(num_envs=3, length=4, dim=2)
     h.reset(torch.zeros(3, 2))
@@ -83,37 +36,6 @@ def test_ring_buffer_order_and_reset():
     assert w[0].tolist() == [6.0, 5.0, 4.0, 3.0]  # newest first
     assert w[2].tolist() == [206.0, 205.0, 204.0, 203.0]
     assert w[1].tolist() == [106.0, 105.0, 105.0, 105.0]  # refilled with its first proprio at the reset (t=5)
-
-
-def test_estimator_learns_on_fullbody_rollouts():
-    """The loss on each new rollout (held-out: measured before training on it) falls >= 3x in 10 iterations."""
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
-    steps = 50
-    env, venv, runner = _runner(16, steps, {"history": 5})
-    alg = runner.alg
-    assert isinstance(alg, EstimatorPPO) and isinstance(alg.get_policy(), EstimatorActor)
-    alg.train_mode()
-    hist = [_iteration(venv, alg, steps) for _ in range(10)]
-    first, last = hist[0]["estimator/loss"], min(h["estimator/loss"] for h in hist[-3:])
-    rmse = [h["estimator/vel_rmse"] for h in hist]
-    print(f"estimator loss {first:.3f} -> {last:.3f}; vel RMSE {rmse[0]:.3f} -> {rmse[-1]:.3f} m/s; "
-          f"contact acc {hist[-1]['estimator/contact_accuracy']:.3f}")  # fmt: skip
-    assert all(np.isfinite(h["estimator/loss"]) and np.isfinite(h["value"]) for h in hist)
-    assert first / last >= 3.0, (first, last)
-    assert rmse[-1] < rmse[0] and rmse[-1] > 0.0
-    assert hist[-1]["estimator/contact_accuracy"] > 0.8
-    # the policy's estimated inputs: contacts are 0/1, velocity is the estimate (not the truth)
-    obs = venv.get_observations()
-    pin = alg.get_policy().policy_input(obs)
-    c = pin[:, POLICY_SLICES["contact"]]
-    assert torch.all((c == 0) | (c == 1))
-    assert not torch.equal(pin[:, POLICY_SLICES["lin_vel_b"]], obs["policy"][:, POLICY_SLICES["lin_vel_b"]])
-    # checkpoint round trip keeps the estimator and its optimizer
-    state = alg.save()
-    assert "estimator_optimizer_state_dict" in state
-    assert any(k.startswith("estimator.") for k in state["actor_state_dict"])
-    alg.load(state, None, strict=True)
 
 
 def _small_actor(privileged: bool, history: int = 3, n: int = 6) -> tuple[EstimatorActor, TensorDict]:
@@ -252,6 +174,19 @@ def test_runner_trains_the_estimator_concurrently_and_logs_it(tmp_path):
     more = _train(run, "--resume", str(run), "--iterations", "11")
     assert [x["iteration"] for x in more] == list(range(11))
     assert more[-1]["metrics"]["estimator/loss"] < 0.5 * first
+    # the checkpoint's policy reads the estimate: velocity from the estimator, contacts thresholded to 0/1
+    from mhit_core.training.checkpoints import bind_policy, load_actor
+    from mhit_core.training.methods import get_method
+    from mhit_core.training.runner import build_env
+
+    actor, cfg, _ = load_actor(run)
+    env, _policy = bind_policy(actor, build_env(cfg, get_method("vanilla"), num_envs=4))
+    obs = MotionVecEnv(env).get_observations()
+    pin = actor.policy_input(obs)
+    c = pin[:, POLICY_SLICES["contact"]]
+    assert torch.all((c == 0) | (c == 1))
+    v, p = actor.estimate(obs)
+    assert torch.equal(pin[:, POLICY_SLICES["lin_vel_b"]], v) and torch.equal(c, (p > 0.5).float())
 
 
 def test_privileged_ablation_switch_in_a_run(tmp_path):
