@@ -5,6 +5,10 @@ Examples:
   mhit train --resume runs/bf0                      # continue after SIGTERM / a crash, same lambda sequence
   mhit train --resume runs/bf0 --iterations 600     # ... and extend the run
   mhit train --motion trot --out runs/t --set ppo.learning_rate=3e-4 --set policy.actor_hidden_dims=[128,128]
+  mhit train --motion trot --method mhit --from zoo/trot/policy.pt --out runs/tm   # SRB -> full body along lambda
+  mhit train --motion trot --method it --from zoo/trot/policy.pt --out runs/ti     # DeepMimic on the SRB reference
+  mhit train ... --set estimator.privileged=true     # full body: true velocity/contacts (estimator ablation)
+  mhit train ... --set disturbance.enabled=true      # add the disturbance grid to eval.json
 
 On SIGTERM the current iteration finishes, a checkpoint is written, status.json says `cancelled`, and the exit
 code is 143.
