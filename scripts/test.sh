@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Runs the test suite (installs first: venv, pip, Debian's chromium for browser tests).
+# Runs the test suite (installs first: venv, pip, Debian's chromium for browser tests and postgresql for
+# the PostgreSQL tests).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/scripts/bootstrap.sh" --browser
+bash "$root/scripts/bootstrap.sh" --postgres
 cd "$root"
 export GIT_PYTHON_REFRESH=quiet
 "$root/.venv/bin/ruff" check .
