@@ -57,6 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--wait", type=float, default=180.0, help="seconds to wait for the job's first metrics"
     )
     parser.add_argument(
+        "--api-log-level",
+        default="warning",
+        help="mhit serve --log-level (info: uvicorn's access log on, a line per request; default warning)",
+    )
+    parser.add_argument(
         "--history",
         type=int,
         default=2000,
@@ -217,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
     env = dict(os.environ, PYTHONPATH=str(ROOT), GIT_PYTHON_REFRESH="quiet")
     serve = [sys.executable, "-m", "jobs.cli", "serve", "--port", str(port), "--data", str(tmp / "data")]
     api = subprocess.Popen(
-        [*serve, "--workers", "0", "--viewer", "off", "--log-level", "warning"],
+        [*serve, "--workers", "0", "--viewer", "off", "--log-level", args.api_log_level],
         env=env,
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
