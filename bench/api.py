@@ -16,8 +16,9 @@ The load generator is one asyncio process (uvloop when installed) writing raw HT
 sockets (~tens of microseconds per request), separate from the API process; its CPU still shares the
 machine. Each endpoint runs for at most `--seconds` seconds or `--requests` requests per model. The
 baseline is `/healthz` measured the same way in the same run (ratio p99(endpoint) / p99(healthz)); the
-bar's ratio is p99 / 50 ms. `versions` counts distinct answers seen: the caches were invalidated by the
-training job's writes during the measurement, not served from one frozen entry.
+bar's ratio is p99 / 50 ms. `vers` counts distinct answers seen: the caches were invalidated by the
+training job's writes during the measurement, not served from one frozen entry. `api us` and `gen us` are
+the CPU microseconds per answered request of the API process and of the load generator (from /proc).
 
   mhit bench api [--clients 50] [--seconds 10] [--requests 20000] [--think 0.5] [--model both]
 """
@@ -77,31 +78,66 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-async def _read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
-    """One HTTP/1.1 response: status and body (Content-Length or chunked)."""
-    head = await reader.readuntil(b"\r\n\r\n")
-    status = int(head[9:12])
-    length = None
-    chunked = False
-    for line in head.split(b"\r\n")[1:]:
-        name, _, value = line.partition(b":")
-        name = name.strip().lower()
-        if name == b"content-length":
-            length = int(value)
-        elif name == b"transfer-encoding" and b"chunked" in value.lower():
-            chunked = True
-    if length is not None:
-        return status, await reader.readexactly(length)
-    if not chunked:
-        return status, b""
-    parts = []
-    while True:
-        size = int((await reader.readuntil(b"\r\n")).split(b";")[0], 16)
-        if size == 0:
-            await reader.readuntil(b"\r\n")
-            return status, b"".join(parts)
-        parts.append(await reader.readexactly(size))
-        await reader.readexactly(2)
+class _Connection(asyncio.BufferedProtocol):
+    """One keep-alive HTTP/1.1 connection that reads answers straight into a reusable buffer.
+
+    The load generator shares the cores with the API, so it must cost little per request: no parser
+    library, no copies of the body (asyncio's StreamReader copies a 150 KB answer several times).
+    """
+
+    def __init__(self) -> None:
+        self.buf = bytearray(1 << 18)
+        self.n = 0
+        self.need = -1  # bytes of the whole answer once its head has arrived
+        self.body_at = 0
+        self.status = 0
+        self.done: asyncio.Future | None = None
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def get_buffer(self, sizehint: int) -> memoryview:
+        if len(self.buf) - self.n < 65536:
+            self.buf.extend(bytes(len(self.buf)))
+        return memoryview(self.buf)[self.n :]
+
+    def buffer_updated(self, nbytes: int) -> None:
+        self.n += nbytes
+        if self.need < 0:
+            end = self.buf.find(b"\r\n\r\n", 0, self.n)
+            if end < 0:
+                return
+            head = bytes(self.buf[:end]).lower()
+            self.status = int(head[9:12])
+            at = head.find(b"\r\ncontent-length:")
+            if at < 0:
+                return self._finish(ConnectionError("answer without Content-Length"))
+            stop = head.find(b"\r\n", at + 2)
+            self.body_at = end + 4
+            self.need = self.body_at + int(head[at + 17 : stop if stop > 0 else len(head)])
+        if self.n >= self.need:
+            self._finish(None)
+
+    def _finish(self, exc: Exception | None) -> None:
+        if self.done is not None and not self.done.done():
+            if exc is None:
+                self.done.set_result((self.status, self.need))
+            else:
+                self.done.set_exception(exc)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._finish(exc or ConnectionError("connection closed"))
+
+    async def get(self, request: bytes) -> tuple[int, int]:
+        """Send one request, wait for its whole answer: (status, size). The body stays in `self.buf`."""
+        self.n, self.need = 0, -1
+        self.done = asyncio.get_running_loop().create_future()
+        self.transport.write(request)
+        return await self.done
+
+    def body_digest(self) -> int:
+        return hash(bytes(self.buf[self.body_at : self.need]))
 
 
 async def _drive(
@@ -114,32 +150,36 @@ async def _drive(
     remaining = [requests]
     request = f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nAccept: application/json\r\n\r\n".encode()
     rng = random.Random(0)
+    loop = asyncio.get_running_loop()
     deadline = time.perf_counter() + seconds
 
     async def one(phase: float) -> None:
         nonlocal errors
-        reader, writer = await asyncio.open_connection(host, port)
+        transport, conn = await loop.create_connection(_Connection, host, port)
+        k = 0
         try:
             if think > 0:
                 await asyncio.sleep(phase)
             while remaining[0] > 0 and time.perf_counter() < deadline:
                 remaining[0] -= 1
                 t0 = time.perf_counter()
-                writer.write(request)
                 try:
-                    status, body = await _read_response(reader)
-                except (asyncio.IncompleteReadError, ConnectionError):
+                    status, _ = await conn.get(request)
+                except ConnectionError:
                     errors += 1
-                    reader, writer = await asyncio.open_connection(host, port)
+                    transport.close()
+                    transport, conn = await loop.create_connection(_Connection, host, port)
                     continue
                 latencies.append(time.perf_counter() - t0)
                 if status != 200:
                     errors += 1
-                seen.add(hash(body))
+                if k % 8 == 0:  # every 8th answer: which versions of the answer were served
+                    seen.add(conn.body_digest())
+                k += 1
                 if think > 0:
                     await asyncio.sleep(think * (0.5 + rng.random()))
         finally:
-            writer.close()
+            transport.close()
 
     t_start = time.perf_counter()
     await asyncio.gather(*(one(rng.random() * think) for _ in range(clients)))
@@ -322,9 +362,12 @@ def run(args: argparse.Namespace) -> int:
             results[model] = {}
             for name, path in targets:
                 _load(host, port, path, min(args.clients, 10), 50, 3, 0.0)  # warm-up
-                results[model][name] = _load(
-                    host, port, path, args.clients, args.requests, args.seconds, think
-                )
+                c0 = (_cpu_s(api.pid), _cpu_s(os.getpid()))
+                r = _load(host, port, path, args.clients, args.requests, args.seconds, think)
+                n = max(1, len(r["latencies"]))
+                r["api_us"] = (_cpu_s(api.pid) - c0[0]) / n * 1e6  # CPU per answered request
+                r["gen_us"] = (_cpu_s(os.getpid()) - c0[1]) / n * 1e6
+                results[model][name] = r
         wall = time.perf_counter() - wall0
         if history is not None:
             history.stop.set()
@@ -354,7 +397,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"\n{desc}")
             print(
                 f"{'endpoint':28s} {'n':>6s} {'err':>4s} {'req/s':>7s} {'vers':>5s} {'p50 ms':>7s} "
-                f"{'p95 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} {'p99/hz':>7s} {'p99/50ms':>8s}"
+                f"{'p95 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} {'p99/hz':>7s} {'p99/50ms':>8s} "
+                f"{'api us':>6s} {'gen us':>6s}"
             )
             base_p99 = _pct(per["/healthz"]["latencies"], 0.99)
             for name, r in per.items():
@@ -363,7 +407,7 @@ def run(args: argparse.Namespace) -> int:
                 print(
                     f"{name:28s} {len(lat):6d} {r['errors']:4d} {len(lat) / r['elapsed']:7.0f} "
                     f"{r['versions']:5d} {p50:7.1f} {p95:7.1f} {p99:7.1f} {max(lat) * 1e3:7.1f} "
-                    f"{p99 / (base_p99 * 1e3):7.2f} {p99 / BAR_MS:8.2f}"
+                    f"{p99 / (base_p99 * 1e3):7.2f} {p99 / BAR_MS:8.2f} {r['api_us']:6.0f} {r['gen_us']:6.0f}"
                 )
             worst = max(_pct(per[n]["latencies"], 0.99) * 1e3 for n in per if n != "/healthz")
             verdict = "meets" if worst <= BAR_MS else "misses"
