@@ -283,8 +283,9 @@ class Trainer:
             return False
         if self.resume:
             recorded = ((self.cfg.resolved.get("rsl_rl") or {}).get("actor") or {}).get("class_name")
-            if recorded is not None:
-                return "EstimatorActor" in str(recorded)
+            if recorded is not None and "EstimatorActor" not in str(recorded):
+                self.cfg.estimator.enabled = False  # config.json then says what the run trains with
+                return False
         return True
 
     def _imitation_reference(self) -> Any:
