@@ -99,20 +99,23 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int, convers
             b.bind(k)[:] = v
         b.forward(stage=sim._stage_vel)
 
-    def env_run() -> float:
+    def env_run() -> tuple[float, float]:
         restore()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for k in range(steps):
             sim.step(cmds[k])
             sim.state()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
     env_t, cmp_t, raw_t, sub_t = [], [], [], []
+    env_cpu, raw_cpu = [], []
     taus = np.zeros((steps, n, 12))
     for _ in range(repeats):
-        env_t.append(env_run())
+        wall, cpu = env_run()
+        env_t.append(wall)
+        env_cpu.append(cpu)
         sim.set_conversion(compare)
-        cmp_t.append(env_run())
+        cmp_t.append(env_run()[0])
         sim.set_conversion(conversion)
         restore()
         for k in range(steps):  # record the torques per period for the raw runs (untimed)
@@ -120,11 +123,12 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int, convers
             taus[k] = sim._tau
         restore()
         ctrl = b.bind("ctrl")
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for k in range(steps):
             ctrl[:] = taus[k]
             b.step(nstep=sim.substeps, stage=sim._stage_vel)
         raw_t.append(time.perf_counter() - t0)
+        raw_cpu.append(time.process_time() - c0)
         restore()
         t0 = time.perf_counter()
         for k in range(steps):
@@ -163,6 +167,7 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int, convers
         "env_steps_per_s": env,
         "raw_steps_per_s": raw,
         "ratio": env / raw,
+        "ratio_cpu": min(raw_cpu) / min(env_cpu),  # CPU seconds of the process (all threads): less load-noisy
         "compare_conversion": compare,
         "compare_env_steps_per_s": cmp,
         "compare_ratio": cmp / raw,
@@ -267,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"N={n:4d} substeps={r['substeps']:2d} threads={args.threads}: env ({r['conversion']}) "
                 f"{r['env_steps_per_s']:9.0f} steps/s, raw Batch.step {r['raw_steps_per_s']:9.0f} steps/s, ratio "
-                f"{r['ratio']:.3f}  (env with {r['compare_conversion']} {r['compare_env_steps_per_s']:.0f} steps/s, "
+                f"{r['ratio']:.3f}, CPU-time ratio {r['ratio_cpu']:.3f}  (env with {r['compare_conversion']} {r['compare_env_steps_per_s']:.0f} steps/s, "
                 f"ratio {r['compare_ratio']:.3f}; raw per-substep calls {r['raw_per_substep_call_steps_per_s']:.0f}, "
                 f"ratio to them {r['ratio_vs_per_substep_calls']:.3f}, "
                 f"rollout {r['rollout_steps_per_s']:.0f}; physics {r['physics_steps_per_s']:.0f} mj_steps/s)"
