@@ -31,7 +31,7 @@ from mhit_core.motions.base import StepContext, orientation_error
 from mhit_core.observations import CRITIC_DIM, POLICY_DIM, POLICY_SLICES, critic_obs, policy_obs
 from mhit_core.rewards import RewardInputs, heading_velocity, total_reward
 from mhit_core.robot import go1
-from mhit_core.srb.dynamics import mtv_rel, so3_exp
+from mhit_core.srb.dynamics import c_exp, c_mm, mtv_rel, so3_exp
 from mhit_core.state import Backend, BodyInit, BodyState, LegCommand
 
 
@@ -118,12 +118,43 @@ class MotionEnv:
         self.nonfinite_total = 0
         self._obs: dict[str, torch.Tensor] | None = None
         self._feet_b: tuple[BodyState, torch.Tensor] | None = None
-        self._command_fn = _maybe_compile(self._command, self.cfg.compile)
-        self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile)
-        self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile)
+        # The fused step (SRB backend with `compile`): the whole step, resets and observations included, as two
+        # compiled graphs; the generic path (any backend) compiles only the task's pieces.
+        self.fused = bool(self.cfg.compile) and _is_srb(backend)
+        self._command_fn = _maybe_compile(self._command, self.cfg.compile and not self.fused)
+        self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not self.fused)
+        self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not self.fused)
+        self._tables_t: dict[str, torch.Tensor] = {}
+        if self.fused:
+            for f in dataclasses.fields(self.tables):
+                t = getattr(self.tables, f.name)
+                if isinstance(t, torch.Tensor) and t.dim() >= 2:
+                    self._tables_t[f.name] = t.permute(tuple(range(t.dim() - 1, -1, -1))).contiguous()
+            # component-first storage behind the environment-first shapes (see `_cf`)
+            self.commands, self.prev_stance = _cf(self.commands), _cf(self.prev_stance)
+            self.liftoff_world, self.liftoff_base = _cf(self.liftoff_world), _cf(self.liftoff_base)
+            init = motion.initial_state(n, dev)
+            self._init_all = BodyInit(*(_cf(t) for t in (init.pos, init.rot, init.lin_vel, init.ang_vel)))
+            # no environment restarts (distinct tensors: an input passed twice would specialise the graph)
+            self._no_reset = (
+                torch.zeros(n, dtype=torch.bool, device=dev),
+                torch.zeros(12, n, device=dev).T,
+                torch.zeros(3, n, device=dev).T,
+            )
+            self._pre_fn = _maybe_compile(self._fused_pre, True, fullgraph=True)
+            self._post_fn = _maybe_compile(self._fused_post, True, fullgraph=True)
         self.reset()
 
     # -- plan lookup --------------------------------------------------------------------------------------
+
+    def _take(self, name: str, idx: torch.Tensor) -> torch.Tensor:
+        """Rows `idx` of the plan table `name` (index_select: 3-6x cheaper than advanced indexing on a CPU). The
+        fused step reads tables stored transposed, so the rows come out component-first (see `_cf`)."""
+        table_t = self._tables_t.get(name) if self.fused else None
+        if table_t is None:
+            return getattr(self.tables, name).index_select(0, idx)
+        dims = tuple(range(table_t.dim() - 1, -1, -1))
+        return table_t.index_select(table_t.dim() - 1, idx).permute(dims)
 
     def _row(self, step: torch.Tensor) -> torch.Tensor:
         p = self.tables.period_steps
@@ -132,24 +163,31 @@ class MotionEnv:
     def _phase_at(self, step: torch.Tensor) -> torch.Tensor:
         p = self.tables.period_steps
         row = step % p if self.periodic else step.clamp(max=p)
-        return self.tables.phase.index_select(0, row)
+        return self._take("phase", row)
 
     # -- resets -------------------------------------------------------------------------------------------
 
     def _noisy_init(self, n: int) -> BodyInit:
-        init = self.motion.initial_state(n, self.device)
-        z = self.cfg.init_noise
+        return self._init_from_noise(self.motion.initial_state(n, self.device), self._draw_init_noise(n))
+
+    def _draw_init_noise(self, n: int) -> torch.Tensor:
+        """(n, 12) uniform draws in [0, 1) for the initial-state noise of n resets: rotation, position, linear
+        and angular velocity, in that order (one stream: the eager and the fused step draw the same numbers)."""
         g = self.generator
+        return torch.cat([torch.rand((n, 3), device=self.device, generator=g) for _ in range(4)], dim=-1)
 
-        def u(scale: float, shape=(n, 3)) -> torch.Tensor:
-            return (2.0 * torch.rand(shape, device=self.device, generator=g) - 1.0) * scale
+    def _init_from_noise(self, init: BodyInit, raw: torch.Tensor) -> BodyInit:
+        """The motion's initial state plus `InitNoise` from the draws of `_draw_init_noise` (a pure function)."""
+        z = self.cfg.init_noise
 
-        rot = so3_exp(u(z.rot)) @ init.rot
+        def u(k: int, scale: float) -> torch.Tensor:
+            return (2.0 * raw[:, 3 * k : 3 * k + 3] - 1.0) * scale
+
         return BodyInit(
-            pos=init.pos + u(z.pos),
-            rot=rot,
-            lin_vel=init.lin_vel + u(z.lin_vel),
-            ang_vel=init.ang_vel + u(z.ang_vel),
+            pos=init.pos + u(1, z.pos),
+            rot=so3_exp(u(0, z.rot)) @ init.rot,
+            lin_vel=init.lin_vel + u(2, z.lin_vel),
+            ang_vel=init.ang_vel + u(3, z.ang_vel),
         )
 
     def reset(self, ids: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -182,6 +220,8 @@ class MotionEnv:
     # -- observations -------------------------------------------------------------------------------------
 
     def _observe(self, state: BodyState | None = None) -> dict[str, torch.Tensor]:
+        if self.fused and state is None:
+            return self._fused_finish(*self._no_reset)
         s = state if state is not None else self.backend.state()
         self.phase, pol, crit = self._observe_fn(s, self.episode_length_buf, self.commands)
         obs = {"policy": pol, "critic": crit}
@@ -209,9 +249,8 @@ class MotionEnv:
         phase = self._phase_at(step)
         pol = policy_obs(s, phase, commands).float()
         row = self._row(step)
-        tb = self.tables
-        target = tb.kf_pos.index_select(0, tb.keyframe.index_select(0, row))
-        return phase, pol, critic_obs(pol, s, tb.stance.index_select(0, row), target).float()
+        target = self._take("kf_pos", self._take("keyframe", row))
+        return phase, pol, critic_obs(pol, s, self._take("stance", row), target).float()
 
     def get_observations(self) -> dict[str, torch.Tensor]:
         if self._obs is None:
@@ -221,6 +260,8 @@ class MotionEnv:
     # -- the step -----------------------------------------------------------------------------------------
 
     def step(self, actions: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
+        if self.fused:
+            return self._step_fused(actions)
         actions = torch.nan_to_num(actions.to(self.device, torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
         step = self.episode_length_buf
         s0 = self.backend.state()
@@ -276,10 +317,9 @@ class MotionEnv:
     ) -> tuple[torch.Tensor, ...]:
         """Steps 1-4 as a function of tensors (compiled with `MotionEnvConfig.compile`). `feet_b`: the feet of
         `s0` in its base frame when the last observation already computed them (None: computed here)."""
-        tb = self.tables
         row = self._row(step)
-        stance = tb.stance.index_select(0, row)  # index_select: 3-6x cheaper than tb.stance[row] on a CPU
-        kf = tb.keyframe.index_select(0, row)
+        stance = self._take("stance", row)
+        kf = self._take("keyframe", row)
         rot0 = s0.rot.float()
         lift = (prev_stance & ~stance).unsqueeze(-1).float()
         feet0 = s0.feet.float()
@@ -290,7 +330,7 @@ class MotionEnv:
         grf, residual = self.converter(actions, rot0, stance)
         phase_mid = ((step.float() + 0.5) * self.control_dt / self.motion.duration).clamp(0.0, 1.0)
         ctx = StepContext(
-            step=step, idx=row, state=s0, stance=stance, swing_s=tb.swing_s.index_select(0, row), command=commands,
+            step=step, idx=row, state=s0, stance=stance, swing_s=self._take("swing_s", row), command=commands,
             liftoff_world=liftoff_world, liftoff_base=liftoff_base, phase=phase_mid, kf=kf,
         )  # fmt: skip
         nominal = self.motion.nominal_swing(ctx, self.shoulders_b, self.nominal_feet_b)
@@ -305,15 +345,14 @@ class MotionEnv:
         commands: torch.Tensor,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
         """Steps 5-6 as a function of tensors: reward, its terms, tracker increments, terminated, timeouts."""
-        tb = self.tables
         row = self._row(step)
-        kf = tb.keyframe.index_select(0, row)
+        kf = self._take("keyframe", row)
         inp = RewardInputs(
             pos=s1.pos.float(), rot=s1.rot.float(), lin_vel=s1.lin_vel.float(), ang_vel=s1.ang_vel.float(),
             grf=grf, residual=residual, command=commands, axis=self.axis,
-            target_pos=tb.kf_pos.index_select(0, kf), target_rot=tb.kf_rot.index_select(0, kf),
-            target_mask=tb.kf_mask.index_select(0, kf), air=tb.air.index_select(0, row),
-            landing=tb.landing.index_select(0, row),
+            target_pos=self._take("kf_pos", kf), target_rot=self._take("kf_rot", kf),
+            target_mask=self._take("kf_mask", kf), air=self._take("air", row),
+            landing=self._take("landing", row),
         )  # fmt: skip
         neg, pos = self.motion.reward_terms(inp)
         reward = torch.nan_to_num(total_reward(neg, pos), nan=0.0, posinf=0.0, neginf=0.0)
@@ -356,9 +395,207 @@ class MotionEnv:
         tr.steps += 1.0
         tr.trunk_contact |= s.trunk_contact.to(torch.bool)
         if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
-            tol = go1.FOOT_RADIUS + 0.002 + self.cfg.wall_contact_tol
-            near_wall = s.feet[..., 0] > self.scene.wall_distance - tol
-            tr.wall_contact |= (s.contact.to(torch.bool) & near_wall).any(-1)
+            tr.wall_contact |= self._wall_touch(s)
+
+    # -- the fused SRB step (`compile`) -------------------------------------------------------------------
+    #
+    # The same step in two pure functions of tensors that torch.compile turns into a few fused C++ loops:
+    # `_fused_pre` (steps 1-7: command, SRB control period with its non-finite guard, rewards, tracker,
+    # termination, success, episode metrics) and `_fused_post` (step 8: every environment goes through the reset
+    # arithmetic and `torch.where` keeps the result where it ended, then the observations). Between them the
+    # only eager work is drawing the reset noise for the environments that ended, with the same generator calls
+    # in the same order as the generic path, so both paths consume one random stream (tests/test_env.py compares
+    # them). The state stays in the backend's tensors (`SRBSim._p` ...), so every other tool works unchanged.
+
+    def _srb_comps(self) -> tuple[torch.Tensor, ...]:
+        b = self.backend
+        return (b._p, b._v, b._rot, b._mom, b._feet, b._hold, b._pinned, b._contact, b._grf, b.trunk_contact)
+
+    def _srb_state(self, comps: tuple[torch.Tensor, ...], nonfinite: torch.Tensor) -> BodyState:
+        p, v, rot, mom, feet, _, _, contact, grf, trunk = comps
+        pos, rot, lin_vel, ang_vel, feet, contact, grf = self.backend._state_views(
+            p, v, rot, mom, feet, contact, grf
+        )
+        return BodyState(
+            pos=pos, rot=rot, lin_vel=lin_vel, ang_vel=ang_vel, feet=feet, contact=contact, grf=grf,
+            trunk_contact=trunk, nonfinite=nonfinite,
+        )  # fmt: skip
+
+    def _step_fused(
+        self, actions: torch.Tensor
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
+        b = self.backend
+        # Always the same autograd mode and plain (non-inference) tensors in and out: one graph whether the caller
+        # steps under torch.inference_mode (the trainer's rollout) or not (tests, tools), and state tensors that
+        # stay writable everywhere.
+        with torch.inference_mode(False), torch.no_grad():
+            out = self._pre_fn(
+                actions.to(self.device).clone(), self._srb_comps(), b._ext, self.episode_length_buf,
+                self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands,
+            )  # fmt: skip
+        comps, nonfinite, self.prev_stance, self.liftoff_world, self.liftoff_base, self.episode_length_buf = (
+            out[:6]
+        )
+        reward, terms, terminated, time_outs, done, success, metrics = out[6:]
+        self._set_srb(comps, nonfinite)
+        n_bad = int(nonfinite.sum())
+        self.nonfinite_total += n_bad
+        b.nonfinite_total += n_bad
+        info: dict[str, Any] = {
+            "reward_terms": terms,
+            "time_outs": time_outs,
+            "terminated": terminated,
+            "success": success,
+            "episode_done": done,
+            "nonfinite": nonfinite,
+            "nonfinite_count": n_bad,
+        }
+        ids = done.nonzero().squeeze(-1)
+        n = int(ids.numel())
+        if n > 0:
+            info["episode_metrics"] = metrics
+            n_all, dev = self.num_envs, self.device
+            with torch.inference_mode(False):
+                raw = torch.zeros(12, n_all, device=dev).index_copy_(1, ids, self._draw_init_noise(n).T).T
+                cmd = self.motion.sample_commands(n, dev, self.generator).to(self.commands.dtype)
+                cmd = torch.zeros(3, n_all, device=dev).index_copy_(1, ids, cmd.T).T
+            obs = self._fused_finish(done, raw, cmd)
+        else:
+            obs = self._fused_finish(*self._no_reset)
+        return obs, reward, done, info
+
+    def _init_components(self, raw: torch.Tensor) -> BodyInit:
+        """`_init_from_noise(initial state of all N, raw)` in component form (Rodrigues and the rotation product
+        written out per entry; the same values up to float rounding), as environment-first views."""
+        z, init = self.cfg.init_noise, self._init_all
+        rw = raw.T  # (12, N), contiguous
+
+        def u(k: int, scale: float) -> list[torch.Tensor]:
+            return [(2.0 * rw[3 * k + i] - 1.0) * scale for i in range(3)]
+
+        r0 = [list(row.unbind(0)) for row in init.rot.permute(1, 2, 0).unbind(0)]
+        rot = c_mm(c_exp(u(0, z.rot)), r0)
+        stack = torch.stack
+
+        def plus(x: torch.Tensor, k: int, scale: float) -> torch.Tensor:
+            return stack([a + b for a, b in zip(x.T.unbind(0), u(k, scale), strict=True)]).T
+
+        return BodyInit(
+            pos=plus(init.pos, 1, z.pos),
+            rot=stack([stack(row) for row in rot]).permute(2, 0, 1),
+            lin_vel=plus(init.lin_vel, 2, z.lin_vel),
+            ang_vel=plus(init.ang_vel, 3, z.ang_vel),
+        )
+
+    def _fused_finish(
+        self, done: torch.Tensor, raw: torch.Tensor, cmd: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        with torch.inference_mode(False), torch.no_grad():
+            out = self._post_fn(
+                done, raw, cmd, self._srb_comps(), self.episode_length_buf, self.commands, self.prev_stance,
+                self.liftoff_world, self.liftoff_base,
+            )  # fmt: skip
+        comps, self.episode_length_buf, self.commands, self.prev_stance = out[:4]
+        self.liftoff_world, self.liftoff_base, self.phase, pol, crit = out[4:]
+        self._set_srb(comps, self.backend.nonfinite)
+        self._obs = {"policy": pol, "critic": crit}
+        return self._obs
+
+    def _set_srb(self, comps: tuple[torch.Tensor, ...], nonfinite: torch.Tensor) -> None:
+        b = self.backend
+        b._p, b._v, b._rot, b._mom, b._feet, b._hold, b._pinned, b._contact, b._grf, b.trunk_contact = comps
+        b.nonfinite = nonfinite
+        b._state = None
+
+    def _fused_pre(
+        self,
+        actions: torch.Tensor,
+        comps: tuple[torch.Tensor, ...],
+        ext: torch.Tensor,
+        step: torch.Tensor,
+        prev_stance: torch.Tensor,
+        liftoff_world: torch.Tensor,
+        liftoff_base: torch.Tensor,
+        commands: torch.Tensor,
+    ) -> tuple:
+        """Steps 1-7 of `step` as one function of tensors (the tracker's sums are replaced, not updated in place)."""
+        actions = torch.nan_to_num(actions.to(torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        s0 = self._srb_state(comps, self.backend.nonfinite)
+        stance, grf, residual, target, liftoff_world, liftoff_base = self._command(
+            actions, step, s0, prev_stance, liftoff_world, liftoff_base, commands
+        )
+        comps, bad = self.backend.step_tensors(
+            comps, LegCommand(stance=stance, grf=grf, foot_target=target), ext
+        )
+        s1 = self._srb_state(comps, bad)
+        reward, terms, track, terminated, time_outs = self._evaluate(s1, grf, residual, step, commands)
+        self._track_replace(track, s1)
+        done = terminated | time_outs
+        success = self.motion.success(s1, self.tracker) & time_outs
+        metrics = self.tracker.metrics()
+        return (
+            comps, bad, _cf(stance), _cf(liftoff_world), _cf(liftoff_base), step + 1,
+            reward, terms, terminated, time_outs, done, success, metrics,
+        )  # fmt: skip
+
+    def _fused_post(
+        self,
+        done: torch.Tensor,
+        raw: torch.Tensor,
+        cmd: torch.Tensor,
+        comps: tuple[torch.Tensor, ...],
+        step: torch.Tensor,
+        commands: torch.Tensor,
+        prev_stance: torch.Tensor,
+        liftoff_world: torch.Tensor,
+        liftoff_base: torch.Tensor,
+    ) -> tuple:
+        """Step 8 as one function of tensors: the environments where `done` restart (`raw`: their noise draws,
+        `cmd`: their new commands, both dense over N), then the observations of every environment."""
+        comps = self.backend.reset_where(done, self.backend.reset_values_c(self._init_components(raw)), comps)
+        d1, d2 = done.unsqueeze(-1), done[:, None, None]
+        step = torch.where(done, 0, step)
+        commands = torch.where(d1, cmd, commands)
+        prev_stance = prev_stance | d1
+        s = self._srb_state(comps, self.backend.nonfinite)
+        feet = s.feet.to(liftoff_world.dtype)
+        liftoff_world = torch.where(d2, feet, liftoff_world)
+        liftoff_base = torch.where(d2, mtv_rel(s.rot, s.feet, s.pos).float(), liftoff_base)
+        tr = self.tracker
+        tr.rotation = torch.where(done, 0.0, tr.rotation)
+        tr.sums = {k: torch.where(done, 0.0, v) for k, v in tr.sums.items()}
+        tr.steps = torch.where(done, 0.0, tr.steps)
+        tr.ori_steps = torch.where(done, 0.0, tr.ori_steps)
+        tr.trunk_contact = tr.trunk_contact & ~done
+        tr.wall_contact = tr.wall_contact & ~done
+        phase, pol, crit = self._observe_groups(s, step, commands)
+        return (
+            comps,
+            step,
+            _cf(commands),
+            _cf(prev_stance),
+            _cf(liftoff_world),
+            _cf(liftoff_base),
+            phase,
+            pol,
+            crit,
+        )
+
+    def _track_replace(self, track: dict[str, torch.Tensor], s: BodyState) -> None:
+        """`_apply_track` with new tensors instead of in-place updates (inside a compiled graph)."""
+        tr = self.tracker
+        tr.rotation = tr.rotation + track["rotation"]
+        tr.ori_steps = tr.ori_steps + track["ori_steps"]
+        tr.sums = {k: (v + track[k] if k in track else v) for k, v in tr.sums.items()}
+        tr.steps = tr.steps + 1.0
+        tr.trunk_contact = tr.trunk_contact | s.trunk_contact.to(torch.bool)
+        if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
+            tr.wall_contact = tr.wall_contact | self._wall_touch(s)
+
+    def _wall_touch(self, s: BodyState) -> torch.Tensor:
+        tol = go1.FOOT_RADIUS + 0.002 + self.cfg.wall_contact_tol
+        near_wall = s.feet[..., 0] > self.scene.wall_distance - tol
+        return (s.contact.to(torch.bool) & near_wall).any(-1)
 
     # -- helpers for tools --------------------------------------------------------------------------------
 
@@ -377,12 +614,28 @@ class MotionEnv:
         return out
 
 
-def _maybe_compile(fn, enabled: bool):
-    """`torch.compile(fn)` when enabled; if compiling fails (no C++ toolchain, an unsupported construct) the
-    eager function is used, with a warning, so a run never fails for want of a compiler."""
+def _cf(x: torch.Tensor) -> torch.Tensor:
+    """The same tensor stored component-first: the environment index innermost in memory (an (N, 4, 3) view of
+    a contiguous (3, 4, N) tensor). The compiled step then vectorises its loops over environments, 16 at a time,
+    instead of over the 3 or 4 components of a row (masked vectors, ~10x slower); eager code sees the same
+    values and shapes."""
+    dims = tuple(range(x.dim() - 1, -1, -1))
+    return x.permute(dims).contiguous().permute(dims)
+
+
+def _is_srb(backend: Any) -> bool:
+    from mhit_core.srb.sim import SRBSim
+
+    return isinstance(backend, SRBSim)
+
+
+def _maybe_compile(fn, enabled: bool, fullgraph: bool = False):
+    """`torch.compile(fn)` when enabled; if compiling fails (no C++ toolchain, an unsupported construct, a graph
+    break under `fullgraph`) the eager function is used, with a warning, so a run never fails for want of a
+    compiler."""
     if not enabled:
         return fn
-    compiled = torch.compile(fn, dynamic=False)
+    compiled = torch.compile(fn, dynamic=False, fullgraph=fullgraph)
     state = {"fn": compiled}
 
     def call(*args, **kwargs):
@@ -444,7 +697,6 @@ def make_env(
 
         env_kw, be_kw = _split_overrides(overrides, MotionEnvConfig, SRBConfig)
         be_kw.setdefault("scene", m.scene)
-        be_kw.setdefault("compile", bool(env_kw.get("compile", False)))
         sim = SRBSim(num_envs, SRBConfig(**be_kw), device=device)
     elif backend == "fullbody":
         from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim

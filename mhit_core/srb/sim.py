@@ -36,7 +36,10 @@ from mhit_core.srb.dynamics import (
     RigidBodyParams,
     angular_momentum,
     c_angular_velocity,
+    c_const_mv,
     c_cross,
+    c_mtv,
+    c_mv,
     c_rigid_body_step,
     cross,
     mv,
@@ -255,6 +258,9 @@ class SRBSim:
         if self.cfg.compile:
             self._control_fn = torch.compile(self._control_period, dynamic=False)
             self._state_fn = torch.compile(self._state_tensors, dynamic=False)
+        self._inertia_l = self.inertia.double().tolist()
+        self._nom = [self.nominal_feet_b[:, i].reshape(4, 1).contiguous() for i in range(3)]
+        self._standing = self._reset_values(self.standing_init(n))  # constant: where a non-finite body goes
         self.reset(torch.arange(n, device=dev), self.standing_init(n))
 
     # -- writable views in the architecture's layout (environment first; for tests and tools) -------------
@@ -325,27 +331,105 @@ class SRBSim:
             ids = ids.nonzero().squeeze(-1)
         if ids.numel() == 0:
             return
-        dt = self.dtype
-        pos, rot = init.pos.to(dt), init.rot.to(dt)
-        lin_vel, ang_vel = init.lin_vel.to(dt), init.ang_vel.to(dt)
-        com_off = mv(rot, self.com_b.expand_as(pos))
-        self._p[:, ids] = (pos + com_off).T
-        self._v[:, ids] = (lin_vel + cross(ang_vel, com_off)).T  # v_com = v_base + w x (R c)
-        self._rot[:, :, ids] = rot.permute(1, 2, 0)
-        self._mom[:, ids] = angular_momentum(rot, ang_vel, self.inertia).T
-        feet = pos.unsqueeze(1) + mv(rot.unsqueeze(1), self.nominal_feet_b.expand(len(ids), 4, 3))
-        feet = self.push_out(feet, self.cfg.foot_radius)
-        d, _ = self.surface(feet)
-        self._feet[:, :, ids] = feet.permute(2, 1, 0)
+        p, v, rot, mom, feet, touching = self._reset_values(init)
+        self._p[:, ids] = p
+        self._v[:, ids] = v
+        self._rot[:, :, ids] = rot
+        self._mom[:, ids] = mom
+        self._feet[:, :, ids] = feet
         self._hold[:, :, ids] = self.nominal_feet_b.T.unsqueeze(-1)
-        touching = d < self.cfg.foot_radius + self.cfg.contact_margin
-        self._pinned[:, ids] = touching.T
-        self._contact[:, ids] = touching.T
+        self._pinned[:, ids] = touching
+        self._contact[:, ids] = touching
         self._grf[:, :, ids] = 0.0
         self.trunk_contact[ids] = False
         prev, self._state = self._state, None
         if prev is not None and not self.cfg.compile:
             self._state = self._refresh_rows(prev, ids)
+
+    def _reset_values(self, init: BodyInit) -> tuple[torch.Tensor, ...]:
+        """The component-first state (p, v, rot, mom, feet, touching) of bodies placed at `init` (n rows), feet
+        at their nominal stance points pushed out of the surfaces: the arithmetic of every reset (eager rows in
+        `reset`, masked over all N in `reset_where`)."""
+        dt = self.dtype
+        pos, rot = init.pos.to(dt), init.rot.to(dt)
+        lin_vel, ang_vel = init.lin_vel.to(dt), init.ang_vel.to(dt)
+        com_off = mv(rot, self.com_b.expand_as(pos))
+        feet = pos.unsqueeze(1) + mv(rot.unsqueeze(1), self.nominal_feet_b.expand(pos.shape[0], 4, 3))
+        feet = self.push_out(feet, self.cfg.foot_radius)
+        d, _ = self.surface(feet)
+        touching = d < self.cfg.foot_radius + self.cfg.contact_margin
+        out = (
+            (pos + com_off).T,
+            (lin_vel + cross(ang_vel, com_off)).T,  # v_com = v_base + w x (R c)
+            rot.permute(1, 2, 0),
+            angular_momentum(rot, ang_vel, self.inertia).T,
+            feet.permute(2, 1, 0),
+            touching.T,
+        )
+        return tuple(t.contiguous() for t in out)  # component-first storage keeps one layout (no recompiles)
+
+    def reset_values_c(self, init: BodyInit) -> tuple[torch.Tensor, ...]:
+        """`_reset_values` for all N bodies in component form (the same arithmetic up to float rounding; the
+        fused step's resets: contiguous loops over environments instead of (N, 4, 3) rows)."""
+        dt, cfg = self.dtype, self.cfg
+        pos = list(init.pos.to(dt).T.unbind(0))
+        r = [list(row.unbind(0)) for row in init.rot.to(dt).permute(1, 2, 0).unbind(0)]
+        lin, ang = list(init.lin_vel.to(dt).T.unbind(0)), list(init.ang_vel.to(dt).T.unbind(0))
+        c = self._com_b
+        off = [r[i][0] * c[0] + r[i][1] * c[1] + r[i][2] * c[2] for i in range(3)]  # R c
+        wxo = c_cross(ang, off)
+        mom = c_mv(r, c_const_mv(self._inertia_l, c_mtv(r, ang)))  # L = R I_b R^T w
+        feet = self._attached(pos, r, self._nom)
+        d, n = self._surface_c(feet)
+        lift = (cfg.foot_radius - d).clamp_min(0.0)
+        feet = [feet[i] + n[i] * lift for i in range(3)]
+        d, _ = self._surface_c(feet)
+        stack = torch.stack
+        return (
+            stack([pos[i] + off[i] for i in range(3)]), stack([lin[i] + wxo[i] for i in range(3)]),
+            stack([stack(row) for row in r]), stack(mom), stack(feet), d < cfg.foot_radius + cfg.contact_margin,
+        )  # fmt: skip
+
+    def reset_where(
+        self, mask: torch.Tensor, values: tuple[torch.Tensor, ...], comps: tuple[torch.Tensor, ...]
+    ):
+        """`reset` as a pure function of the component state `comps` = (p, v, rot, mom, feet, hold, pinned,
+        contact, grf, trunk_contact): the bodies where `mask` (N,) is set take the reset `values` (p, v, rot,
+        mom, feet, touching) of `_reset_values` / `reset_values_c` over all N (the others ignored). No indexing
+        and no data-dependent branch, so it compiles into the fused step."""
+        p_t, v_t, rot_t, mom_t, feet_t, hold_t, pinned_t, contact_t, grf_t, trunk = comps
+        p, v, rot, mom, feet, touching = values
+        m = mask.to(torch.bool)
+        where = torch.where
+        out = (
+            where(m, p, p_t), where(m, v, v_t), where(m, rot, rot_t), where(m, mom, mom_t),
+            where(m, feet, feet_t), where(m, self.nominal_feet_b.T.unsqueeze(-1), hold_t),
+            where(m, touching, pinned_t), where(m, touching, contact_t), where(m, 0.0, grf_t), trunk & ~m,
+        )  # fmt: skip
+        return tuple(
+            t.contiguous() for t in out
+        )  # one layout in and out of the compiled step (no recompiles)
+
+    def step_tensors(
+        self, comps: tuple[torch.Tensor, ...], cmd: LegCommand, ext: torch.Tensor
+    ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+        """`step` as a pure function: (p, v, rot, mom, feet, hold, pinned) and a command -> the component state
+        after one control period (p, v, rot, mom, feet, hold, pinned, contact, grf, trunk_contact) and the
+        non-finite mask, the non-finite bodies already back at the standing pose (`_guard_nonfinite` without
+        its global check and indexing; the fused step of `MotionEnv` compiles it)."""
+        out = self._control_period(
+            *comps[:7], cmd.stance.to(torch.bool).T, cmd.grf.to(self.dtype).permute(2, 1, 0),
+            cmd.foot_target.to(self.dtype).permute(2, 1, 0), ext,
+        )  # fmt: skip
+        p, v, rot, mom, feet = out[:5]
+        bad = ~(
+            torch.isfinite(p).all(0)
+            & torch.isfinite(v).all(0)
+            & torch.isfinite(mom).all(0)
+            & torch.isfinite(rot).flatten(0, 1).all(0)
+            & torch.isfinite(feet).flatten(0, 1).all(0)
+        )
+        return self.reset_where(bad, self._standing, out), bad
 
     def _refresh_rows(self, prev: BodyState, ids: torch.Tensor) -> BodyState:
         """The cached state with the rows `ids` recomputed (the same per-row arithmetic as a full `state()`, so
@@ -401,6 +485,24 @@ class SRBSim:
         return (
             base, rot, lin_vel, torch.stack(w, dim=-1), feet_t.permute(2, 1, 0).contiguous(),
             contact_t.T.contiguous(), grf_t.permute(2, 1, 0).contiguous(),
+        )  # fmt: skip
+
+    def _state_views(self, p_t, v_t, rot_t, mom_t, feet_t, contact_t, grf_t) -> tuple[torch.Tensor, ...]:
+        """`_state_tensors` with the same values as environment-first *views* of component-first tensors (the
+        environment index innermost in memory): what the fused step of `MotionEnv` computes on, so that the
+        compiler vectorises over environments rather than over 3 or 4 components."""
+        r = [[rot_t[i, j] for j in range(3)] for i in range(3)]
+        p = list(p_t.unbind(0))
+        off = [
+            r[i][0] * self._com_b[0] + r[i][1] * self._com_b[1] + r[i][2] * self._com_b[2] for i in range(3)
+        ]
+        base = torch.stack([p[i] - off[i] for i in range(3)], dim=0).T
+        w = c_angular_velocity(r, list(mom_t.unbind(0)), self._iinv)
+        wxo = c_cross(w, off)  # base-origin velocity: v_base = v_com - w x (R c)
+        lin_vel = torch.stack([v_t[i] - wxo[i] for i in range(3)], dim=0).T
+        return (
+            base, rot_t.permute(2, 0, 1), lin_vel, torch.stack(w, dim=0).T, feet_t.permute(2, 1, 0),
+            contact_t.T, grf_t.permute(2, 1, 0),
         )  # fmt: skip
 
     # -- the control period (component form) --------------------------------------------------------------
