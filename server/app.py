@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import importlib
 import logging
 from collections.abc import AsyncIterator
@@ -57,6 +58,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         eager = None
         if svc.viewer is not None and settings.viewer == "eager":
             eager = asyncio.create_task(asyncio.to_thread(_start_viewer, svc.viewer))
+        # Everything imported and built so far lives as long as the process: move it out of the cyclic
+        # collector's way, so a full collection scans only newer objects (~135k objects here, a full
+        # collection of them paused the event loop for ~100 ms on the development VM).
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:
