@@ -31,6 +31,7 @@ import threading
 
 import mujoco
 import numpy as np
+from mujoco.introspect import structs as introspect_structs
 
 from mhit_core.fullbody import kernels
 from mhit_core.robot.scenes import USERDATA_SIZE
@@ -56,16 +57,25 @@ HAVE_IN_STEP = kernels.HAVE_NUMBA
 
 
 def _scan(addr: int, targets: dict[str, int], limit: int = 1 << 21) -> dict[str, int]:
-    """Byte offsets inside the struct at `addr` holding each target pointer value (8-byte aligned)."""
+    """Byte offsets inside the struct at `addr` of the pointer fields holding each target address.
+
+    A zero-size array placed just before a field in MuJoCo's buffer has the same address (and `buffer` itself
+    equals `qpos`), so one value can sit in a few consecutive pointer fields; the field itself is the last of
+    them (the array after it starts past its data). Hence: the last hit within 64 bytes of the first one.
+    """
+    first: dict[str, int] = {}
     found: dict[str, int] = {}
-    off, chunk = 0, 4096
-    while len(found) < len(targets) and off < limit:
+    # small chunks, stopping 64 bytes past the last first hit: the struct goes on for hundreds of bytes of pointer
+    # fields after these, so no read leaves it
+    off, chunk = 0, 128
+    while off < limit and (len(first) < len(targets) or off <= max(first.values()) + 64):
         words = np.frombuffer(ctypes.string_at(addr + off, chunk), dtype=np.uint64)
         for name, value in targets.items():
-            if name not in found:
-                hit = np.flatnonzero(words == np.uint64(value))
-                if hit.size:
-                    found[name] = off + int(hit[0]) * 8
+            for i in np.flatnonzero(words == np.uint64(value)):
+                pos = off + int(i) * 8
+                first.setdefault(name, pos)
+                if pos - first[name] <= 64:
+                    found[name] = pos
         off += chunk
     return found
 
@@ -92,14 +102,19 @@ def _offsets() -> tuple[dict[str, int], int]:
         if len(set(ptrs.values())) != len(ptrs):
             raise RuntimeError("in-step conversion: mjData arrays share addresses; cannot locate them")
         data_offs.append(_scan(d._address, ptrs))
-        ints = np.frombuffer(ctypes.string_at(m._address, 8192), dtype=np.int32)
+        ints = np.frombuffer(ctypes.string_at(m._address, 2048), dtype=np.int32)  # the sizes lead mjModel
         nuser_offs.append({int(i) * 4 for i in np.flatnonzero(ints == nuser)})
     common = nuser_offs[0] & nuser_offs[1]
-    if data_offs[0] != data_offs[1] or len(data_offs[0]) != len(_DATA_FIELDS) or len(common) != 1:
+    offs = data_offs[0]
+    ok = data_offs[0] == data_offs[1] and len(offs) == len(_DATA_FIELDS) and len(common) == 1
+    if ok:  # the pointers from qpos to qfrc_bias are consecutive fields of mjData, in its declared order
+        order = [f.name for f in introspect_structs.STRUCTS["mjData"].fields]
+        ok = all(offs[k] - offs["qpos"] == 8 * (order.index(k) - order.index("qpos")) for k in _DATA_FIELDS)
+    if not ok:
         raise RuntimeError(
             "in-step conversion: could not locate the mjData / mjModel fields of this MuJoCo build"
         )
-    return data_offs[0], common.pop()
+    return offs, common.pop()
 
 
 _lock = threading.Lock()
