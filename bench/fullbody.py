@@ -108,14 +108,16 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int, convers
         return time.perf_counter() - t0, time.process_time() - c0
 
     env_t, cmp_t, raw_t, sub_t = [], [], [], []
-    env_cpu, raw_cpu = [], []
+    env_cpu, raw_cpu, cmp_cpu = [], [], []
     taus = np.zeros((steps, n, 12))
     for _ in range(repeats):
         wall, cpu = env_run()
         env_t.append(wall)
         env_cpu.append(cpu)
         sim.set_conversion(compare)
-        cmp_t.append(env_run()[0])
+        wall, cpu = env_run()
+        cmp_t.append(wall)
+        cmp_cpu.append(cpu)
         sim.set_conversion(conversion)
         restore()
         for k in range(steps):  # record the torques per period for the raw runs (untimed)
@@ -171,6 +173,7 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int, convers
         "compare_conversion": compare,
         "compare_env_steps_per_s": cmp,
         "compare_ratio": cmp / raw,
+        "compare_ratio_cpu": min(raw_cpu) / min(cmp_cpu),
         "raw_per_substep_call_steps_per_s": n * steps / min(sub_t),
         "ratio_vs_per_substep_calls": env / (n * steps / min(sub_t)),
         "rollout_steps_per_s": n * steps / min(roll_t),
@@ -273,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
                 f"N={n:4d} substeps={r['substeps']:2d} threads={args.threads}: env ({r['conversion']}) "
                 f"{r['env_steps_per_s']:9.0f} steps/s, raw Batch.step {r['raw_steps_per_s']:9.0f} steps/s, ratio "
                 f"{r['ratio']:.3f}, CPU-time ratio {r['ratio_cpu']:.3f}  (env with {r['compare_conversion']} {r['compare_env_steps_per_s']:.0f} steps/s, "
-                f"ratio {r['compare_ratio']:.3f}; raw per-substep calls {r['raw_per_substep_call_steps_per_s']:.0f}, "
+                f"ratio {r['compare_ratio']:.3f}, CPU {r['compare_ratio_cpu']:.3f}; raw per-substep calls {r['raw_per_substep_call_steps_per_s']:.0f}, "
                 f"ratio to them {r['ratio_vs_per_substep_calls']:.3f}, "
                 f"rollout {r['rollout_steps_per_s']:.0f}; physics {r['physics_steps_per_s']:.0f} mj_steps/s)"
             )
