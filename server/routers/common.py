@@ -6,10 +6,9 @@ import hmac
 from dataclasses import dataclass, field
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Path, Request, Response, status
+from fastapi import Depends, HTTPException, Path, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from pydantic import BaseModel
 from sqlalchemy import select
 
 from server.cache import ResponseCache
@@ -34,10 +33,6 @@ class Service:
 
     def __post_init__(self) -> None:
         self.series = SeriesStore(self.db, self.cache)
-
-
-def json_response(model: BaseModel) -> Response:
-    return Response(model.model_dump_json().encode(), media_type="application/json")
 
 
 def get_service(request: Request) -> Service:
