@@ -211,3 +211,20 @@ def test_four_worker_processes_claim_200_jobs_over_http_exactly_once(tmp_path):
         assert sum(1 for got in results.values() if got) >= 2  # they really competed
     finally:
         api.stop()
+
+
+def test_sqlite_is_wal_and_readers_do_not_wait_for_the_writer(tmp_path):
+    db = _db(tmp_path / "q.db")
+    (job_id,) = _submit(db, 1)
+    for engine in (db.write_engine, db.read_engine):
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
+    with db.write() as w:  # BEGIN IMMEDIATE: this connection holds the write lock until it commits
+        w.get(Job, job_id).message = "being written"
+        w.flush()
+        with db.read() as r:  # another connection reads the last committed snapshot, without waiting
+            assert r.get(Job, job_id).message == "queued"
+    with db.read() as r:
+        assert r.get(Job, job_id).message == "being written"
+    db.dispose()
