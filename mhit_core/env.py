@@ -124,12 +124,23 @@ class MotionEnv:
         self._command_fn = _maybe_compile(self._command, self.cfg.compile and not self.fused)
         self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not self.fused)
         self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not self.fused)
-        self._tables_t: dict[str, torch.Tensor] = {}
+        self._rows_cache: tuple | None = None
         if self.fused:
-            for f in dataclasses.fields(self.tables):
-                t = getattr(self.tables, f.name)
-                if isinstance(t, torch.Tensor) and t.dim() >= 2:
-                    self._tables_t[f.name] = t.permute(tuple(range(t.dim() - 1, -1, -1))).contiguous()
+            tb = self.tables
+            kf = tb.keyframe
+            self._plan_t = torch.cat(
+                [
+                    tb.stance.float(),
+                    tb.swing_s,
+                    kf.float().unsqueeze(-1),
+                    tb.kf_pos.index_select(0, kf),
+                    tb.kf_rot.index_select(0, kf).reshape(-1, 9),
+                    tb.kf_mask.index_select(0, kf).float(),
+                    tb.air.float().unsqueeze(-1),
+                    tb.landing.float().unsqueeze(-1),
+                ],
+                dim=-1,
+            ).T.contiguous()  # (26, P): one column per plan row
             # component-first storage behind the environment-first shapes (see `_cf`)
             self.commands, self.prev_stance = _cf(self.commands), _cf(self.prev_stance)
             self.liftoff_world, self.liftoff_base = _cf(self.liftoff_world), _cf(self.liftoff_base)
@@ -147,14 +158,43 @@ class MotionEnv:
 
     # -- plan lookup --------------------------------------------------------------------------------------
 
-    def _take(self, name: str, idx: torch.Tensor) -> torch.Tensor:
-        """Rows `idx` of the plan table `name` (index_select: 3-6x cheaper than advanced indexing on a CPU). The
-        fused step reads tables stored transposed, so the rows come out component-first (see `_cf`)."""
-        table_t = self._tables_t.get(name) if self.fused else None
-        if table_t is None:
-            return getattr(self.tables, name).index_select(0, idx)
-        dims = tuple(range(table_t.dim() - 1, -1, -1))
-        return table_t.index_select(table_t.dim() - 1, idx).permute(dims)
+    def _take(
+        self, name: str, idx: torch.Tensor, rows: dict[str, torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """Rows `idx` of the plan table `name` (index_select: 3-6x cheaper than advanced indexing on a CPU), or the
+        fused step's rows already looked up for this step (`rows`, from `_plan_rows`)."""
+        if rows is not None:
+            return rows[name]
+        return getattr(self.tables, name).index_select(0, idx)
+
+    def _plan_rows(self, step: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The fused step's plan lookups for `step`, done eagerly: one index_select of the packed, transposed
+        plan table (`_plan_t`, keyframe targets resolved per row) and one of the phase table. Inside a compiled
+        graph a lookup is a gather with bounds checks repeated in every loop that reads it (a keyframe target is
+        a gather of a gather). Cached for the step tensor it was made for (the next step starts from it)."""
+        key = (id(step), step._version)
+        if self._rows_cache is not None and self._rows_cache[0] == key:
+            return self._rows_cache[1]
+        row = self._row(step)
+        p = self.tables.period_steps
+        prow = row if self.periodic else step.clamp(max=p)  # `_phase_at`
+        rows = {
+            "row": row,
+            "v": self._plan_t.index_select(1, row),
+            "phase": self.tables.phase.index_select(0, prow),
+        }
+        self._rows_cache = (key, rows, step)  # (keeps `step` alive: its id stays its own)
+        return rows
+
+    def _unpack_rows(self, rows: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """`_plan_rows` as the named tables `_take` reads (component-first views, inside the compiled graph)."""
+        v = rows["v"]
+        n = v.shape[1]
+        return {
+            "row": rows["row"], "phase": rows["phase"], "stance": v[0:4].T > 0.5, "swing_s": v[4:8].T,
+            "keyframe": v[8].long(), "kf_pos": v[9:12].T, "kf_rot": v[12:21].reshape(3, 3, n).permute(2, 0, 1),
+            "kf_mask": v[21:24].T > 0.5, "air": v[24] > 0.5, "landing": v[25] > 0.5,
+        }  # fmt: skip
 
     def _row(self, step: torch.Tensor) -> torch.Tensor:
         p = self.tables.period_steps
@@ -221,7 +261,7 @@ class MotionEnv:
 
     def _observe(self, state: BodyState | None = None) -> dict[str, torch.Tensor]:
         if self.fused and state is None:
-            return self._fused_finish(*self._no_reset)
+            return self._fused_finish(self.episode_length_buf, *self._no_reset)
         s = state if state is not None else self.backend.state()
         self.phase, pol, crit = self._observe_fn(s, self.episode_length_buf, self.commands)
         obs = {"policy": pol, "critic": crit}
@@ -243,14 +283,18 @@ class MotionEnv:
         return obs
 
     def _observe_groups(
-        self, s: BodyState, step: torch.Tensor, commands: torch.Tensor
+        self,
+        s: BodyState,
+        step: torch.Tensor,
+        commands: torch.Tensor,
+        rows: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(phase, policy group, critic group) as a function of tensors (compiled with `compile`)."""
-        phase = self._phase_at(step)
+        phase = self._phase_at(step) if rows is None else rows["phase"]
         pol = policy_obs(s, phase, commands).float()
-        row = self._row(step)
-        target = self._take("kf_pos", self._take("keyframe", row))
-        return phase, pol, critic_obs(pol, s, self._take("stance", row), target).float()
+        row = self._row(step) if rows is None else rows["row"]
+        target = self._take("kf_pos", self._take("keyframe", row, rows), rows)
+        return phase, pol, critic_obs(pol, s, self._take("stance", row, rows), target).float()
 
     def get_observations(self) -> dict[str, torch.Tensor]:
         if self._obs is None:
@@ -314,12 +358,14 @@ class MotionEnv:
         liftoff_base: torch.Tensor,
         commands: torch.Tensor,
         feet_b: torch.Tensor | None = None,
+        rows: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, ...]:
         """Steps 1-4 as a function of tensors (compiled with `MotionEnvConfig.compile`). `feet_b`: the feet of
-        `s0` in its base frame when the last observation already computed them (None: computed here)."""
-        row = self._row(step)
-        stance = self._take("stance", row)
-        kf = self._take("keyframe", row)
+        `s0` in its base frame when the last observation already computed them (None: computed here); `rows`:
+        the plan rows of this step (fused step)."""
+        row = self._row(step) if rows is None else rows["row"]
+        stance = self._take("stance", row, rows)
+        kf = self._take("keyframe", row, rows)
         rot0 = s0.rot.float()
         lift = (prev_stance & ~stance).unsqueeze(-1).float()
         feet0 = s0.feet.float()
@@ -330,7 +376,7 @@ class MotionEnv:
         grf, residual = self.converter(actions, rot0, stance)
         phase_mid = ((step.float() + 0.5) * self.control_dt / self.motion.duration).clamp(0.0, 1.0)
         ctx = StepContext(
-            step=step, idx=row, state=s0, stance=stance, swing_s=self._take("swing_s", row), command=commands,
+            step=step, idx=row, state=s0, stance=stance, swing_s=self._take("swing_s", row, rows), command=commands,
             liftoff_world=liftoff_world, liftoff_base=liftoff_base, phase=phase_mid, kf=kf,
         )  # fmt: skip
         nominal = self.motion.nominal_swing(ctx, self.shoulders_b, self.nominal_feet_b)
@@ -343,16 +389,17 @@ class MotionEnv:
         residual: torch.Tensor,
         step: torch.Tensor,
         commands: torch.Tensor,
+        rows: dict[str, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
         """Steps 5-6 as a function of tensors: reward, its terms, tracker increments, terminated, timeouts."""
-        row = self._row(step)
-        kf = self._take("keyframe", row)
+        row = self._row(step) if rows is None else rows["row"]
+        kf = self._take("keyframe", row, rows)
         inp = RewardInputs(
             pos=s1.pos.float(), rot=s1.rot.float(), lin_vel=s1.lin_vel.float(), ang_vel=s1.ang_vel.float(),
             grf=grf, residual=residual, command=commands, axis=self.axis,
-            target_pos=self._take("kf_pos", kf), target_rot=self._take("kf_rot", kf),
-            target_mask=self._take("kf_mask", kf), air=self._take("air", row),
-            landing=self._take("landing", row),
+            target_pos=self._take("kf_pos", kf, rows), target_rot=self._take("kf_rot", kf, rows),
+            target_mask=self._take("kf_mask", kf, rows), air=self._take("air", row, rows),
+            landing=self._take("landing", row, rows),
         )  # fmt: skip
         neg, pos = self.motion.reward_terms(inp)
         reward = torch.nan_to_num(total_reward(neg, pos), nan=0.0, posinf=0.0, neginf=0.0)
@@ -425,43 +472,42 @@ class MotionEnv:
         self, actions: torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
         b = self.backend
+        a = actions.to(self.device)
         # Always the same autograd mode and plain (non-inference) tensors in and out: one graph whether the caller
         # steps under torch.inference_mode (the trainer's rollout) or not (tests, tools), and state tensors that
         # stay writable everywhere.
         with torch.inference_mode(False), torch.no_grad():
             out = self._pre_fn(
-                actions.to(self.device).clone(), self._srb_comps(), b._ext, self.episode_length_buf,
+                a.clone() if a.is_inference() else a, self._srb_comps(), b._ext, self.episode_length_buf,
                 self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands,
+                self._plan_rows(self.episode_length_buf),
             )  # fmt: skip
-        comps, nonfinite, self.prev_stance, self.liftoff_world, self.liftoff_base, self.episode_length_buf = (
-            out[:6]
-        )
-        reward, terms, terminated, time_outs, done, success, metrics = out[6:]
-        self._set_srb(comps, nonfinite)
-        n_bad = int(nonfinite.sum())
-        self.nonfinite_total += n_bad
-        b.nonfinite_total += n_bad
-        info: dict[str, Any] = {
-            "reward_terms": terms,
-            "time_outs": time_outs,
-            "terminated": terminated,
-            "success": success,
-            "episode_done": done,
-            "nonfinite": nonfinite,
-            "nonfinite_count": n_bad,
-        }
-        ids = done.nonzero().squeeze(-1)
-        n = int(ids.numel())
-        if n > 0:
-            info["episode_metrics"] = metrics
-            n_all, dev = self.num_envs, self.device
-            with torch.inference_mode(False):
+            comps, nonfinite, n_bad, self.prev_stance, self.liftoff_world, self.liftoff_base, step = out[:7]
+            reward, terms, terminated, time_outs, done, success, metrics = out[7:]
+            self._set_srb(comps, nonfinite)
+            n_bad = int(n_bad)
+            self.nonfinite_total += n_bad
+            b.nonfinite_total += n_bad
+            info: dict[str, Any] = {
+                "reward_terms": terms,
+                "time_outs": time_outs,
+                "terminated": terminated,
+                "success": success,
+                "episode_done": done,
+                "nonfinite": nonfinite,
+                "nonfinite_count": n_bad,
+            }
+            ids = done.nonzero().squeeze(-1)
+            n = int(ids.numel())
+            if n > 0:
+                info["episode_metrics"] = metrics
+                n_all, dev = self.num_envs, self.device
                 raw = torch.zeros(12, n_all, device=dev).index_copy_(1, ids, self._draw_init_noise(n).T).T
                 cmd = self.motion.sample_commands(n, dev, self.generator).to(self.commands.dtype)
                 cmd = torch.zeros(3, n_all, device=dev).index_copy_(1, ids, cmd.T).T
-            obs = self._fused_finish(done, raw, cmd)
-        else:
-            obs = self._fused_finish(*self._no_reset)
+                obs = self._fused_finish(step, done, raw, cmd)
+            else:
+                obs = self._fused_finish(step, *self._no_reset)
         return obs, reward, done, info
 
     def _init_components(self, raw: torch.Tensor) -> BodyInit:
@@ -488,12 +534,13 @@ class MotionEnv:
         )
 
     def _fused_finish(
-        self, done: torch.Tensor, raw: torch.Tensor, cmd: torch.Tensor
+        self, step: torch.Tensor, done: torch.Tensor, raw: torch.Tensor, cmd: torch.Tensor
     ) -> dict[str, torch.Tensor]:
+        """Step 8 (`_fused_post`) and the bookkeeping around it; `step`: the step counters after the reset."""
         with torch.inference_mode(False), torch.no_grad():
             out = self._post_fn(
-                done, raw, cmd, self._srb_comps(), self.episode_length_buf, self.commands, self.prev_stance,
-                self.liftoff_world, self.liftoff_base,
+                done, raw, cmd, self._srb_comps(), step, self.commands, self.prev_stance, self.liftoff_world,
+                self.liftoff_base, self._plan_rows(step),
             )  # fmt: skip
         comps, self.episode_length_buf, self.commands, self.prev_stance = out[:4]
         self.liftoff_world, self.liftoff_base, self.phase, pol, crit = out[4:]
@@ -517,25 +564,28 @@ class MotionEnv:
         liftoff_world: torch.Tensor,
         liftoff_base: torch.Tensor,
         commands: torch.Tensor,
+        rows: dict[str, torch.Tensor],
     ) -> tuple:
-        """Steps 1-7 of `step` as one function of tensors (the tracker's sums are replaced, not updated in place)."""
+        """Steps 1-7 of `step` as one function of tensors (the tracker's sums are replaced, not updated in place).
+        Returns the step counters after the step's resets (0 where an episode ended)."""
+        rows = self._unpack_rows(rows)
         actions = torch.nan_to_num(actions.to(torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
         s0 = self._srb_state(comps, self.backend.nonfinite)
         stance, grf, residual, target, liftoff_world, liftoff_base = self._command(
-            actions, step, s0, prev_stance, liftoff_world, liftoff_base, commands
+            actions, step, s0, prev_stance, liftoff_world, liftoff_base, commands, None, rows
         )
         comps, bad = self.backend.step_tensors(
             comps, LegCommand(stance=stance, grf=grf, foot_target=target), ext
         )
         s1 = self._srb_state(comps, bad)
-        reward, terms, track, terminated, time_outs = self._evaluate(s1, grf, residual, step, commands)
+        reward, terms, track, terminated, time_outs = self._evaluate(s1, grf, residual, step, commands, rows)
         self._track_replace(track, s1)
         done = terminated | time_outs
         success = self.motion.success(s1, self.tracker) & time_outs
         metrics = self.tracker.metrics()
         return (
-            comps, bad, _cf(stance), _cf(liftoff_world), _cf(liftoff_base), step + 1,
-            reward, terms, terminated, time_outs, done, success, metrics,
+            comps, bad, bad.sum(), _cf(stance), _cf(liftoff_world), _cf(liftoff_base),
+            torch.where(done, 0, step + 1), reward, terms, terminated, time_outs, done, success, metrics,
         )  # fmt: skip
 
     def _fused_post(
@@ -549,12 +599,14 @@ class MotionEnv:
         prev_stance: torch.Tensor,
         liftoff_world: torch.Tensor,
         liftoff_base: torch.Tensor,
+        rows: dict[str, torch.Tensor],
     ) -> tuple:
         """Step 8 as one function of tensors: the environments where `done` restart (`raw`: their noise draws,
-        `cmd`: their new commands, both dense over N), then the observations of every environment."""
+        `cmd`: their new commands, both dense over N; `step` already 0 there), then the observations of every
+        environment (`rows`: the plan rows of `step`)."""
+        rows = self._unpack_rows(rows)
         comps = self.backend.reset_where(done, self.backend.reset_values_c(self._init_components(raw)), comps)
         d1, d2 = done.unsqueeze(-1), done[:, None, None]
-        step = torch.where(done, 0, step)
         commands = torch.where(d1, cmd, commands)
         prev_stance = prev_stance | d1
         s = self._srb_state(comps, self.backend.nonfinite)
@@ -568,7 +620,7 @@ class MotionEnv:
         tr.ori_steps = torch.where(done, 0.0, tr.ori_steps)
         tr.trunk_contact = tr.trunk_contact & ~done
         tr.wall_contact = tr.wall_contact & ~done
-        phase, pol, crit = self._observe_groups(s, step, commands)
+        phase, pol, crit = self._observe_groups(s, step, commands, rows)
         return (
             comps,
             step,

@@ -422,13 +422,9 @@ class SRBSim:
             cmd.foot_target.to(self.dtype).permute(2, 1, 0), ext,
         )  # fmt: skip
         p, v, rot, mom, feet = out[:5]
-        bad = ~(
-            torch.isfinite(p).all(0)
-            & torch.isfinite(v).all(0)
-            & torch.isfinite(mom).all(0)
-            & torch.isfinite(rot).flatten(0, 1).all(0)
-            & torch.isfinite(feet).flatten(0, 1).all(0)
-        )
+        # one sum per body: a NaN or an infinity anywhere in its state propagates into it
+        total = p.sum(0) + v.sum(0) + mom.sum(0) + rot.sum((0, 1)) + feet.sum((0, 1))
+        bad = ~torch.isfinite(total)
         return self.reset_where(bad, self._standing, out), bad
 
     def _refresh_rows(self, prev: BodyState, ids: torch.Tensor) -> BodyState:
