@@ -74,7 +74,11 @@ class MotionEnv:
     """N environments of one motion on one backend. Observations are plain dicts of tensors:
     {"policy": (N, 30), "critic": (N, 49)} (+ "proprio" (N, 36) when the backend reports it)."""
 
-    def __init__(self, motion: Motion, backend: Backend, cfg: MotionEnvConfig | None = None) -> None:
+    def __init__(
+        self, motion: Motion, backend: Backend, cfg: MotionEnvConfig | None = None, fused: bool | None = None
+    ) -> None:
+        """`fused`: run the SRB step as the two pure functions of the fused path (None: exactly when `compile` is
+        on and the backend is the SRB); `fused=True` without `compile` runs them eagerly (tests compare them)."""
         self.motion = motion
         self.backend = backend
         self.cfg = cfg or MotionEnvConfig()
@@ -120,7 +124,7 @@ class MotionEnv:
         self._feet_b: tuple[BodyState, torch.Tensor] | None = None
         # The fused step (SRB backend with `compile`): the whole step, resets and observations included, as two
         # compiled graphs; the generic path (any backend) compiles only the task's pieces.
-        self.fused = bool(self.cfg.compile) and _is_srb(backend)
+        self.fused = (bool(self.cfg.compile) if fused is None else bool(fused)) and _is_srb(backend)
         self._command_fn = _maybe_compile(self._command, self.cfg.compile and not self.fused)
         self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not self.fused)
         self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not self.fused)
@@ -152,8 +156,8 @@ class MotionEnv:
                 torch.zeros(12, n, device=dev).T,
                 torch.zeros(3, n, device=dev).T,
             )
-            self._pre_fn = _maybe_compile(self._fused_pre, True, fullgraph=True)
-            self._post_fn = _maybe_compile(self._fused_post, True, fullgraph=True)
+            self._pre_fn = _maybe_compile(self._fused_pre, self.cfg.compile, fullgraph=True)
+            self._post_fn = _maybe_compile(self._fused_post, self.cfg.compile, fullgraph=True)
         self.reset()
 
     # -- plan lookup --------------------------------------------------------------------------------------

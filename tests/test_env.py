@@ -133,3 +133,77 @@ def test_make_env_routes_overrides_and_rejects_unknown():
         make_env("trot", backend="quantum", num_envs=1)
     env = MotionEnv(get_motion("sideflip"), SRBSim(2, SRBConfig()), MotionEnvConfig(seed=1))
     assert env.num_envs == 2 and env.num_actions == 12
+
+
+def _lockstep(ref: MotionEnv, other: MotionEnv, steps: int, inference_from: int = 0) -> dict[str, float]:
+    """Step two environments with the same random actions; every step their episode bookkeeping must agree
+    exactly (an episode ending one step apart would desynchronise the reset noise of every later episode) and
+    their numbers within float tolerance. Returns the largest differences and the number of resets."""
+    n = ref.num_envs
+    gen = torch.Generator().manual_seed(7)
+    out = {"obs": 0.0, "reward": 0.0, "metrics": 0.0, "resets": 0}
+    for k in range(steps):
+        a = (torch.randn(n, 12, generator=gen) * 0.7).clamp(-1, 1)
+        with torch.inference_mode(k >= inference_from):
+            if (
+                k == steps // 2 and steps >= 20
+            ):  # a blown-up state in both: reset by the backend, ended by the env
+                ref.backend.com_vel[3, 0] = float("inf")
+                other.backend.com_vel[3, 0] = float("inf")
+            oa, ra, da, ia = ref.step(a)
+            ob, rb, db, ib = other.step(a)
+        for key in ("episode_done", "time_outs", "terminated", "success", "nonfinite"):
+            assert torch.equal(ia[key], ib[key]), (k, key)
+        assert ia["nonfinite_count"] == ib["nonfinite_count"]
+        assert torch.equal(ref.episode_length_buf, other.episode_length_buf), k
+        out["obs"] = max(out["obs"], float((oa["critic"] - ob["critic"]).abs().max()))
+        out["reward"] = max(out["reward"], float((ra - rb).abs().max()))
+        assert ("episode_metrics" in ia) == ("episode_metrics" in ib)
+        if "episode_metrics" in ia:
+            for key, v in ia["episode_metrics"].items():
+                d = ((v - ib["episode_metrics"][key]) * da).abs().max()
+                out["metrics"] = max(out["metrics"], float(d))
+        out["resets"] += int(da.sum())
+    assert ref.nonfinite_total == other.nonfinite_total == (1 if steps >= 20 else 0)
+    assert torch.equal(ref.commands, other.commands)
+    return out
+
+
+@pytest.mark.parametrize("name", MOTIONS)
+def test_fused_step_matches_the_generic_step(name):
+    """The fused SRB step (the pure functions `compile` traces, here run eagerly: masked resets, success and
+    observations in two functions of tensors) against the generic step, same seed and actions, 120 steps of
+    16 environments with many episodes ending (random actions) and one non-finite state."""
+    m = get_motion(name)
+    ref = make_env(name, num_envs=16, seed=5)
+    fused = MotionEnv(m, SRBSim(16, SRBConfig(scene=m.scene)), MotionEnvConfig(seed=5), fused=True)
+    assert fused.fused and not ref.fused
+    d = _lockstep(ref, fused, 120)
+    assert d["resets"] >= 16
+    assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
+
+
+@pytest.mark.slow  # compiles the two graphs of the fused step (~20-90 s on 2 busy cores; inductor caches them)
+def test_compiled_step_matches_the_eager_step_without_recompiles():
+    """`compile=True` (torch.compile of the fused step, C++ kernels) against the eager generic step: 300 steps
+    of 32 backflip environments, same seed and actions, episodes ending and restarting throughout, one
+    non-finite state; stepping both outside and inside torch.inference_mode. Tolerance: observations 1e-4,
+    rewards 1e-5 (float32 rounding of the compiled kernels; measured ~1e-5 and ~5e-7). No graph break, no
+    fallback to eager, no recompilation after the first step."""
+    import warnings
+
+    from torch._dynamo.utils import counters
+
+    ref = make_env("backflip", num_envs=32, seed=11)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        comp = make_env("backflip", num_envs=32, seed=11, compile=True)
+        assert comp.fused
+        _lockstep(ref, comp, 2)
+        graphs = counters["stats"]["unique_graphs"]
+        d = _lockstep(ref, comp, 300, inference_from=150)
+    # a compiler failure or graph break falls back to eager with this warning
+    assert not [w for w in caught if "torch.compile failed" in str(w.message)]
+    assert counters["stats"]["unique_graphs"] == graphs  # no recompilation in steady state
+    assert d["resets"] >= 64
+    assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
