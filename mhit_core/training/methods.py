@@ -45,7 +45,16 @@ class MethodSpec:
 
 
 METHOD_SPECS: dict[str, MethodSpec] = {
-    "srb": MethodSpec("srb", "srb", False, "none", "PPO on the single-rigid-body model (Sec. III)"),
+    "srb": MethodSpec(
+        "srb",
+        "srb",
+        False,
+        "none",
+        "PPO on the single-rigid-body model (Sec. III)",
+        # the fused, compiled SRB step (docs/srb.md "Speed"): ~4x the eager env steps/s at 100 envs, bit-close
+        # to eager (tests/test_env.py); compiled once per process (inductor caches it); env.compile=false: eager
+        env_overrides={"compile": True},
+    ),
     "mhit": MethodSpec(
         "mhit",
         "fullbody",
