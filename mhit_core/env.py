@@ -176,8 +176,10 @@ class MotionEnv:
         plan table (`_plan_t`, keyframe targets resolved per row) and one of the phase table. Inside a compiled
         graph a lookup is a gather with bounds checks repeated in every loop that reads it (a keyframe target is
         a gather of a gather). Cached for the step tensor it was made for (the next step starts from it)."""
-        key = (id(step), step._version)
-        if self._rows_cache is not None and self._rows_cache[0] == key:
+        key = (
+            None if step.is_inference() else (id(step), step._version)
+        )  # (inference tensors have no version)
+        if key is not None and self._rows_cache is not None and self._rows_cache[0] == key:
             return self._rows_cache[1]
         row = self._row(step)
         p = self.tables.period_steps

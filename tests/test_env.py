@@ -183,6 +183,15 @@ def test_fused_step_matches_the_generic_step(name):
     assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
 
 
+def test_fused_env_built_under_inference_mode_steps_in_either_mode():
+    m = get_motion("trot")
+    with torch.inference_mode():
+        env = MotionEnv(m, SRBSim(4, SRBConfig()), MotionEnvConfig(seed=2), fused=True)
+        env.step(torch.zeros(4, 12))
+    obs, rew, done, info = env.step(torch.zeros(4, 12))
+    assert torch.isfinite(obs["critic"]).all() and env.episode_length_buf.tolist() == [2, 2, 2, 2]
+
+
 @pytest.mark.slow  # compiles the two graphs of the fused step (~20-90 s on 2 busy cores; inductor caches them)
 def test_compiled_step_matches_the_eager_step_without_recompiles():
     """`compile=True` (torch.compile of the fused step, C++ kernels) against the eager generic step: 300 steps
