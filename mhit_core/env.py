@@ -159,6 +159,13 @@ class MotionEnv:
             self._pre_fn = _maybe_compile(self._fused_pre, self.cfg.compile, fullgraph=True)
             self._post_fn = _maybe_compile(self._fused_post, self.cfg.compile, fullgraph=True)
         self.reset()
+        if self.fused and self.cfg.compile:
+            # Fill the motion's lazily built constants eagerly (wall.py `_kf_cache`): written during the first
+            # traced call they would make the graph recompile on the second. `_command` is pure otherwise.
+            self._command(
+                torch.zeros(n, ACTION_DIM, device=dev), self.episode_length_buf, self.backend.state(),
+                self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands,
+            )  # fmt: skip
 
     # -- plan lookup --------------------------------------------------------------------------------------
 
