@@ -177,7 +177,7 @@ def _upright_target(n: int, dtype: torch.dtype, device: torch.device) -> tuple[t
     compiling = torch.compiler.is_compiling()  # the compiler folds them itself; no cache writes while tracing
     out = None if compiling else _CONSTANTS.get(key)
     if out is None:
-        if len(_CONSTANTS) > 64:
+        if not compiling and len(_CONSTANTS) > 64:  # (read while tracing, it would guard the graph on it)
             _CONSTANTS.clear()
         z_only = torch.tensor([False, False, True], device=device).expand(n, 3)
         eye = torch.eye(3, dtype=dtype, device=device).expand(n, 3, 3)
