@@ -56,13 +56,21 @@ class MotionEnvConfig:
     gait_fall_cos: float = 0.5  # gaits end when R_z . z drops below this (60 degrees of tilt)
     wall_contact_tol: float = 0.01  # m, a foot in contact within foot radius + margin + tol of the wall face
     seed: int = 0
-    compile: bool = False  # torch.compile the task's per-step math (and the SRB control period, via make_env)
+    # SRB: the fused step compiled whole (docs/srb.md "Speed"); other backends: the task's per-step math compiled
+    compile: bool = False
+    # SRB: switch to the compiled fused step after this many steps (None: never, unless `compile`): short runs
+    # and tests never pay the compile, long ones do once (the two paths compute the same step)
+    compile_after: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.action, dict):
             self.action = ActionConfig(**self.action)
         if isinstance(self.init_noise, dict):
             self.init_noise = InitNoise(**self.init_noise)
+        if self.compile_after is not None and (
+            isinstance(self.compile_after, bool) or int(self.compile_after) < 0
+        ):
+            raise ValueError(f"compile_after must be a step count >= 0 or None, got {self.compile_after!r}")
         if self.episode_length_s is not None and not self.episode_length_s > 0:
             raise ValueError(f"episode_length_s must be > 0, got {self.episode_length_s}")
 
@@ -124,48 +132,16 @@ class MotionEnv:
         self._feet_b: tuple[BodyState, torch.Tensor] | None = None
         # The fused step (SRB backend with `compile`): the whole step, resets and observations included, as two
         # compiled graphs; the generic path (any backend) compiles only the task's pieces.
-        self.fused = (bool(self.cfg.compile) if fused is None else bool(fused)) and _is_srb(backend)
-        self._command_fn = _maybe_compile(self._command, self.cfg.compile and not self.fused)
-        self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not self.fused)
-        self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not self.fused)
+        self.fused = False
+        self.steps_taken = 0  # calls of step() since construction (`compile_after`)
+        use_fused = (bool(self.cfg.compile) if fused is None else bool(fused)) and _is_srb(backend)
+        self._command_fn = _maybe_compile(self._command, self.cfg.compile and not use_fused)
+        self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not use_fused)
+        self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not use_fused)
         self._rows_cache: tuple | None = None
-        if self.fused:
-            tb = self.tables
-            kf = tb.keyframe
-            self._plan_t = torch.cat(
-                [
-                    tb.stance.float(),
-                    tb.swing_s,
-                    kf.float().unsqueeze(-1),
-                    tb.kf_pos.index_select(0, kf),
-                    tb.kf_rot.index_select(0, kf).reshape(-1, 9),
-                    tb.kf_mask.index_select(0, kf).float(),
-                    tb.air.float().unsqueeze(-1),
-                    tb.landing.float().unsqueeze(-1),
-                ],
-                dim=-1,
-            ).T.contiguous()  # (26, P): one column per plan row
-            # component-first storage behind the environment-first shapes (see `_cf`)
-            self.commands, self.prev_stance = _cf(self.commands), _cf(self.prev_stance)
-            self.liftoff_world, self.liftoff_base = _cf(self.liftoff_world), _cf(self.liftoff_base)
-            init = motion.initial_state(n, dev)
-            self._init_all = BodyInit(*(_cf(t) for t in (init.pos, init.rot, init.lin_vel, init.ang_vel)))
-            # no environment restarts (distinct tensors: an input passed twice would specialise the graph)
-            self._no_reset = (
-                torch.zeros(n, dtype=torch.bool, device=dev),
-                torch.zeros(12, n, device=dev).T,
-                torch.zeros(3, n, device=dev).T,
-            )
-            self._pre_fn = _maybe_compile(self._fused_pre, self.cfg.compile, fullgraph=True)
-            self._post_fn = _maybe_compile(self._fused_post, self.cfg.compile, fullgraph=True)
+        if use_fused:
+            self._setup_fused(compile=bool(self.cfg.compile))
         self.reset()
-        if self.fused and self.cfg.compile:
-            # Fill the motion's lazily built constants eagerly (wall.py `_kf_cache`): written during the first
-            # traced call they would make the graph recompile on the second. `_command` is pure otherwise.
-            self._command(
-                torch.zeros(n, ACTION_DIM, device=dev), self.episode_length_buf, self.backend.state(),
-                self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands,
-            )  # fmt: skip
 
     # -- plan lookup --------------------------------------------------------------------------------------
 
@@ -317,6 +293,10 @@ class MotionEnv:
     # -- the step -----------------------------------------------------------------------------------------
 
     def step(self, actions: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
+        self.steps_taken += 1
+        after = self.cfg.compile_after
+        if not self.fused and after is not None and self.steps_taken > after and _is_srb(self.backend):
+            self._setup_fused(compile=True)
         if self.fused:
             return self._step_fused(actions)
         actions = torch.nan_to_num(actions.to(self.device, torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
@@ -466,6 +446,60 @@ class MotionEnv:
     # only eager work is drawing the reset noise for the environments that ended, with the same generator calls
     # in the same order as the generic path, so both paths consume one random stream (tests/test_env.py compares
     # them). The state stays in the backend's tensors (`SRBSim._p` ...), so every other tool works unchanged.
+
+    def _setup_fused(self, compile: bool) -> None:
+        """Switch this environment to the fused step (at construction, or mid-run with `compile_after`: the two
+        paths compute the same step, so a run continues seamlessly). The per-environment buffers move to
+        component-first storage and every state tensor becomes a plain tensor (it may be an inference tensor
+        after eager steps under torch.inference_mode), so the compiled graphs see one kind of input."""
+        n, dev = self.num_envs, self.device
+        tb = self.tables
+        kf = tb.keyframe
+        self._plan_t = torch.cat(
+            [
+                tb.stance.float(),
+                tb.swing_s,
+                kf.float().unsqueeze(-1),
+                tb.kf_pos.index_select(0, kf),
+                tb.kf_rot.index_select(0, kf).reshape(-1, 9),
+                tb.kf_mask.index_select(0, kf).float(),
+                tb.air.float().unsqueeze(-1),
+                tb.landing.float().unsqueeze(-1),
+            ],
+            dim=-1,
+        ).T.contiguous()  # (26, P): one column per plan row
+        with torch.inference_mode(False):
+            # component-first storage behind the environment-first shapes (see `_cf`)
+            self.commands, self.prev_stance = _cf(self.commands), _cf(self.prev_stance)
+            self.liftoff_world, self.liftoff_base = _cf(self.liftoff_world), _cf(self.liftoff_base)
+            self.episode_length_buf = self.episode_length_buf.clone()
+            b, tr = self.backend, self.tracker
+            for name in ("_p", "_v", "_rot", "_mom", "_feet", "_hold", "_pinned", "_contact", "_grf", "_ext"):
+                setattr(b, name, getattr(b, name).clone())
+            b.trunk_contact, b.nonfinite, b._state = b.trunk_contact.clone(), b.nonfinite.clone(), None
+            tr.rotation, tr.steps, tr.ori_steps = tr.rotation.clone(), tr.steps.clone(), tr.ori_steps.clone()
+            tr.trunk_contact, tr.wall_contact = tr.trunk_contact.clone(), tr.wall_contact.clone()
+            tr.sums = {k: v.clone() for k, v in tr.sums.items()}
+            init = self.motion.initial_state(n, dev)
+            self._init_all = BodyInit(*(_cf(t) for t in (init.pos, init.rot, init.lin_vel, init.ang_vel)))
+            # no environment restarts (distinct tensors: an input passed twice would specialise the graph)
+            self._no_reset = (
+                torch.zeros(n, dtype=torch.bool, device=dev),
+                torch.zeros(12, n, device=dev).T,
+                torch.zeros(3, n, device=dev).T,
+            )
+            if compile:
+                # Fill the motion's lazily built constants eagerly (wall.py `_kf_cache`): written during the first
+                # traced call they would make the graph recompile on the second. `_command` is pure otherwise.
+                self._command(
+                    torch.zeros(n, ACTION_DIM, device=dev), self.episode_length_buf, self.backend.state(),
+                    self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands,
+                )  # fmt: skip
+                b._state = None
+        self._rows_cache = None
+        self._pre_fn = _maybe_compile(self._fused_pre, compile, fullgraph=True)
+        self._post_fn = _maybe_compile(self._fused_post, compile, fullgraph=True)
+        self.fused = True
 
     def _srb_comps(self) -> tuple[torch.Tensor, ...]:
         b = self.backend

@@ -164,7 +164,7 @@ def _lockstep(ref: MotionEnv, other: MotionEnv, steps: int, inference_from: int 
                 d = ((v - ib["episode_metrics"][key]) * da).abs().max()
                 out["metrics"] = max(out["metrics"], float(d))
         out["resets"] += int(da.sum())
-    assert ref.nonfinite_total == other.nonfinite_total == (1 if steps >= 20 else 0)
+    assert ref.nonfinite_total == other.nonfinite_total >= (1 if steps >= 20 else 0)
     assert torch.equal(ref.commands, other.commands)
     return out
 
@@ -216,3 +216,18 @@ def test_compiled_step_matches_the_eager_step_without_recompiles():
     assert counters["stats"]["unique_graphs"] == graphs  # no recompilation in steady state
     assert d["resets"] >= 64
     assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
+
+
+@pytest.mark.slow  # compiles (the graphs of the test above: cached by inductor)
+def test_compile_after_switches_to_the_compiled_step_mid_run():
+    """`compile_after=40`: eager for 40 steps (under inference mode, as the trainer's rollout), then the compiled
+    fused step, with no seam: the run stays in lockstep with an eager one."""
+    ref = make_env("backflip", num_envs=32, seed=13)
+    env = make_env("backflip", num_envs=32, seed=13, compile_after=40)
+    d = _lockstep(ref, env, 40)
+    assert not env.fused
+    d = _lockstep(ref, env, 80)
+    assert env.fused and env.steps_taken == 120
+    assert d["resets"] >= 16 and d["obs"] < 1e-4 and d["reward"] < 1e-5, d
+    with pytest.raises(ValueError, match="compile_after"):
+        MotionEnvConfig(compile_after=-1)

@@ -51,9 +51,11 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         False,
         "none",
         "PPO on the single-rigid-body model (Sec. III)",
-        # the fused, compiled SRB step (docs/srb.md "Speed"): ~4x the eager env steps/s at 100 envs, bit-close
-        # to eager (tests/test_env.py); compiled once per process (inductor caches it); env.compile=false: eager
-        env_overrides={"compile": True},
+        # after 5,000 env steps (25 iterations of the paper's 200-step rollout) the env switches to its fused,
+        # compiled step (docs/srb.md "Speed"): ~4x the eager steps/s at 100 envs, equal to float rounding
+        # (tests/test_env.py); the compile (~5 s with inductor's cache warm, ~1 min cold) is paid once, and
+        # short runs and tests never pay it. env.compile_after=null: eager; env.compile=true: from the start
+        env_overrides={"compile_after": 5000},
     ),
     "mhit": MethodSpec(
         "mhit",
