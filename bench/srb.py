@@ -68,11 +68,14 @@ def steps_per_second(
     return rates[-1], rates[len(rates) // 2], first
 
 
-def iteration_split(motion: str, iterations: int, threads: int) -> dict[str, float]:
+def iteration_split(motion: str, iterations: int, threads: int, compile: bool = True) -> dict[str, float]:
+    """PPO iterations of the paper's batch; `compile`: the env compiled from the start (the steady state of a
+    training run, which switches after `compile_after` steps), else eager."""
     from mhit_core.training.config import TrainConfig
     from mhit_core.training.runner import Trainer
 
-    cfg = TrainConfig(motion=motion, method="srb", iterations=iterations, threads=threads)
+    env = {"compile": True} if compile else {"compile_after": None}
+    cfg = TrainConfig(motion=motion, method="srb", iterations=iterations, threads=threads, env=env)
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, tmp, progress=False, evaluate=False)
         tr._setup()
@@ -116,9 +119,9 @@ def run(args: argparse.Namespace) -> int:
             by_mode[m][n], median[m][n] = best, med
             if m == "compiled":
                 first[n] = first_s
-    split = iteration_split(args.motion, max(1, args.iterations), threads)
-    torch.set_num_threads(threads)
     head = "compiled" if "compiled" in modes else modes[0]
+    split = iteration_split(args.motion, max(1, args.iterations), threads, compile=head == "compiled")
+    torch.set_num_threads(threads)
     sps = by_mode[head]
     base = {m: (v.get(100) or next(iter(v.values()))) for m, v in by_mode.items()}
     target = {m: (v[4096] / TARGET if 4096 in v else None) for m, v in by_mode.items()}
@@ -159,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
         if target[m] is not None:
             print(f"  N = 4096 {m} vs target {TARGET:,}: x{target[m]:.2f}")
     print(
-        f"PPO iteration (100 envs x 4 s, training defaults): {split['iteration_s']:.2f} s; env {split['env_share']:.0%}, "
+        f"PPO iteration (100 envs x 4 s, {head} env): {split['iteration_s']:.2f} s; env {split['env_share']:.0%}, "
         f"rest of rollout {split['rollout_policy_share']:.0%}, PPO update {split['ppo_share']:.0%}"
     )
     return 0
