@@ -56,6 +56,10 @@ class MotionEnvConfig:
     gait_fall_cos: float = 0.5  # gaits end when R_z . z drops below this (60 degrees of tilt)
     wall_contact_tol: float = 0.01  # m, a foot in contact within foot radius + margin + tol of the wall face
     seed: int = 0
+    # Fraction of resets that restart inside the motion (Motion.mid_start_state; flips: just before the
+    # landing). A training device (the trainer sets the motion's `train_mid_starts`); such episodes are flagged
+    # in info["full_episode"] = False and never succeed. Needs the eager step (compile=False).
+    mid_starts: float = 0.0
     compile: bool = False  # torch.compile the task's per-step math (and the SRB control period, via make_env)
 
     def __post_init__(self) -> None:
@@ -63,6 +67,8 @@ class MotionEnvConfig:
             self.action = ActionConfig(**self.action)
         if isinstance(self.init_noise, dict):
             self.init_noise = InitNoise(**self.init_noise)
+        if not 0.0 <= self.mid_starts <= 1.0:
+            raise ValueError(f"mid_starts must be in [0, 1], got {self.mid_starts}")
         if self.episode_length_s is not None and not self.episode_length_s > 0:
             raise ValueError(f"episode_length_s must be > 0, got {self.episode_length_s}")
 
@@ -121,6 +127,10 @@ class MotionEnv:
         # The fused step (SRB backend with `compile`): the whole step, resets and observations included, as two
         # compiled graphs; the generic path (any backend) compiles only the task's pieces.
         self.fused = bool(self.cfg.compile) and _is_srb(backend)
+        self.full_episode = torch.ones(n, dtype=torch.bool, device=dev)  # False: a mid-motion restart
+        self.mid_starts = float(self.cfg.mid_starts)
+        if self.mid_starts > 0 and self.fused:
+            raise ValueError("mid_starts needs the eager step (compile=False)")
         self._command_fn = _maybe_compile(self._command, self.cfg.compile and not self.fused)
         self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not self.fused)
         self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not self.fused)
@@ -243,12 +253,30 @@ class MotionEnv:
 
     def _reset_ids(self, ids: torch.Tensor) -> None:
         n = int(ids.numel())
-        self.backend.reset(ids, self._noisy_init(n))
-        self.episode_length_buf[ids] = 0
+        init = self._noisy_init(n)
+        start = torch.zeros(n, dtype=torch.long, device=self.device)
+        mid = self._draw_mid_starts(n)
+        if mid is not None:
+            pick, (steps, state) = mid
+            start = torch.where(pick, steps, start)
+            p1, p3 = pick[:, None], pick[:, None, None]
+            init = BodyInit(
+                pos=torch.where(p1, state.pos.to(init.pos.dtype), init.pos),
+                rot=torch.where(p3, state.rot.to(init.rot.dtype), init.rot),
+                lin_vel=torch.where(p1, state.lin_vel.to(init.lin_vel.dtype), init.lin_vel),
+                ang_vel=torch.where(p1, state.ang_vel.to(init.ang_vel.dtype), init.ang_vel),
+            )
+        self.backend.reset(ids, init)
+        self.episode_length_buf[ids] = start
+        self.full_episode[ids] = start == 0
         self.commands[ids] = self.motion.sample_commands(n, self.device, self.generator).to(
             self.commands.dtype
         )
-        self.prev_stance[ids] = True
+        if mid is not None:  # the plan's stance of the step before the start (lift-off bookkeeping)
+            before = self._take("stance", self._row((start - 1).clamp(min=0)))
+            self.prev_stance[ids] = torch.where(start[:, None] > 0, before, True)
+        else:
+            self.prev_stance[ids] = True
         st = self.backend.state()
         feet = st.feet.index_select(0, ids)  # index_select: 3-6x cheaper than advanced indexing on a CPU
         self.liftoff_world[ids] = feet.to(self.liftoff_world.dtype)
@@ -256,6 +284,16 @@ class MotionEnv:
             st.rot.index_select(0, ids), feet, st.pos.index_select(0, ids)
         ).float()
         self.tracker.reset(ids)
+
+    def _draw_mid_starts(self, n: int) -> tuple[torch.Tensor, tuple[torch.Tensor, BodyInit]] | None:
+        """Which of n resets restart inside the motion, and where (None: mid-starts off or undefined)."""
+        if self.mid_starts <= 0.0:
+            return None
+        state = self.motion.mid_start_state(n, self.control_dt, self.device, self.generator)
+        if state is None:
+            return None
+        pick = torch.rand(n, device=self.device, generator=self.generator) < self.mid_starts
+        return pick, state
 
     # -- observations -------------------------------------------------------------------------------------
 
@@ -328,7 +366,7 @@ class MotionEnv:
         # 7. success of finished episodes (the motion's criterion on the final state), metrics
         success = time_outs
         if bool(time_outs.any()):
-            success = self.motion.success(s1, self.tracker) & time_outs
+            success = self.motion.success(s1, self.tracker) & time_outs & self.full_episode
         n_bad = int(nonfinite.sum())
         self.nonfinite_total += n_bad
         info: dict[str, Any] = {
@@ -339,6 +377,7 @@ class MotionEnv:
             "episode_done": done,
             "nonfinite": nonfinite,
             "nonfinite_count": n_bad,
+            "full_episode": self.full_episode.clone(),
         }
         # 8. resets, observations
         if bool(done.any()):

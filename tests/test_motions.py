@@ -207,3 +207,55 @@ def test_trot_success_is_command_tracking():
     tr.sums["vel_err"][:] = torch.tensor([1.0, 5.0])  # mean 0.1 and 0.5 m/s
     ok = m.success(_final([[0, 0, 0.28]] * 2, torch.eye(3).repeat(2, 1, 1)), tr)
     assert ok.tolist() == [True, False]
+
+
+def test_mid_starts_restart_flips_before_the_landing_and_stay_out_of_the_statistics():
+    from mhit_core.env import make_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    torch.manual_seed(0)
+    n = 64
+    env = make_env("backflip", num_envs=n, mid_starts=0.5, seed=3)
+    m = get_motion("backflip")
+    mid = ~env.full_episode
+    assert 0 < int(mid.sum()) < n  # about half
+    a1 = m.air_interval()[1]
+    lo, hi = a1 + m.mid_start.window[0], a1 + m.mid_start.window[1]
+    start = env.episode_length_buf[mid].double() * DT
+    assert bool(((start >= lo - DT) & (start <= hi + DT)).all())
+    assert bool((env.episode_length_buf[~mid] == 0).all())
+    s = env.backend.state()
+    lo_z, hi_z = m.mid_start.height
+    assert bool(((s.pos[mid, 2] >= lo_z - 1e-6) & (s.pos[mid, 2] <= hi_z + 1e-6)).all())
+    rate = s.ang_vel[mid] @ env.axis  # turning about the motion axis, in its direction
+    assert bool((rate >= m.mid_start.rate[0] - 1e-4).all())
+
+    venv = MotionVecEnv(env)
+    venv.reset()
+    full_ends = 0
+    for _ in range(120):
+        _obs, _r, done, _ex = venv.step(torch.zeros(n, 12))
+        info = venv.last_info
+        assert not bool((info["success"] & ~info["full_episode"]).any())  # a restart never succeeds
+        full_ends += int((done.bool() & info["full_episode"]).sum())
+    stats = venv.pop_stats()
+    assert full_ends > 0 and len(stats.lengths) == full_ends == len(stats.successes)
+
+    assert bool(make_env("backflip", num_envs=8).full_episode.all())  # off unless asked for
+    with pytest.raises(ValueError, match="mid_starts"):
+        make_env("backflip", num_envs=4, mid_starts=1.5)
+
+
+def test_only_the_training_env_restarts_mid_motion():
+    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.methods import METHOD_SPECS
+    from mhit_core.training.runner import build_env
+
+    cfg = TrainConfig(motion="backflip", method="srb", num_envs=32).validate()
+    spec = METHOD_SPECS["srb"]
+    assert build_env(cfg, spec, training=True).mid_starts == get_motion("backflip").train_mid_starts > 0
+    assert build_env(cfg, spec).mid_starts == 0.0  # evaluation, viewer: every episode from t = 0
+    cfg.env["mid_starts"] = 0.0
+    assert build_env(cfg, spec, training=True).mid_starts == 0.0
+    trot = TrainConfig(motion="trot", method="srb", num_envs=8).validate()
+    assert build_env(trot, spec, training=True).mid_starts == 0.0

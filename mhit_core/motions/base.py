@@ -274,6 +274,13 @@ class Motion:
             ang_vel=torch.zeros(n, 3, dtype=dtype, device=device),
         )
 
+    def mid_start_state(
+        self, n: int, control_dt: float, device: torch.device | str, generator: torch.Generator
+    ) -> tuple[torch.Tensor, BodyInit] | None:
+        """Training restarts inside the motion (`MotionEnvConfig.mid_starts`): (start step (n,), base state), or
+        None when the motion has none. Only the flips define them (flips.MidStart)."""
+        return None
+
     def sample_commands(self, n: int, device: torch.device | str, generator: torch.Generator | None = None):
         return torch.zeros(n, 3, device=device)
 

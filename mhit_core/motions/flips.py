@@ -27,7 +27,30 @@ from mhit_core.motions.base import (
     quad_bezier_feet,
 )
 from mhit_core.rewards import FlipRewards, RewardInputs, flip_terms
-from mhit_core.srb.dynamics import mv_add
+from mhit_core.srb.dynamics import mv_add, so3_exp
+from mhit_core.state import BodyInit
+
+
+@dataclass
+class MidStart:
+    """Training restarts just before the landing (a start-state distribution, not a reference motion).
+
+    Why: a flip's episode ends in trunk contact within a few steps of a failed touch-down, so the stance GRF
+    outputs at touch-down get a few hundred samples per iteration, and until they can catch the body the
+    cheapest way to delay the crash is to fly higher (docs/results.md). A fraction of training episodes
+    therefore starts in the last part of the flight, `window` seconds around the end of the "(air)" gate,
+    the body `remaining` rad short of its final orientation about the motion axis (rotated back from upright),
+    turning at `rate` rad/s about the axis, at `height` m with vertical velocity `vz` and horizontal velocity
+    within `vxy`. The rewards, plan and termination are unchanged; these episodes are never counted in the
+    success, return or length statistics, and evaluation always starts standing at t = 0.
+    """
+
+    window: tuple[float, float] = (-0.15, 0.05)  # s, start times relative to the end of the air gate
+    remaining: tuple[float, float] = (-0.2, 1.2)  # rad short of upright about alpha at the start
+    rate: tuple[float, float] = (3.0, 10.0)  # rad/s about alpha
+    height: tuple[float, float] = (0.4, 0.8)  # m, base height
+    vz: tuple[float, float] = (-3.0, 0.5)  # m/s
+    vxy: float = 0.5  # m/s, half-width per horizontal axis
 
 
 def _flip_success(min_rotation: float) -> SuccessConfig:
@@ -56,6 +79,8 @@ class Flip(Motion):
     # "swing":  air from the first lift-off to the last touch-down, landing after it ([0.15, 0.85), [0.85, 2)).
     # The two agree for the yaw spin, whose legs lift and land together.
     gate: str = "flight"
+    mid_start: MidStart = field(default_factory=MidStart)
+    train_mid_starts: float = 0.3  # fraction of training resets that are MidStart restarts (0: none)
     rewards: FlipRewards = field(default_factory=FlipRewards)
     success_cfg: SuccessConfig = field(default_factory=lambda: _flip_success(2 * math.pi - 0.5))
 
@@ -77,6 +102,28 @@ class Flip(Motion):
         """air: the `air_interval`; landing: from its end (flight: the first touch-down) to the end."""
         a0, a1 = self.air_interval()
         return (t_mid >= a0) & (t_mid < a1), t_mid >= a1
+
+    def mid_start_state(
+        self, n: int, control_dt: float, device: torch.device | str, generator: torch.Generator
+    ) -> tuple[torch.Tensor, BodyInit]:
+        m = self.mid_start if isinstance(self.mid_start, MidStart) else MidStart(**self.mid_start)
+
+        def u(lo_hi: tuple[float, float], shape: tuple[int, ...] = (n,)) -> torch.Tensor:
+            lo, hi = float(lo_hi[0]), float(lo_hi[1])
+            return lo + (hi - lo) * torch.rand(shape, device=device, generator=generator)
+
+        a1 = self.air_interval()[1]
+        t0 = u((a1 + m.window[0], a1 + m.window[1]))
+        steps = (t0 / control_dt).round().long().clamp(1, int(round(self.duration / control_dt)) - 2)
+        axis = torch.tensor(self.axis, dtype=torch.float32, device=device)
+        rot = so3_exp(-u(m.remaining)[:, None] * axis)
+        pos = torch.zeros(n, 3, device=device)
+        pos[:, 2] = u(m.height)
+        lin = torch.zeros(n, 3, device=device)
+        lin[:, :2] = u((-m.vxy, m.vxy), (n, 2))
+        lin[:, 2] = u(m.vz)
+        ang = u(m.rate)[:, None] * axis
+        return steps, BodyInit(pos=pos, rot=rot, lin_vel=lin, ang_vel=ang)
 
     def keyframes(self) -> list[Keyframe]:
         a0, a1 = self.air_interval()

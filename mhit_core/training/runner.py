@@ -84,13 +84,27 @@ def sim2real_seeds(env_overrides: dict[str, Any], seed: int) -> dict[str, Any]:
 
 
 def build_env(
-    cfg: TrainConfig, spec: MethodSpec, num_envs: int | None = None, seed: int | None = None
+    cfg: TrainConfig,
+    spec: MethodSpec,
+    num_envs: int | None = None,
+    seed: int | None = None,
+    training: bool = False,
 ) -> Any:
-    """The MotionEnv of a run: its motion on its method's backend, with the run's env overrides."""
+    """The MotionEnv of a run: its motion on its method's backend, with the run's env overrides.
+
+    `training`: the environment PPO collects from, where the motion's training restarts (`mid_starts`, the
+    motion's `train_mid_starts` unless the run's env config sets it) apply; every other environment (evaluation,
+    the viewer) starts each episode at t = 0."""
     from mhit_core.env import make_env
+    from mhit_core.motions import get_motion
 
     run_seed = cfg.seed if seed is None else seed
     kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
+    if not training:
+        kwargs["mid_starts"] = 0.0
+    elif "mid_starts" not in kwargs and spec.backend == "srb" and not kwargs.get("compile"):
+        motion = get_motion(cfg.motion, **kwargs.get("motion", {}))
+        kwargs["mid_starts"] = float(getattr(motion, "train_mid_starts", 0.0))
     if spec.backend == "fullbody":
         kwargs = sim2real_seeds(kwargs, run_seed)
     params = inspect.signature(make_env).parameters
@@ -231,7 +245,7 @@ class Trainer:
         torch.set_num_threads(self.update_threads)
         seed_everything(cfg.seed)
         self.use_estimator = self._uses_estimator()
-        self.env = build_env(cfg, self.spec)
+        self.env = build_env(cfg, self.spec, training=True)
         self.reference = None
         if self.spec.imitation:  # IT: the DeepMimic env around the motion env (innermost wrapper)
             from mhit_core.training.imitation import make_imitation_env

@@ -178,7 +178,13 @@ class MotionVecEnv(VecEnv):
             s.nonfinite += nonfinite.sum()
         s.timeouts += time_outs.sum()
         if bool(done.any()):
-            ids = done.nonzero(as_tuple=False).flatten()
+            ended = done.nonzero(as_tuple=False).flatten()
+            ids = ended
+            full = info.get("full_episode")
+            if isinstance(
+                full, torch.Tensor
+            ):  # mid-motion restarts (training only) stay out of the statistics
+                ids = ended[full.reshape(-1)[ended]]
             rets = self._ret[ids].tolist()
             s.returns += rets
             if separate:
@@ -202,10 +208,12 @@ class MotionVecEnv(VecEnv):
                 if sel.numel():
                     s.episode_sums[key] = s.episode_sums.get(key, 0.0) + float(value.reshape(-1)[sel].sum())
                     s.episode_counts[key] = s.episode_counts.get(key, 0) + int(sel.numel())
-            self._ret[ids] = 0.0
-            self._elen[ids] = 0.0
+            self._ret[ended] = 0.0
+            self._elen[ended] = 0.0
+            if separate:
+                self._train_ret[ended] = 0.0
             if self._own_len:
-                self._len_buf[ids] = 0
+                self._len_buf[ended] = 0
 
     def _step_log(self, info: dict) -> dict[str, torch.Tensor]:
         log = {f"reward/{k}": v.float().mean() for k, v in reward_terms_of(info).items()}
