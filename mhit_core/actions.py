@@ -13,6 +13,7 @@ import torch
 from mhit_core.srb.dynamics import _rotate_t, mv
 
 ACTION_DIM = 12
+DEFAULT_GRF_SCALE = (25.0, 25.0, 50.0)  # N per unit action (x, y, z), a motion's default
 
 
 @dataclass
@@ -20,13 +21,15 @@ class ActionConfig:
     """Scales from policy outputs (order 1) to physical units (docs/srb.md).
 
     grf_offset: N, base frame; None = (0, 0, m g / 4) for the model's mass: zero action stands the robot.
-    grf_scale: N per unit action, base frame axes (x, y, z): a = 1 asks for ~1.6 body weights per foot along z.
+    grf_scale: N per unit action, base frame axes (x, y, z); None = the motion's `grf_scale` (gaits and wall
+        motions (25, 25, 50): a = 1 asks for ~1.6 body weights per foot along z; flips (50, 50, 100), so that
+        the exploration noise of an untrained policy reaches the forces a landing needs).
     residual_scale: m per unit action: a = 1 moves a swing foot 0.1 m off its nominal path.
     clip: actions are clipped to [-clip, clip] before scaling (bounds what a diverging policy can ask).
     """
 
     grf_offset: tuple[float, float, float] | None = None
-    grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
+    grf_scale: tuple[float, float, float] | None = None
     residual_scale: float = 0.1
     clip: float = 10.0
 
@@ -43,7 +46,8 @@ class ActionConverter:
         self.cfg = cfg
         offset = cfg.grf_offset if cfg.grf_offset is not None else (0.0, 0.0, mass * 9.81 / 4.0)
         self.grf_offset = torch.tensor(offset, dtype=dtype, device=device)
-        self.grf_scale = torch.tensor(cfg.grf_scale, dtype=dtype, device=device)
+        scale = cfg.grf_scale if cfg.grf_scale is not None else DEFAULT_GRF_SCALE
+        self.grf_scale = torch.tensor(scale, dtype=dtype, device=device)
         self.residual_scale = float(cfg.residual_scale)
         # the same float32 values as Python floats for the component-first path (a tensor re-assigned later is
         # picked up: the tuple remembers which tensor it came from)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mhit_core.actions import ACTION_DIM, ActionConfig, ActionConverter
+from mhit_core.actions import ACTION_DIM, DEFAULT_GRF_SCALE, ActionConfig, ActionConverter
 from mhit_core.motions import Motion, MotionTracker, get_motion
 from mhit_core.motions.base import StepContext, orientation_error
 from mhit_core.observations import CRITIC_DIM, POLICY_DIM, POLICY_SLICES, critic_obs, policy_obs
@@ -97,6 +97,9 @@ class MotionEnv:
             self.max_episode_length = min(self.max_episode_length, self.tables.episode_steps)
         self.periodic = self.tables.period_steps != self.tables.episode_steps or motion.kind == "gait"
         self.mass = float(getattr(backend, "mass", None) or go1.TOTAL_MASS_M)
+        if self.cfg.action.grf_scale is None:  # the motion's scale, resolved so the run's config records it
+            scale = tuple(float(v) for v in getattr(motion, "grf_scale", DEFAULT_GRF_SCALE))
+            self.cfg.action = dataclasses.replace(self.cfg.action, grf_scale=scale)
         self.converter = ActionConverter(self.cfg.action, self.mass, dev)
         f32 = torch.float32
         shoulders = getattr(backend, "shoulders_b", None)

@@ -137,10 +137,17 @@ def action_layout(cfg: dict[str, Any], num_actions: int) -> dict[str, Any]:
         "stance": "grf_world = R (grf_offset + grf_scale * clip(a)); the force the surface exerts on the foot",
         "swing": "residual_world = R (residual_scale * clip(a)), added to the motion's nominal swing point",
         "grf_offset": [float(v) for v in offset],
-        "grf_scale": [float(v) for v in ac.grf_scale],
+        "grf_scale": [float(v) for v in (ac.grf_scale or _motion_grf_scale(cfg))],
         "residual_scale": float(ac.residual_scale),
         "mass": mass,
     }
+
+
+def _motion_grf_scale(cfg: dict[str, Any]) -> tuple[float, ...]:
+    """The motion's default stance scale, for a config that does not record the resolved one."""
+    from mhit_core.motions import get_motion
+
+    return tuple(get_motion(str(cfg.get("motion", "trot"))).grf_scale)
 
 
 # ------------------------------------------------------------------------------------------------ export

@@ -79,6 +79,7 @@ class Flip(Motion):
     # "swing":  air from the first lift-off to the last touch-down, landing after it ([0.15, 0.85), [0.85, 2)).
     # The two agree for the yaw spin, whose legs lift and land together.
     gate: str = "flight"
+    grf_scale: tuple[float, float, float] = (50.0, 50.0, 100.0)  # N per unit stance action (actions.py)
     mid_start: MidStart = field(default_factory=MidStart)
     train_mid_starts: float = 0.3  # fraction of training resets that are MidStart restarts (0: none)
     rewards: FlipRewards = field(default_factory=FlipRewards)
