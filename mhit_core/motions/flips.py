@@ -45,11 +45,11 @@ class MidStart:
     success, return or length statistics, and evaluation always starts standing at t = 0.
     """
 
-    window: tuple[float, float] = (-0.15, 0.05)  # s, start times relative to the end of the air gate
+    window: tuple[float, float] = (-0.15, 0.35)  # s, start times relative to the end of the air gate
     remaining: tuple[float, float] = (-0.2, 1.2)  # rad short of upright about alpha at the start
     rate: tuple[float, float] = (3.0, 10.0)  # rad/s about alpha
-    height: tuple[float, float] = (0.4, 0.8)  # m, base height
-    vz: tuple[float, float] = (-3.0, 0.5)  # m/s
+    height: tuple[float, float] = (0.4, 1.3)  # m, base height
+    vz: tuple[float, float] = (-4.5, 0.5)  # m/s
     vxy: float = 0.5  # m/s, half-width per horizontal axis
 
 
