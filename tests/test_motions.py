@@ -259,3 +259,21 @@ def test_only_the_training_env_restarts_mid_motion():
     assert build_env(cfg, spec, training=True).mid_starts == 0.0
     trot = TrainConfig(motion="trot", method="srb", num_envs=8).validate()
     assert build_env(trot, spec, training=True).mid_starts == 0.0
+
+
+def test_a_flip_time_limit_is_terminal_a_gait_rollout_cut_is_bootstrapped():
+    from mhit_core.env import make_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    flip = MotionVecEnv(make_env("yawspin", num_envs=4, episode_length_s=0.3))  # times out standing
+    gait = MotionVecEnv(make_env("trot", num_envs=4))
+    assert not flip.bootstrap_time_outs and gait.bootstrap_time_outs
+    seen = False
+    for _ in range(flip.max_episode_length + 1):
+        _o, _r, _d, extras = flip.step(torch.zeros(4, 12))
+        seen |= bool(flip.last_info["time_outs"].any())
+        assert not bool(extras["time_outs"].any())  # never bootstrapped
+    assert seen
+    assert MotionVecEnv(
+        make_env("yawspin", num_envs=2), cfg={"bootstrap_time_outs": True}
+    ).bootstrap_time_outs

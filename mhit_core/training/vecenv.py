@@ -83,6 +83,13 @@ class MotionVecEnv(VecEnv):
             mel = round(float(env.motion.duration) / self.control_dt)
         self.max_episode_length = int(mel)
         self.cfg = cfg or {}
+        # Time-out bootstrapping (rsl-rl adds gamma V(s) at a time-out) is right for a task cut off by the
+        # rollout, the periodic gaits. A flip or wall motion *ends* at its duration and the phase is in the
+        # observation, so its time limit is a true terminal: bootstrapping it values the final state as if
+        # another motion followed, and the first sideflip runs learned to bounce into a second jump that is still
+        # airborne at 2 s (docs/results.md). Override with cfg["bootstrap_time_outs"].
+        periodic = bool(getattr(env, "periodic", True))
+        self.bootstrap_time_outs = bool(self.cfg.get("bootstrap_time_outs", periodic))
         self._own_len = not isinstance(getattr(env, "episode_length_buf", None), torch.Tensor)
         if self._own_len:
             self._len_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
@@ -146,7 +153,8 @@ class MotionVecEnv(VecEnv):
         self._obs = self._wrap(obs)
         self.last_info = info
         self._count(reward, done, time_outs, info)
-        extras = {"time_outs": time_outs, "log": self._step_log(info)}
+        boot = time_outs if self.bootstrap_time_outs else torch.zeros_like(time_outs)
+        extras = {"time_outs": boot, "log": self._step_log(info)}
         return self._obs, reward, done.long(), extras
 
     # ------------------------------------------------------------------ statistics
