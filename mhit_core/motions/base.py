@@ -208,6 +208,8 @@ class Motion:
     axis: tuple[float, float, float] = (0.0, 0.0, 0.0)  # alpha, the rotation axis of Table II (world)
     scene: SceneConfig = field(default_factory=SceneConfig)
     init_height: float = go1.HOME_HEIGHT  # m, base height of the standing initial state
+    # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
+    grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     # -- structure ----------------------------------------------------------------------------------------
@@ -273,6 +275,13 @@ class Motion:
             lin_vel=torch.zeros(n, 3, dtype=dtype, device=device),
             ang_vel=torch.zeros(n, 3, dtype=dtype, device=device),
         )
+
+    def mid_start_state(
+        self, n: int, control_dt: float, device: torch.device | str, generator: torch.Generator
+    ) -> tuple[torch.Tensor, BodyInit] | None:
+        """Training restarts inside the motion (`MotionEnvConfig.mid_starts`): (start step (n,), base state), or
+        None when the motion has none. Only the flips define them (flips.MidStart)."""
+        return None
 
     def sample_commands(self, n: int, device: torch.device | str, generator: torch.Generator | None = None):
         return torch.zeros(n, 3, device=device)

@@ -83,6 +83,13 @@ class MotionVecEnv(VecEnv):
             mel = round(float(env.motion.duration) / self.control_dt)
         self.max_episode_length = int(mel)
         self.cfg = cfg or {}
+        # Time-out bootstrapping (rsl-rl adds gamma V(s) at a time-out) is right for a task cut off by the
+        # rollout, the periodic gaits. A flip or wall motion *ends* at its duration and the phase is in the
+        # observation, so its time limit is a true terminal: bootstrapping it values the final state as if
+        # another motion followed, and the first sideflip runs learned to bounce into a second jump that is still
+        # airborne at 2 s (docs/results.md). Override with cfg["bootstrap_time_outs"].
+        periodic = bool(getattr(env, "periodic", True))
+        self.bootstrap_time_outs = bool(self.cfg.get("bootstrap_time_outs", periodic))
         self._own_len = not isinstance(getattr(env, "episode_length_buf", None), torch.Tensor)
         if self._own_len:
             self._len_buf = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
@@ -146,7 +153,8 @@ class MotionVecEnv(VecEnv):
         self._obs = self._wrap(obs)
         self.last_info = info
         self._count(reward, done, time_outs, info)
-        extras = {"time_outs": time_outs, "log": self._step_log(info)}
+        boot = time_outs if self.bootstrap_time_outs else torch.zeros_like(time_outs)
+        extras = {"time_outs": boot, "log": self._step_log(info)}
         return self._obs, reward, done.long(), extras
 
     # ------------------------------------------------------------------ statistics
@@ -178,7 +186,13 @@ class MotionVecEnv(VecEnv):
             s.nonfinite += nonfinite.sum()
         s.timeouts += time_outs.sum()
         if bool(done.any()):
-            ids = done.nonzero(as_tuple=False).flatten()
+            ended = done.nonzero(as_tuple=False).flatten()
+            ids = ended
+            full = info.get("full_episode")
+            if isinstance(
+                full, torch.Tensor
+            ):  # mid-motion restarts (training only) stay out of the statistics
+                ids = ended[full.reshape(-1)[ended]]
             rets = self._ret[ids].tolist()
             s.returns += rets
             if separate:
@@ -202,10 +216,12 @@ class MotionVecEnv(VecEnv):
                 if sel.numel():
                     s.episode_sums[key] = s.episode_sums.get(key, 0.0) + float(value.reshape(-1)[sel].sum())
                     s.episode_counts[key] = s.episode_counts.get(key, 0) + int(sel.numel())
-            self._ret[ids] = 0.0
-            self._elen[ids] = 0.0
+            self._ret[ended] = 0.0
+            self._elen[ended] = 0.0
+            if separate:
+                self._train_ret[ended] = 0.0
             if self._own_len:
-                self._len_buf[ids] = 0
+                self._len_buf[ended] = 0
 
     def _step_log(self, info: dict) -> dict[str, torch.Tensor]:
         log = {f"reward/{k}": v.float().mean() for k, v in reward_terms_of(info).items()}
