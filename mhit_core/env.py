@@ -49,7 +49,9 @@ class InitNoise:
 class MotionEnvConfig:
     """Task-side choices (JSON-serialisable; docs/motions.md)."""
 
-    episode_length_s: float | None = None  # None: the motion's duration (gaits: 4 s, flips and wall: 2 s)
+    # None: the motion's duration (gaits: 4 s, flips and wall: 2 s); longer for a non-periodic motion holds its
+    # final (landing) phase
+    episode_length_s: float | None = None
     action: ActionConfig = field(default_factory=ActionConfig)
     init_noise: InitNoise = field(default_factory=InitNoise)
     terminate_on_trunk_contact: bool = True
@@ -105,8 +107,8 @@ class MotionEnv:
         self.tables = motion.tables(self.control_dt, dev)
         length_s = self.cfg.episode_length_s if self.cfg.episode_length_s is not None else motion.duration
         self.max_episode_length = max(1, int(round(length_s / self.control_dt)))
-        if motion.kind != "gait":
-            self.max_episode_length = min(self.max_episode_length, self.tables.episode_steps)
+        # (a non-periodic motion's episode may run past its plan, e.g. the trainer's landing hold: the plan's last
+        # row, its landing phase, holds; see Motion.train_hold_s)
         self.periodic = self.tables.period_steps != self.tables.episode_steps or motion.kind == "gait"
         self.mass = float(getattr(backend, "mass", None) or go1.TOTAL_MASS_M)
         if self.cfg.action.grf_scale is None:  # the motion's scale, resolved so the run's config records it

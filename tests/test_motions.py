@@ -277,3 +277,22 @@ def test_a_flip_time_limit_is_terminal_a_gait_rollout_cut_is_bootstrapped():
     assert MotionVecEnv(
         make_env("yawspin", num_envs=2), cfg={"bootstrap_time_outs": True}
     ).bootstrap_time_outs
+
+
+def test_the_trainer_holds_a_flips_landing_past_its_plan():
+    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.methods import METHOD_SPECS
+    from mhit_core.training.runner import build_env
+
+    cfg = TrainConfig(motion="yawspin", method="srb", num_envs=4).validate()
+    m = get_motion("yawspin")
+    env = build_env(cfg, METHOD_SPECS["srb"], training=True)
+    assert env.max_episode_length == round((m.duration + m.train_hold_s) / DT) > m.tables(DT).episode_steps
+    assert build_env(cfg, METHOD_SPECS["srb"]).max_episode_length == m.tables(DT).episode_steps  # eval: 2 s
+    env.cfg.mid_starts = env.mid_starts = 0.0
+    env.reset()
+    for _ in range(env.max_episode_length - 1):  # past the plan's last row: stance, landing gate, phase 1
+        _o, r, d, info = env.step(torch.zeros(4, 12))
+        assert bool(torch.isfinite(r).all())
+    last = m.tables(DT)
+    assert bool(last.stance[-1].all()) and bool(last.landing[-1])

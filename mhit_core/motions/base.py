@@ -208,6 +208,9 @@ class Motion:
     axis: tuple[float, float, float] = (0.0, 0.0, 0.0)  # alpha, the rotation axis of Table II (world)
     scene: SceneConfig = field(default_factory=SceneConfig)
     init_height: float = go1.HOME_HEIGHT  # m, base height of the standing initial state
+    # s of landing phase the trainer appends to a non-periodic motion's episodes (`build_env(training=True)`):
+    # the policy must stay landed, not bounce into a jump still airborne when the 2 s end (docs/motions.md)
+    train_hold_s: float = 0.0
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
     grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)

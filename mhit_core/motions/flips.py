@@ -82,6 +82,7 @@ class Flip(Motion):
     grf_scale: tuple[float, float, float] = (50.0, 50.0, 100.0)  # N per unit stance action (actions.py)
     mid_start: MidStart = field(default_factory=MidStart)
     train_mid_starts: float = 0.3  # fraction of training resets that are MidStart restarts (0: none)
+    train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
     rewards: FlipRewards = field(default_factory=FlipRewards)
     success_cfg: SuccessConfig = field(default_factory=lambda: _flip_success(2 * math.pi - 0.5))
 

@@ -106,6 +106,7 @@ class WallMotion(Motion):
     init_height: float = 0.288
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(kind="wall"))
     rewards: WallRewards = field(default_factory=WallRewards)
+    train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     def contact_plan(self) -> ContactPlan:

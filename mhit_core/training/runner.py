@@ -93,8 +93,9 @@ def build_env(
     """The MotionEnv of a run: its motion on its method's backend, with the run's env overrides.
 
     `training`: the environment PPO collects from, where the motion's training restarts (`mid_starts`, the
-    motion's `train_mid_starts` unless the run's env config sets it) apply; every other environment (evaluation,
-    the viewer) starts each episode at t = 0."""
+    motion's `train_mid_starts` unless the run's env config sets it) and landing hold (`episode_length_s` =
+    duration + `train_hold_s`, SRB) apply; every other environment (evaluation, the viewer) runs the motion's
+    own episodes from t = 0, and success is judged at their end."""
     from mhit_core.env import make_env
     from mhit_core.motions import get_motion
 
@@ -113,6 +114,10 @@ def build_env(
         kwargs["mid_starts"] = float(getattr(motion, "train_mid_starts", 0.0))
         if kwargs["mid_starts"] > 0:  # restarts need the eager step: the method's compile_after gives way
             kwargs.pop("compile_after", None)
+    if training and "episode_length_s" not in user and spec.backend == "srb":
+        motion = get_motion(cfg.motion, **kwargs.get("motion", {}))
+        if motion.kind != "gait" and motion.train_hold_s > 0:
+            kwargs["episode_length_s"] = float(motion.duration) + float(motion.train_hold_s)
     if spec.backend == "fullbody":
         kwargs = sim2real_seeds(kwargs, run_seed)
     params = inspect.signature(make_env).parameters
