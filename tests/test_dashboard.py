@@ -23,15 +23,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+from tests.test_service_support import CHROMIUM, CHROMIUM_ARGS
+
 REPO = Path(__file__).resolve().parent.parent
 SHOTS = Path(os.environ.get("MHIT_DASHBOARD_SHOTS", "")) if os.environ.get("MHIT_DASHBOARD_SHOTS") else None
 

@@ -6,17 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_service_support import ApiProcess
+from tests.test_service_support import CHROMIUM, CHROMIUM_ARGS, ApiProcess
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian chromium is not installed"),
@@ -32,7 +23,7 @@ def test_docs_render_offline(tmp_path):
     api = ApiProcess(tmp_path / "data", viewer="off").start()
     try:
         with playwright_sync.sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             page = browser.new_page()
             outside: list[str] = []
 

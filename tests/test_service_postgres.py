@@ -28,7 +28,14 @@ from sqlalchemy import text
 from server import migrate, queue
 from server.db import connect
 from server.models import Job
-from tests.test_service_support import ApiProcess, WorkerProcess, free_port, trainer_available, wait_for
+from tests.test_service_support import (
+    ApiProcess,
+    WorkerProcess,
+    claim_until_empty,
+    free_port,
+    trainer_available,
+    wait_for,
+)
 
 
 def pg_bindir() -> Path | None:
@@ -128,22 +135,6 @@ def cluster() -> Iterator[Cluster]:
         c.stop()
 
 
-def _claimer(url: str, name: str, barrier, out) -> None:
-    db = connect(url)
-    with db.read() as s:
-        s.execute(text("SELECT 1"))  # connected before the race starts
-    barrier.wait(timeout=120)
-    got = []
-    while True:
-        with db.write() as s:
-            job = queue.claim(s, name, "local", lease_s=60)
-            if job is None:
-                break
-            got.append(job.id)
-    out.put((name, got))
-    db.dispose()
-
-
 def test_migrations_and_four_processes_claim_200_jobs_exactly_once(cluster):
     url = cluster.create_database("claims")
     db = connect(url)
@@ -162,7 +153,7 @@ def test_migrations_and_four_processes_claim_200_jobs_exactly_once(cluster):
     ctx = mp.get_context("spawn")
     out = ctx.Queue()
     barrier = ctx.Barrier(4)
-    procs = [ctx.Process(target=_claimer, args=(url, f"w{i}", barrier, out)) for i in range(4)]
+    procs = [ctx.Process(target=claim_until_empty, args=(url, f"w{i}", out, barrier)) for i in range(4)]
     for p in procs:
         p.start()
     results = dict(out.get(timeout=180) for _ in procs)

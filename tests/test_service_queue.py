@@ -9,6 +9,7 @@ from pathlib import Path
 from server import migrate, queue
 from server.db import connect
 from server.models import Job, utcnow
+from tests.test_service_support import claim_until_empty
 
 
 def _db(path: Path):
@@ -26,26 +27,15 @@ def _submit(db, n: int, **kw) -> list[int]:
     return ids
 
 
-def _claimer(url: str, name: str, out: mp.Queue) -> None:
-    db = connect(url)
-    got = []
-    while True:
-        with db.write() as s:
-            job = queue.claim(s, name, "local", lease_s=60)
-            if job is None:
-                break
-            got.append(job.id)
-    out.put((name, got))
-    db.dispose()
-
-
 def test_four_processes_claim_200_jobs_exactly_once(tmp_path):
     path = tmp_path / "q.db"
     db = _db(path)
     ids = _submit(db, 200)
     ctx = mp.get_context("spawn")
     out: mp.Queue = ctx.Queue()
-    procs = [ctx.Process(target=_claimer, args=(f"sqlite:///{path}", f"w{i}", out)) for i in range(4)]
+    procs = [
+        ctx.Process(target=claim_until_empty, args=(f"sqlite:///{path}", f"w{i}", out)) for i in range(4)
+    ]
     for p in procs:
         p.start()
     results = dict(out.get(timeout=120) for _ in procs)

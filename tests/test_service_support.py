@@ -164,3 +164,39 @@ def wait_for(predicate, timeout: float, interval: float = 0.2, what: str = "cond
             return last
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what} (last: {last!r})")
+
+
+# Debian's chromium, as every browser test launches it (Playwright's own browsers are not installed)
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def claim_until_empty(url: str, name: str, out, barrier=None) -> None:
+    """A claiming process of the queue tests: claim jobs as worker `name` until none is left, put (name, ids)
+    on `out`. With a `barrier`, connect first and start together with the other processes."""
+    from sqlalchemy import text
+
+    from server import queue
+    from server.db import connect
+
+    db = connect(url)
+    if barrier is not None:
+        with db.read() as s:
+            s.execute(text("SELECT 1"))  # connected before the race starts
+        barrier.wait(timeout=120)
+    got = []
+    while True:
+        with db.write() as s:
+            job = queue.claim(s, name, "local", lease_s=60)
+            if job is None:
+                break
+            got.append(job.id)
+    out.put((name, got))
+    db.dispose()
