@@ -60,8 +60,11 @@ class MotionEnvConfig:
     seed: int = 0
     # Fraction of resets that restart inside the motion (Motion.mid_start_state; flips: just before the
     # landing). A training device (the trainer sets the motion's `train_mid_starts`); such episodes are flagged
-    # in info["full_episode"] = False and never succeed. Needs the eager step (no `compile` / `compile_after`).
+    # in info["full_episode"] = False and never succeed.
     mid_starts: float = 0.0
+    # s after an episode's start from which it terminates when the base is outside the motion's final-state band
+    # (Motion.settled; the trainer sets the motion's `train_settle_s`); None: never
+    settle_from_s: float | None = None
     # SRB: the fused step compiled whole (docs/srb.md "Speed"); other backends: the task's per-step math compiled
     compile: bool = False
     # SRB: switch to the compiled fused step after this many steps (None: never, unless `compile`): short runs
@@ -79,6 +82,8 @@ class MotionEnvConfig:
             raise ValueError(f"compile_after must be a step count >= 0 or None, got {self.compile_after!r}")
         if not 0.0 <= self.mid_starts <= 1.0:
             raise ValueError(f"mid_starts must be in [0, 1], got {self.mid_starts}")
+        if self.settle_from_s is not None and not self.settle_from_s >= 0:
+            raise ValueError(f"settle_from_s must be >= 0 or None, got {self.settle_from_s}")
         if self.episode_length_s is not None and not self.episode_length_s > 0:
             raise ValueError(f"episode_length_s must be > 0, got {self.episode_length_s}")
 
@@ -148,8 +153,9 @@ class MotionEnv:
         use_fused = (bool(self.cfg.compile) if fused is None else bool(fused)) and _is_srb(backend)
         self.full_episode = torch.ones(n, dtype=torch.bool, device=dev)  # False: a mid-motion restart
         self.mid_starts = float(self.cfg.mid_starts)
-        if self.mid_starts > 0 and (use_fused or self.cfg.compile_after is not None):
-            raise ValueError("mid_starts needs the eager step (no compile / compile_after)")
+        settle = self.cfg.settle_from_s
+        # the first step counter whose state must be settled (step k ends at (k + 1) control periods)
+        self.settle_step = None if settle is None else max(0, int(round(settle / self.control_dt)) - 1)
         self._command_fn = _maybe_compile(self._command, self.cfg.compile and not use_fused)
         self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not use_fused)
         self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not use_fused)
@@ -447,6 +453,8 @@ class MotionEnv:
             terminated = terminated | s1.trunk_contact.to(torch.bool)
         if self.motion.kind == "gait":
             terminated = terminated | (inp.rot[:, 2, 2] < self.cfg.gait_fall_cos)
+        if self.settle_step is not None:
+            terminated = terminated | ((step >= self.settle_step) & ~self.motion.settled(s1))
         time_outs = ((step + 1) >= self.max_episode_length) & ~terminated
         return reward, terms, track, terminated, time_outs
 
@@ -531,6 +539,7 @@ class MotionEnv:
                 torch.zeros(n, dtype=torch.bool, device=dev),
                 torch.zeros(12, n, device=dev).T,
                 torch.zeros(3, n, device=dev).T,
+                self._mid_dense(None),
             )
             if compile:
                 # Fill the motion's lazily built constants eagerly (wall.py `_kf_cache`): written during the first
@@ -588,18 +597,52 @@ class MotionEnv:
                 "nonfinite": nonfinite,
                 "nonfinite_count": n_bad,
             }
+            if self.mid_starts > 0:
+                success = success & self.full_episode
+                info["success"] = success
+            info["full_episode"] = self.full_episode.clone()
             ids = done.nonzero().squeeze(-1)
             n = int(ids.numel())
             if n > 0:
                 info["episode_metrics"] = metrics
                 n_all, dev = self.num_envs, self.device
                 raw = torch.zeros(12, n_all, device=dev).index_copy_(1, ids, self._draw_init_noise(n).T).T
+                mid = self._mid_dense(ids)  # drawn after the noise and before the commands, as `_reset_ids`
                 cmd = self.motion.sample_commands(n, dev, self.generator).to(self.commands.dtype)
                 cmd = torch.zeros(3, n_all, device=dev).index_copy_(1, ids, cmd.T).T
-                obs = self._fused_finish(step, done, raw, cmd)
+                if mid is not None:
+                    step = torch.where(mid[0], mid[6], step)
+                    self.full_episode = torch.where(done, ~mid[0], self.full_episode)
+                obs = self._fused_finish(step, done, raw, cmd, mid)
             else:
                 obs = self._fused_finish(step, *self._no_reset)
         return obs, reward, done, info
+
+    def _mid_dense(self, ids: torch.Tensor | None) -> tuple[torch.Tensor, ...] | None:
+        """The mid-motion restarts of the resetting environments `ids` (None: none reset) as dense (N, ...)
+        tensors for `_fused_post`: (pick, pos, rot, lin_vel, ang_vel, stance of the step before, start step).
+        None when the run has no mid-starts (the graph then has no such inputs)."""
+        if self.mid_starts <= 0.0:
+            return None
+        n_all, dev = self.num_envs, self.device
+        pick = torch.zeros(n_all, dtype=torch.bool, device=dev)
+        start = torch.zeros(n_all, dtype=torch.long, device=dev)
+        pos, lin, ang = (torch.zeros(3, n_all, device=dev).T for _ in range(3))
+        rot = torch.eye(3, device=dev).expand(n_all, 3, 3).contiguous()
+        before = torch.ones(4, n_all, dtype=torch.bool, device=dev).T
+        if ids is not None:
+            drawn = self._draw_mid_starts(int(ids.numel()))
+            if drawn is not None:
+                p, (steps, st) = drawn
+                pick = pick.index_copy(0, ids, p)
+                start = start.index_copy(0, ids, torch.where(p, steps, 0))
+                pos = pos.index_copy(0, ids, st.pos.to(pos.dtype))
+                rot = rot.index_copy(0, ids, st.rot.to(rot.dtype))
+                lin = lin.index_copy(0, ids, st.lin_vel.to(lin.dtype))
+                ang = ang.index_copy(0, ids, st.ang_vel.to(ang.dtype))
+                prev = self._take("stance", self._row((steps - 1).clamp(min=0)))
+                before = before.index_copy(0, ids, torch.where(p[:, None], prev, True))
+        return pick, _cf(pos), _cf(rot), _cf(lin), _cf(ang), _cf(before), start
 
     def _init_components(self, raw: torch.Tensor) -> BodyInit:
         """`_init_from_noise(initial state of all N, raw)` in component form (Rodrigues and the rotation product
@@ -625,13 +668,18 @@ class MotionEnv:
         )
 
     def _fused_finish(
-        self, step: torch.Tensor, done: torch.Tensor, raw: torch.Tensor, cmd: torch.Tensor
+        self,
+        step: torch.Tensor,
+        done: torch.Tensor,
+        raw: torch.Tensor,
+        cmd: torch.Tensor,
+        mid: tuple[torch.Tensor, ...] | None = None,
     ) -> dict[str, torch.Tensor]:
         """Step 8 (`_fused_post`) and the bookkeeping around it; `step`: the step counters after the reset."""
         with torch.inference_mode(False), torch.no_grad():
             out = self._post_fn(
                 done, raw, cmd, self._srb_comps(), step, self.commands, self.prev_stance, self.liftoff_world,
-                self.liftoff_base, self._plan_rows(step),
+                self.liftoff_base, self._plan_rows(step), mid,
             )  # fmt: skip
         comps, self.episode_length_buf, self.commands, self.prev_stance = out[:4]
         self.liftoff_world, self.liftoff_base, self.phase, pol, crit = out[4:]
@@ -691,15 +739,27 @@ class MotionEnv:
         liftoff_world: torch.Tensor,
         liftoff_base: torch.Tensor,
         rows: dict[str, torch.Tensor],
+        mid: tuple[torch.Tensor, ...] | None = None,
     ) -> tuple:
         """Step 8 as one function of tensors: the environments where `done` restart (`raw`: their noise draws,
-        `cmd`: their new commands, both dense over N; `step` already 0 there), then the observations of every
-        environment (`rows`: the plan rows of `step`)."""
+        `cmd`: their new commands, both dense over N; `step` already their start step there; `mid`: the
+        mid-motion restarts, `_mid_dense`), then the observations of every environment (`rows`: the plan rows
+        of `step`)."""
         rows = self._unpack_rows(rows)
-        comps = self.backend.reset_where(done, self.backend.reset_values_c(self._init_components(raw)), comps)
+        init = self._init_components(raw)
         d1, d2 = done.unsqueeze(-1), done[:, None, None]
+        if mid is None:
+            prev_stance = prev_stance | d1
+        else:
+            pick, pos, rot, lin, ang, before, _ = mid
+            p1, p3 = pick.unsqueeze(-1), pick[:, None, None]
+            init = BodyInit(
+                pos=torch.where(p1, pos, init.pos), rot=torch.where(p3, rot, init.rot),
+                lin_vel=torch.where(p1, lin, init.lin_vel), ang_vel=torch.where(p1, ang, init.ang_vel),
+            )  # fmt: skip
+            prev_stance = torch.where(d1, before, prev_stance)
+        comps = self.backend.reset_where(done, self.backend.reset_values_c(init), comps)
         commands = torch.where(d1, cmd, commands)
-        prev_stance = prev_stance | d1
         s = self._srb_state(comps, self.backend.nonfinite)
         feet = s.feet.to(liftoff_world.dtype)
         liftoff_world = torch.where(d2, feet, liftoff_world)

@@ -152,7 +152,7 @@ def _lockstep(ref: MotionEnv, other: MotionEnv, steps: int, inference_from: int 
                 other.backend.com_vel[3, 0] = float("inf")
             oa, ra, da, ia = ref.step(a)
             ob, rb, db, ib = other.step(a)
-        for key in ("episode_done", "time_outs", "terminated", "success", "nonfinite"):
+        for key in ("episode_done", "time_outs", "terminated", "success", "nonfinite", "full_episode"):
             assert torch.equal(ia[key], ib[key]), (k, key)
         assert ia["nonfinite_count"] == ib["nonfinite_count"]
         assert torch.equal(ref.episode_length_buf, other.episode_length_buf), k
@@ -164,6 +164,7 @@ def _lockstep(ref: MotionEnv, other: MotionEnv, steps: int, inference_from: int 
                 d = ((v - ib["episode_metrics"][key]) * da).abs().max()
                 out["metrics"] = max(out["metrics"], float(d))
         out["resets"] += int(da.sum())
+        out["mid_steps"] = out.get("mid_steps", 0) + int((~ib["full_episode"]).sum())
     assert ref.nonfinite_total == other.nonfinite_total >= (1 if steps >= 20 else 0)
     assert torch.equal(ref.commands, other.commands)
     return out
@@ -181,6 +182,23 @@ def test_fused_step_matches_the_generic_step(name):
     d = _lockstep(ref, fused, 120)
     assert d["resets"] >= 16
     assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
+
+
+@pytest.mark.parametrize("name", ["backflip", "yawspin", "wall_turn"])
+def test_fused_step_matches_the_generic_step_with_the_training_settings(name):
+    """The same lockstep with a flip's training devices on: half of the resets restart before the landing
+    (`mid_starts`) and episodes end when not settled from 0.8 s (`settle_from_s`), over a 3 s hold."""
+    m = get_motion(name)
+    kw = dict(seed=7, mid_starts=0.5 if m.kind == "flip" else 0.0, settle_from_s=0.8, episode_length_s=3.0)
+    ref = make_env(name, num_envs=16, **kw)
+    fused = MotionEnv(m, SRBSim(16, SRBConfig(scene=m.scene)), MotionEnvConfig(**kw), fused=True)
+    assert torch.equal(ref.full_episode, fused.full_episode) and torch.equal(
+        ref.episode_length_buf, fused.episode_length_buf
+    )
+    d = _lockstep(ref, fused, 160)
+    assert d["resets"] >= 16
+    assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
+    assert (d["mid_steps"] > 0) == (m.kind == "flip")
 
 
 def test_fused_env_built_under_inference_mode_steps_in_either_mode():
@@ -203,10 +221,11 @@ def test_compiled_step_matches_the_eager_step_without_recompiles():
 
     from torch._dynamo.utils import counters
 
-    ref = make_env("backflip", num_envs=32, seed=11)
+    kw = dict(seed=11, mid_starts=0.3, settle_from_s=1.7, episode_length_s=3.0)  # the training settings
+    ref = make_env("backflip", num_envs=32, **kw)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        comp = make_env("backflip", num_envs=32, seed=11, compile=True)
+        comp = make_env("backflip", num_envs=32, compile=True, **kw)
         assert comp.fused
         _lockstep(ref, comp, 2)
         graphs = counters["stats"]["unique_graphs"]

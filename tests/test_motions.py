@@ -296,3 +296,42 @@ def test_the_trainer_holds_a_flips_landing_past_its_plan():
         assert bool(torch.isfinite(r).all())
     last = m.tables(DT)
     assert bool(last.stance[-1].all()) and bool(last.landing[-1])
+
+
+def test_settle_termination_ends_a_training_episode_that_leaves_the_final_band():
+    """From `settle_from_s` on, an episode whose base is outside the success criterion's final-state band
+    (here: launched 1 m up) terminates at the first such step; one standing in the band runs to its end; without
+    the setting neither terminates early. The trainer turns it on for the flips' and wall motions' training
+    episodes only."""
+    from mhit_core.env import make_env
+    from mhit_core.state import BodyInit
+    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.methods import METHOD_SPECS
+    from mhit_core.training.runner import build_env
+
+    def run(settle):
+        env = make_env("yawspin", num_envs=2, settle_from_s=settle, episode_length_s=0.5, seed=1)
+        init = env.motion.initial_state(2)
+        init.pos[1, 2] = 1.0  # the second one starts high, falling
+        env.backend.reset(torch.arange(2), BodyInit(init.pos, init.rot, init.lin_vel, init.ang_vel))
+        env._obs = env._observe()
+        ended = [None, None]
+        for k in range(env.max_episode_length):
+            _o, _r, done, info = env.step(torch.zeros(2, 12))
+            for i in range(2):
+                if ended[i] is None and bool(done[i]):
+                    ended[i] = (k, bool(info["terminated"][i]))
+        return ended, env
+
+    ended, env = run(0.1)
+    assert env.settle_step == 4
+    assert ended[0] == (env.max_episode_length - 1, False)  # standing: the time limit
+    assert ended[1] == (env.settle_step, True)  # 1 m up at 0.1 s: out of the 0.3 +- 0.1 m band
+    ended, env = run(None)
+    assert ended[1][0] > 4
+    cfg = TrainConfig(motion="backflip", method="srb", num_envs=4).validate()
+    train = build_env(cfg, METHOD_SPECS["srb"], training=True)
+    assert train.cfg.settle_from_s == get_motion("backflip").train_settle_s is not None
+    assert build_env(cfg, METHOD_SPECS["srb"]).settle_step is None  # evaluation: judged at the end only
+    trot = TrainConfig(motion="trot", method="srb", num_envs=4).validate()
+    assert build_env(trot, METHOD_SPECS["srb"], training=True).settle_step is None

@@ -211,6 +211,11 @@ class Motion:
     # s of landing phase the trainer appends to a non-periodic motion's episodes (`build_env(training=True)`):
     # the policy must stay landed, not bounce into a jump still airborne when the 2 s end (docs/motions.md)
     train_hold_s: float = 0.0
+    # s from the start of a training episode after which it terminates as soon as the base leaves the success
+    # criterion's final-state band (`settled`: upright, height, final pose); None: never. An early termination
+    # aligned with the success, so a bounce or a crouch after the landing costs the rest of the episode's reward
+    # (Table II's r_p and r_o are too flat to tell them from standing; docs/motions.md "Learning the landing")
+    train_settle_s: float | None = None
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
     grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
@@ -297,15 +302,23 @@ class Motion:
         """(negative terms, positive terms) of Table II for this motion, each (N,)."""
         raise NotImplementedError
 
-    def success(self, final: BodyState, tracker: MotionTracker) -> torch.Tensor:
-        """The motion's success criterion for episodes that just ended: (N,) bool (see docs/motions.md)."""
+    def training_env(self) -> dict[str, float]:
+        """The environment settings of this motion's training episodes (`build_env(training=True)`, SRB): the
+        restarts before the landing, the landing hold and the settle termination. Evaluation and the viewer run
+        the motion's own episodes without them."""
+        out: dict[str, float] = {"mid_starts": float(getattr(self, "train_mid_starts", 0.0))}
+        if self.kind != "gait" and self.train_hold_s > 0:
+            out["episode_length_s"] = float(self.duration) + float(self.train_hold_s)
+        if self.kind != "gait" and self.train_settle_s is not None:
+            out["settle_from_s"] = float(self.train_settle_s)
+        return out
+
+    def settled(self, final: BodyState) -> torch.Tensor:
+        """The final-state part of the success criterion (upright, height, pose): (N,) bool."""
         c = self.success_cfg
-        ok = ~tracker.trunk_contact
-        rz_up = final.rot[:, 2, 2]
+        ok = torch.ones_like(final.pos[:, 0], dtype=torch.bool)
         if c.upright_cos is not None:
-            ok = ok & (rz_up > c.upright_cos)
-        if c.min_rotation is not None:
-            ok = ok & (tracker.rotation >= c.min_rotation)
+            ok = ok & (final.rot[:, 2, 2] > c.upright_cos)
         if c.final_height is not None:
             ok = ok & ((final.pos[:, 2] - c.final_height).abs() <= c.height_tol)
         if c.final_pos is not None:
@@ -314,6 +327,14 @@ class Motion:
         if c.final_rot is not None:
             target = cached_rows(self, "_final_rot_tensor", c.final_rot, final.rot.dtype, final.rot.device)
             ok = ok & ((final.rot - target).flatten(1).norm(dim=-1) <= c.rot_tol)
+        return ok
+
+    def success(self, final: BodyState, tracker: MotionTracker) -> torch.Tensor:
+        """The motion's success criterion for episodes that just ended: (N,) bool (see docs/motions.md)."""
+        c = self.success_cfg
+        ok = ~tracker.trunk_contact & self.settled(final)
+        if c.min_rotation is not None:
+            ok = ok & (tracker.rotation >= c.min_rotation)
         if c.require_wall_contact:
             ok = ok & tracker.wall_contact
         if c.max_velocity_error is not None:

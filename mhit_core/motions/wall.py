@@ -107,6 +107,7 @@ class WallMotion(Motion):
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(kind="wall"))
     rewards: WallRewards = field(default_factory=WallRewards)
     train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
+    train_settle_s: float | None = 2.0  # s; over the hold a training episode ends when not settled (Motion)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     def contact_plan(self) -> ContactPlan:

@@ -92,32 +92,22 @@ def build_env(
 ) -> Any:
     """The MotionEnv of a run: its motion on its method's backend, with the run's env overrides.
 
-    `training`: the environment PPO collects from, where the motion's training restarts (`mid_starts`, the
-    motion's `train_mid_starts` unless the run's env config sets it) and landing hold (`episode_length_s` =
-    duration + `train_hold_s`, SRB) apply; every other environment (evaluation, the viewer) runs the motion's
-    own episodes from t = 0, and success is judged at their end."""
+    `training`: the environment PPO collects from, where the motion's training settings apply on the SRB
+    (`Motion.training_env`: restarts before the landing, landing hold, settle termination), each unless the
+    run's env config sets it; every other environment (evaluation, the viewer) runs the motion's own episodes
+    from t = 0, and success is judged at their end."""
     from mhit_core.env import make_env
     from mhit_core.motions import get_motion
 
     run_seed = cfg.seed if seed is None else seed
     kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
-    user = cfg.env
     if not training:
         kwargs["mid_starts"] = 0.0
-    elif (
-        "mid_starts" not in user
-        and spec.backend == "srb"
-        and not user.get("compile")
-        and user.get("compile_after") is None
-    ):
+        kwargs.pop("settle_from_s", None)
+    elif spec.backend == "srb":
         motion = get_motion(cfg.motion, **kwargs.get("motion", {}))
-        kwargs["mid_starts"] = float(getattr(motion, "train_mid_starts", 0.0))
-        if kwargs["mid_starts"] > 0:  # restarts need the eager step: the method's compile_after gives way
-            kwargs.pop("compile_after", None)
-    if training and "episode_length_s" not in user and spec.backend == "srb":
-        motion = get_motion(cfg.motion, **kwargs.get("motion", {}))
-        if motion.kind != "gait" and motion.train_hold_s > 0:
-            kwargs["episode_length_s"] = float(motion.duration) + float(motion.train_hold_s)
+        for key, value in motion.training_env().items():
+            kwargs.setdefault(key, value)
     if spec.backend == "fullbody":
         kwargs = sim2real_seeds(kwargs, run_seed)
     params = inspect.signature(make_env).parameters
