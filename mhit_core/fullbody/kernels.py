@@ -38,6 +38,79 @@ _L1 = float(go1.THIGH_LENGTH)
 _L2 = float(go1.CALF_LENGTH)
 
 
+def _rotation(w: float, x: float, y: float, z: float):
+    """R (row-major, 9 floats) of a unit quaternion (w, x, y, z)."""
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
+
+
+def _rt(r, v0: float, v1: float, v2: float):
+    """R^T v for R as `_rotation` returns it."""
+    return (
+        r[0] * v0 + r[3] * v1 + r[6] * v2,
+        r[1] * v0 + r[4] * v1 + r[7] * v2,
+        r[2] * v0 + r[5] * v1 + r[8] * v2,
+    )
+
+
+def _leg(a: float, t: float, c: float, py: float, h0: float, h1: float, h2: float, l1: float, l2: float):
+    """Foot position p_b and the leg Jacobian J_b in the base frame (analytic; J[0, 0] = 0): (p0, p1, p2, j10, j20,
+    j01, j11, j21, j02, j12, j22)."""
+    sa, ca = np.sin(a), np.cos(a)
+    st, ct = np.sin(t), np.cos(t)
+    stc, ctc = np.sin(t + c), np.cos(t + c)
+    px = -l1 * st - l2 * stc
+    pz = -l1 * ct - l2 * ctc
+    p0 = px + h0
+    p1 = ca * py - sa * pz + h1
+    p2 = sa * py + ca * pz + h2
+    return (
+        p0, p1, p2, -sa * py - ca * pz, ca * py - sa * pz, pz, sa * px, -ca * px, -l2 * ctc, -sa * l2 * stc,
+        ca * l2 * stc,
+    )  # fmt: skip
+
+
+def _pd_force(
+    kp: float, kd: float, q0: float, q1: float, q2: float, lg, vb, w, qd0: float, qd1: float, qd2: float
+):
+    """Task-space PD toward r_hat_b = q: F_b = Kp (q - p_b) - Kd s_b, s_b = R^T v + omega_b x p_b + J_b qdot."""
+    p0, p1, p2, j10, j20, j01, j11, j21, j02, j12, j22 = lg
+    s0 = vb[0] + (w[1] * p2 - w[2] * p1) + 0.0 * qd0 + j01 * qd1 + j02 * qd2
+    s1 = vb[1] + (w[2] * p0 - w[0] * p2) + j10 * qd0 + j11 * qd1 + j12 * qd2
+    s2 = vb[2] + (w[0] * p1 - w[1] * p0) + j20 * qd0 + j21 * qd1 + j22 * qd2
+    return kp * (q0 - p0) - kd * s0, kp * (q1 - p1) - kd * s1, kp * (q2 - p2) - kd * s2
+
+
+def _joint_torque(j: int, lg, f0: float, f1: float, f2: float) -> float:
+    """(J_b^T F_b)_j."""
+    _, _, _, j10, j20, j01, j11, j21, j02, j12, j22 = lg
+    if j == 0:
+        return 0.0 * f0 + j10 * f1 + j20 * f2
+    if j == 1:
+        return j01 * f0 + j11 * f1 + j21 * f2
+    return j02 * f0 + j12 * f1 + j22 * f2
+
+
+def _clip(tau: float, lim: float) -> float:
+    """The motor limit; a NaN from a corrupted copy becomes 0 (the guard resets it after the period)."""
+    if tau > lim:
+        return lim
+    if tau < -lim:
+        return -lim
+    if tau != tau:
+        return 0.0
+    return tau
+
+
+if HAVE_NUMBA:  # the per-leg pieces both kernels share, inlined into each
+    _inline = numba.njit(cache=True, nogil=True, inline="always")
+    _rotation, _rt, _leg, _pd_force = _inline(_rotation), _inline(_rt), _inline(_leg), _inline(_pd_force)
+    _joint_torque, _clip = _inline(_joint_torque), _inline(_clip)
+
+
 def _substep_torques(
     qpos: np.ndarray,  # (N, 19)
     qvel: np.ndarray,  # (N, 18)
@@ -78,84 +151,38 @@ def _substep_torques(
             n_moved += mv
     if n_moved > 0:  # the caller re-projects those GRFs onto the new cone and calls again
         return n_moved
-    rot = np.empty((3, 3))
-    jac = np.empty((3, 3))
     for e in range(n):
-        w, x, y, z = qpos[e, 3], qpos[e, 4], qpos[e, 5], qpos[e, 6]
-        rot[0, 0] = 1 - 2 * (y * y + z * z)
-        rot[0, 1] = 2 * (x * y - w * z)
-        rot[0, 2] = 2 * (x * z + w * y)
-        rot[1, 0] = 2 * (x * y + w * z)
-        rot[1, 1] = 1 - 2 * (x * x + z * z)
-        rot[1, 2] = 2 * (y * z - w * x)
-        rot[2, 0] = 2 * (x * z - w * y)
-        rot[2, 1] = 2 * (y * z + w * x)
-        rot[2, 2] = 1 - 2 * (x * x + y * y)
-        # R^T v (base linear velocity in base axes); omega is already in base axes (free joint)
-        vb0 = rot[0, 0] * qvel[e, 0] + rot[1, 0] * qvel[e, 1] + rot[2, 0] * qvel[e, 2]
-        vb1 = rot[0, 1] * qvel[e, 0] + rot[1, 1] * qvel[e, 1] + rot[2, 1] * qvel[e, 2]
-        vb2 = rot[0, 2] * qvel[e, 0] + rot[1, 2] * qvel[e, 1] + rot[2, 2] * qvel[e, 2]
-        w0, w1, w2 = qvel[e, 3], qvel[e, 4], qvel[e, 5]
+        r = _rotation(qpos[e, 3], qpos[e, 4], qpos[e, 5], qpos[e, 6])
+        vb = _rt(r, qvel[e, 0], qvel[e, 1], qvel[e, 2])  # omega is already in base axes (free joint)
+        w = (qvel[e, 3], qvel[e, 4], qvel[e, 5])
         for leg in range(4):
             j0 = 7 + 3 * leg
-            a, t, c = qpos[e, j0], qpos[e, j0 + 1], qpos[e, j0 + 2]
-            sa, ca = np.sin(a), np.cos(a)
-            st, ct = np.sin(t), np.cos(t)
-            stc, ctc = np.sin(t + c), np.cos(t + c)
-            px = -l1 * st - l2 * stc
-            pz = -l1 * ct - l2 * ctc
-            py = side_y[leg]
-            p0 = px + hip[leg, 0]
-            p1 = ca * py - sa * pz + hip[leg, 1]
-            p2 = sa * py + ca * pz + hip[leg, 2]
-            jac[0, 0] = 0.0
-            jac[1, 0] = -sa * py - ca * pz
-            jac[2, 0] = ca * py - sa * pz
-            jac[0, 1] = pz
-            jac[1, 1] = sa * px
-            jac[2, 1] = -ca * px
-            jac[0, 2] = -l2 * ctc
-            jac[1, 2] = -sa * l2 * stc
-            jac[2, 2] = ca * l2 * stc
+            lg = _leg(
+                qpos[e, j0], qpos[e, j0 + 1], qpos[e, j0 + 2], side_y[leg], hip[leg, 0], hip[leg, 1], hip[leg, 2],
+                l1, l2,
+            )  # fmt: skip
             zero_leg = zero_rule and stance[e, leg] and not in_contact[e, leg]
             if zero_leg:
-                f0 = 0.0
-                f1 = 0.0
-                f2 = 0.0
+                f0, f1, f2 = 0.0, 0.0, 0.0
             elif in_contact[e, leg]:
-                g0, g1, g2 = grf[e, leg, 0], grf[e, leg, 1], grf[e, leg, 2]
-                f0 = -(rot[0, 0] * g0 + rot[1, 0] * g1 + rot[2, 0] * g2)
-                f1 = -(rot[0, 1] * g0 + rot[1, 1] * g1 + rot[2, 1] * g2)
-                f2 = -(rot[0, 2] * g0 + rot[1, 2] * g1 + rot[2, 2] * g2)
+                g = _rt(r, grf[e, leg, 0], grf[e, leg, 1], grf[e, leg, 2])
+                f0, f1, f2 = -g[0], -g[1], -g[2]
             else:
                 if use_hold[e, leg]:
-                    r0, r1, r2 = hold_b[e, leg, 0], hold_b[e, leg, 1], hold_b[e, leg, 2]
+                    q = (hold_b[e, leg, 0], hold_b[e, leg, 1], hold_b[e, leg, 2])
                 else:
-                    d0 = target[e, leg, 0] - qpos[e, 0]
-                    d1 = target[e, leg, 1] - qpos[e, 1]
-                    d2 = target[e, leg, 2] - qpos[e, 2]
-                    r0 = rot[0, 0] * d0 + rot[1, 0] * d1 + rot[2, 0] * d2
-                    r1 = rot[0, 1] * d0 + rot[1, 1] * d1 + rot[2, 1] * d2
-                    r2 = rot[0, 2] * d0 + rot[1, 2] * d1 + rot[2, 2] * d2
-                qd0, qd1, qd2 = qvel[e, j0 - 1], qvel[e, j0], qvel[e, j0 + 1]
-                s0 = vb0 + (w1 * p2 - w2 * p1) + jac[0, 0] * qd0 + jac[0, 1] * qd1 + jac[0, 2] * qd2
-                s1 = vb1 + (w2 * p0 - w0 * p2) + jac[1, 0] * qd0 + jac[1, 1] * qd1 + jac[1, 2] * qd2
-                s2 = vb2 + (w0 * p1 - w1 * p0) + jac[2, 0] * qd0 + jac[2, 1] * qd1 + jac[2, 2] * qd2
-                f0 = kp * (r0 - p0) - kd * s0
-                f1 = kp * (r1 - p1) - kd * s1
-                f2 = kp * (r2 - p2) - kd * s2
+                    q = _rt(
+                        r, target[e, leg, 0] - qpos[e, 0], target[e, leg, 1] - qpos[e, 1],
+                        target[e, leg, 2] - qpos[e, 2],
+                    )  # fmt: skip
+                f0, f1, f2 = _pd_force(
+                    kp, kd, q[0], q[1], q[2], lg, vb, w, qvel[e, j0 - 1], qvel[e, j0], qvel[e, j0 + 1]
+                )
             for j in range(3):
-                tau = jac[0, j] * f0 + jac[1, j] * f1 + jac[2, j] * f2
+                tau = _joint_torque(j, lg, f0, f1, f2)
                 if gravity_comp and not zero_leg:
                     tau += bias[e, j0 - 1 + j]
-                lim = limits[j]
-                if tau > lim:
-                    tau = lim
-                elif tau < -lim:
-                    tau = -lim
-                elif tau != tau:  # NaN from a corrupted copy: the guard resets it after the period
-                    tau = 0.0
-                tau_out[e, 3 * leg + j] = tau
+                tau_out[e, 3 * leg + j] = _clip(tau, limits[j])
     return 0
 
 
@@ -200,8 +227,9 @@ def _in_step_torques(
     l1: float,
     l2: float,
 ) -> None:
-    """One copy, one substep, called by MuJoCo (`fullbody.in_step`): the arithmetic of `_substep_torques`, plus the
-    re-projection of a GRF whose foot met another surface and the drive model of `FullBodySim._drive`."""
+    """One copy, one substep, called by MuJoCo (`fullbody.in_step`): the arithmetic of `_substep_torques` (the same
+    shared pieces), plus the re-projection of a GRF whose foot met another surface and the drive model of
+    `FullBodySim._drive`."""
     kp, kd, mu, f_max = ud[1], ud[2], ud[3], ud[4]
     zero_rule, gravity_comp = ud[5] > 0.5, ud[6] > 0.5
     ts_on, strength_on = ud[7] > 0.5, ud[8] > 0.5
@@ -218,87 +246,36 @@ def _in_step_torques(
                 g0, g1, g2 = _cone_jit(ud[c], ud[c + 1], ud[c + 2], n0, n1, n2, mu, f_max)
                 ud[30 + 3 * leg], ud[31 + 3 * leg], ud[32 + 3 * leg] = g0, g1, g2
                 ud[42 + 3 * leg], ud[43 + 3 * leg], ud[44 + 3 * leg] = n0, n1, n2
-    w, x, y, z = qpos[3], qpos[4], qpos[5], qpos[6]
-    r00 = 1 - 2 * (y * y + z * z)
-    r01 = 2 * (x * y - w * z)
-    r02 = 2 * (x * z + w * y)
-    r10 = 2 * (x * y + w * z)
-    r11 = 1 - 2 * (x * x + z * z)
-    r12 = 2 * (y * z - w * x)
-    r20 = 2 * (x * z - w * y)
-    r21 = 2 * (y * z + w * x)
-    r22 = 1 - 2 * (x * x + y * y)
-    vb0 = r00 * qvel[0] + r10 * qvel[1] + r20 * qvel[2]
-    vb1 = r01 * qvel[0] + r11 * qvel[1] + r21 * qvel[2]
-    vb2 = r02 * qvel[0] + r12 * qvel[1] + r22 * qvel[2]
-    w0, w1, w2 = qvel[3], qvel[4], qvel[5]
+    r = _rotation(qpos[3], qpos[4], qpos[5], qpos[6])
+    vb = _rt(r, qvel[0], qvel[1], qvel[2])
+    w = (qvel[3], qvel[4], qvel[5])
     for leg in range(4):
         j0 = 7 + 3 * leg
-        a, t, c = qpos[j0], qpos[j0 + 1], qpos[j0 + 2]
-        sa, ca = np.sin(a), np.cos(a)
-        st, ct = np.sin(t), np.cos(t)
-        stc, ctc = np.sin(t + c), np.cos(t + c)
-        px = -l1 * st - l2 * stc
-        pz = -l1 * ct - l2 * ctc
-        py = side_y[leg]
-        p0 = px + hip[leg, 0]
-        p1 = ca * py - sa * pz + hip[leg, 1]
-        p2 = sa * py + ca * pz + hip[leg, 2]
-        j10 = -sa * py - ca * pz
-        j20 = ca * py - sa * pz
-        j01 = pz
-        j11 = sa * px
-        j21 = -ca * px
-        j02 = -l2 * ctc
-        j12 = -sa * l2 * stc
-        j22 = ca * l2 * stc
+        lg = _leg(
+            qpos[j0], qpos[j0 + 1], qpos[j0 + 2], side_y[leg], hip[leg, 0], hip[leg, 1], hip[leg, 2], l1, l2
+        )
         in_contact = ud[102 + leg] > 0.5
         zero_leg = zero_rule and ud[10 + leg] > 0.5 and not in_contact
         if zero_leg:
-            f0 = 0.0
-            f1 = 0.0
-            f2 = 0.0
+            f0, f1, f2 = 0.0, 0.0, 0.0
         elif in_contact:
-            g0, g1, g2 = ud[30 + 3 * leg], ud[31 + 3 * leg], ud[32 + 3 * leg]
-            f0 = -(r00 * g0 + r10 * g1 + r20 * g2)
-            f1 = -(r01 * g0 + r11 * g1 + r21 * g2)
-            f2 = -(r02 * g0 + r12 * g1 + r22 * g2)
+            g = _rt(r, ud[30 + 3 * leg], ud[31 + 3 * leg], ud[32 + 3 * leg])
+            f0, f1, f2 = -g[0], -g[1], -g[2]
         else:
             if ud[14 + leg] > 0.5:
                 h = 66 + 3 * leg
-                q0, q1, q2 = ud[h], ud[h + 1], ud[h + 2]
+                q = (ud[h], ud[h + 1], ud[h + 2])
             else:
                 h = 54 + 3 * leg
-                d0 = ud[h] - qpos[0]
-                d1 = ud[h + 1] - qpos[1]
-                d2 = ud[h + 2] - qpos[2]
-                q0 = r00 * d0 + r10 * d1 + r20 * d2
-                q1 = r01 * d0 + r11 * d1 + r21 * d2
-                q2 = r02 * d0 + r12 * d1 + r22 * d2
-            qd0, qd1, qd2 = qvel[j0 - 1], qvel[j0], qvel[j0 + 1]
-            s0 = vb0 + (w1 * p2 - w2 * p1) + 0.0 * qd0 + j01 * qd1 + j02 * qd2
-            s1 = vb1 + (w2 * p0 - w0 * p2) + j10 * qd0 + j11 * qd1 + j12 * qd2
-            s2 = vb2 + (w0 * p1 - w1 * p0) + j20 * qd0 + j21 * qd1 + j22 * qd2
-            f0 = kp * (q0 - p0) - kd * s0
-            f1 = kp * (q1 - p1) - kd * s1
-            f2 = kp * (q2 - p2) - kd * s2
+                q = _rt(r, ud[h] - qpos[0], ud[h + 1] - qpos[1], ud[h + 2] - qpos[2])
+            f0, f1, f2 = _pd_force(kp, kd, q[0], q[1], q[2], lg, vb, w, qvel[j0 - 1], qvel[j0], qvel[j0 + 1])
         for j in range(3):
-            if j == 0:
-                tau = 0.0 * f0 + j10 * f1 + j20 * f2
-            elif j == 1:
-                tau = j01 * f0 + j11 * f1 + j21 * f2
-            else:
-                tau = j02 * f0 + j12 * f1 + j22 * f2
             dof = j0 - 1 + j
+            tau = _joint_torque(j, lg, f0, f1, f2)
             if gravity_comp and not zero_leg:
                 tau += bias[dof]
             lim = limits[j]
-            if tau > lim:
-                tau = lim
-            elif tau < -lim:
-                tau = -lim
-            elif tau != tau:  # NaN from a corrupted copy: the guard resets it after the period
-                tau = 0.0
+            tau = _clip(tau, lim)
             k = 3 * leg + j
             ud[106 + k] = tau
             out = tau
