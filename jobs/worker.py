@@ -172,8 +172,11 @@ def _clean_metric(v: Any) -> float | None:
     return f if f == f and f not in (float("inf"), float("-inf")) else None
 
 
-class JobRunner:
-    """One attempt of one job: prepare, run the trainer, report. Runs in a worker thread."""
+class _JobSlot:
+    """What every job a worker holds has: its spec and lease, the executor that runs it, a thread that watches
+    it, and the worker's interrupt (checkpoint and hand the job back)."""
+
+    thread_prefix = "job"
 
     def __init__(
         self,
@@ -184,24 +187,34 @@ class JobRunner:
         executor: Executor,
         threads: int,
         python: str = sys.executable,
-        on_exit: Callable[[JobRunner], None] | None = None,
+        on_exit: Callable[[Any], None] | None = None,
     ) -> None:
-        self.api = api
-        self.spec = spec
+        self.api, self.spec, self.work_dir, self.executor = api, spec, work_dir, executor
         self.job_id: int = spec["job_id"]
+        self.threads, self.python, self.on_exit = threads, python, on_exit
+        self.interrupt = threading.Event()  # the worker is stopping: checkpoint and hand the job back
+        self.execution: Execution | None = None
+        self.thread = threading.Thread(
+            target=self._main, name=f"{self.thread_prefix}-{self.job_id}", daemon=True
+        )
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _main(self) -> None:
+        raise NotImplementedError
+
+
+class JobRunner(_JobSlot):
+    """One attempt of one job: prepare, run the trainer, report. Runs in a worker thread."""
+
+    def __init__(self, api: ApiClient, spec: dict[str, Any], **kwargs: Any) -> None:
+        super().__init__(api, spec, **kwargs)
         self.run_id: int = spec["run_id"]
         self.token: str = spec["lease_token"]
-        self.work_dir = work_dir
-        self.run_dir = work_dir / f"run-{self.run_id:06d}"
-        self.executor = executor
-        self.threads = threads
-        self.python = python
-        self.on_exit = on_exit
-        self.interrupt = threading.Event()  # the worker is stopping: checkpoint and hand the job back
+        self.run_dir = self.work_dir / f"run-{self.run_id:06d}"
         self.cancelled = False
         self.lease_lost = False
-        self.execution: Execution | None = None
-        self.thread = threading.Thread(target=self._main, name=f"job-{self.job_id}", daemon=True)
 
     # ------------------------------------------------------------------ API calls
     def _path(self, what: str) -> str:
@@ -303,9 +316,6 @@ class JobRunner:
         return env
 
     # ------------------------------------------------------------------ the attempt
-    def start(self) -> None:
-        self.thread.start()
-
     def _main(self) -> None:
         try:
             self._run()
@@ -444,7 +454,7 @@ class JobRunner:
             self._upload(p.relative_to(self.run_dir).as_posix(), p)
 
 
-class DispatchedJob:
+class DispatchedJob(_JobSlot):
     """A job whose runner the executor starts elsewhere (`mhit worker --job ID --lease-token T`).
 
     The remote runner talks to the API itself (spec, heartbeats with the cancel flag, metrics, artifacts,
@@ -452,32 +462,13 @@ class DispatchedJob:
     If the execution dies without finishing the job, the lease runs out and the reaper requeues it.
     """
 
-    def __init__(
-        self,
-        api: ApiClient,
-        spec: dict[str, Any],
-        *,
-        work_dir: Path,
-        executor: Executor,
-        threads: int,
-        python: str = sys.executable,
-        on_exit: Callable[[DispatchedJob], None] | None = None,
-    ) -> None:
-        self.api, self.spec, self.work_dir, self.executor = api, spec, work_dir, executor
-        self.job_id: int = spec["job_id"]
-        self.threads, self.python, self.on_exit = threads, python, on_exit
-        self.interrupt = threading.Event()
-        self.execution: Execution | None = None
-        self.thread = threading.Thread(target=self._main, name=f"dispatch-{self.job_id}", daemon=True)
+    thread_prefix = "dispatch"
 
     def argv(self) -> list[str]:
         return [
             self.python, "-m", "jobs.cli", "worker", "--api", self.api.base_url, "--job", str(self.job_id),
             "--lease-token", self.spec["lease_token"], "--threads", str(self.threads), "--work", str(self.work_dir),
         ]  # fmt: skip
-
-    def start(self) -> None:
-        self.thread.start()
 
     def _main(self) -> None:
         try:
