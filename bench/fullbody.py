@@ -10,6 +10,13 @@ of the ratio; the in-step callback is installed but inactive there, so it costs 
 per-substep `Batch.step` calls and `mujoco.rollout` with the same thread count for the Batch-vs-rollout comparison.
 The ratio env / raw is the figure of merit (target >= 0.75 at N = 256 on 2 cores). The measurements are
 interleaved and the fastest of `--repeats` is kept, since other processes on a shared machine slow them unevenly.
+
+`--iteration`: instead, whole full-body PPO iterations of the paper's batch (100 envs x 4 s; issue 4's bar: <= 3 s
+on 2 cores) of a method (`--method`, default vanilla at lambda = 1; `mhit` with `--from` starts at lambda = 0.01
+and its finer step), split into collection (environment, policy inference, estimator inputs) and update, wall
+and CPU seconds; the baseline is raw MuJoCo stepping the same number of control periods x substeps for the same
+100 copies (`Batch.step(nstep=substeps)`, same threads, measured in the same run): `physics_share` = that floor /
+the iteration.
 """
 
 from __future__ import annotations
@@ -41,6 +48,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="where the env's Sec. IV-B conversion runs (default in_step); the kernel is measured alongside",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument(
+        "--iteration",
+        action="store_true",
+        help="instead: whole paper-batch PPO iterations of a full-body method, against the raw-physics floor",
+    )
+    parser.add_argument("--method", default="vanilla", help="--iteration: the method (default vanilla)")
+    parser.add_argument("--motion", default="trot", help="--iteration: the motion (default trot)")
+    parser.add_argument(
+        "--from", dest="init_from", default=None, help="--iteration: SRB checkpoint (mhit, dt, it)"
+    )
+    parser.add_argument("--iterations", type=int, default=2, help="--iteration: timed iterations (default 2)")
     parser.add_argument(
         "--dt-study",
         action="store_true",
@@ -257,11 +275,87 @@ def _dt_study(as_json: bool) -> int:
     return 0
 
 
+def _iteration(args: argparse.Namespace) -> int:
+    """Paper-batch PPO iterations of a full-body method (after one warm-up iteration), against raw physics."""
+    import tempfile
+
+    import torch
+
+    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.runner import Trainer
+
+    cfg = TrainConfig(
+        motion=args.motion, method=args.method, iterations=args.iterations + 1, threads=args.threads,
+        init_checkpoint=args.init_from, env={"threads": args.threads},
+    ).validate()  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(cfg, tmp, progress=False, evaluate=False)
+        tr._setup()
+        tr.alg.train_mode()
+        tr.iteration(0)  # warm-up (numba, first allocations)
+        rows, cpu = [], []
+        for i in range(1, args.iterations + 1):
+            c0 = time.process_time()
+            rows.append(tr.iteration(i))
+            cpu.append(time.process_time() - c0)
+        env = tr.env
+        while not hasattr(env, "backend"):  # the estimator / imitation wrappers keep the MotionEnv as `.env`
+            env = env.env
+        sim = env.backend
+        lam, n, periods = float(sim.lam), int(sim.num_envs), int(tr.num_steps)
+        # the floor: raw MuJoCo, the same copies from their current states, the torques held, same threads
+        b = sim.batch
+        b.bind("ctrl")[:] = sim._tau
+        raw = []
+        for _ in range(3):
+            t0, c0 = time.perf_counter(), time.process_time()
+            for _k in range(periods):
+                b.step(nstep=sim.substeps, stage=sim._stage_vel)
+            raw.append((time.perf_counter() - t0, time.process_time() - c0))
+    torch.set_num_threads(1)
+    wall = [r["perf/collect_s"] + r["perf/learn_s"] for r in rows]
+    floor_wall, floor_cpu = min(raw)
+    out = {
+        "benchmark": "fullbody-iteration",
+        "motion": args.motion,
+        "method": args.method,
+        "lam": lam,
+        "substeps": int(sim.substeps),
+        "num_envs": n,
+        "control_periods": periods,
+        "threads": args.threads,
+        "iteration_s": sum(wall) / len(wall),
+        "iteration_cpu_s": sum(cpu) / len(cpu),
+        "collect_s": sum(r["perf/collect_s"] for r in rows) / len(rows),
+        "env_s": sum(r["perf/env_s"] for r in rows) / len(rows),
+        "learn_s": sum(r["perf/learn_s"] for r in rows) / len(rows),
+        "raw_physics_s": floor_wall,
+        "raw_physics_cpu_s": floor_cpu,
+        "physics_share": floor_wall / (sum(wall) / len(wall)),
+        "target_s": 3.0,
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(
+            f"{args.method} {args.motion} lambda={lam:.3g} ({out['substeps']} substeps), {n} envs x {periods} periods, "
+            f"{args.threads} threads: iteration {out['iteration_s']:.2f} s (CPU {out['iteration_cpu_s']:.2f} s) = "
+            f"collect {out['collect_s']:.2f} s (env {out['env_s']:.2f} s) + update {out['learn_s']:.2f} s; raw "
+            f"physics of the same steps {floor_wall:.2f} s (CPU {floor_cpu:.2f} s), physics share "
+            f"{out['physics_share']:.2f}; bar <= 3 s"
+        )
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from jobs.cli import UsageError
 
     if args.dt_study:
         return _dt_study(args.json)
+    if args.iteration:
+        if args.iterations < 1 or args.threads < 1:
+            raise UsageError("--iterations and --threads must be >= 1")
+        return _iteration(args)
 
     if any(n < 1 for n in args.envs) or args.threads < 1 or args.steps < 10 or args.repeats < 1:
         raise UsageError("--envs, --threads, --repeats must be >= 1 and --steps >= 10")
