@@ -155,3 +155,26 @@ def test_resume_after_kill_drops_iterations_past_the_checkpoint(tmp_path):
                 "--no-progress")  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     assert _iterations(run) == list(range(len(before) + 1))
+
+
+def test_periodic_evaluation_logs_eval_metrics_and_leaves_training_unchanged(tmp_path):
+    """`eval_every=2`: iterations 1 and 3 carry the evaluation's `eval/success_rate` and motion metrics; the
+    training curve is the same as a run without it (the evaluation restores the training RNG streams)."""
+    rows = {}
+    for every in (0, 2):
+        run = tmp_path / f"run{every}"
+        out = _mhit("train", "--motion", "yawspin", "--iterations", "4", "--set", f"eval_every={every}", *SMALL,
+                    "--out", str(run))  # fmt: skip
+        assert out.returncode == 0, out.stderr[-3000:]
+        rows[every] = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    with_eval = [("eval/success_rate" in r["metrics"]) for r in rows[2]]
+    assert with_eval == [False, True, False, True]
+    m = rows[2][1]["metrics"]
+    assert 0.0 <= m["eval/success_rate"] <= 1.0 and "eval/total_rotation" in m and m["perf/eval_s"] > 0
+    assert not any("eval/success_rate" in r["metrics"] for r in rows[0])
+    for a, b in zip(rows[0], rows[2], strict=True):
+        assert a["metrics"]["reward_mean"] == b["metrics"]["reward_mean"]
+        assert a["metrics"]["loss/value"] == b["metrics"]["loss/value"]
+    bad = _mhit("train", "--motion", "yawspin", "--iterations", "2", "--set", "eval_every=-1", *SMALL,
+                "--out", str(tmp_path / "bad"))  # fmt: skip
+    assert bad.returncode == 2 and "eval_every" in bad.stderr

@@ -236,6 +236,10 @@ class TrainConfig:
     rollout_s: float = 4.0  # seconds of simulated time per environment per iteration (paper: 4 s)
     checkpoint_every: int = 50  # iterations between checkpoints (one is always written at the end)
     eval_episodes: int = 100  # episodes of the final evaluation written to eval.json
+    # iterations between evaluations during training (the deterministic policy on `eval_episodes` fresh episodes
+    # of the motion's own, evaluation env: `eval/success_rate` ... in that iteration's metrics); 0: none. The
+    # training success differs from it (stochastic policy, the trainer's landing hold, mid-motion restarts).
+    eval_every: int = 50
     threads: int | None = None  # torch threads of the PPO update; None: $MHIT_TORCH_THREADS or all cores
     # torch threads while stepping the environments (rollout, evaluation). The SRB at ~100 envs is bound by
     # per-op overhead, where intra-op threads only add synchronisation (measured: 21 ms/step with 1 thread,
@@ -268,6 +272,8 @@ class TrainConfig:
         for name in ("iterations", "num_envs", "checkpoint_every", "eval_episodes"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{name}: must be a positive integer, got {getattr(self, name)}")
+        if isinstance(self.eval_every, bool) or not isinstance(self.eval_every, int) or self.eval_every < 0:
+            raise ConfigError(f"eval_every: must be an integer >= 0 (0: none), got {self.eval_every!r}")
         if self.seed < 0:
             raise ConfigError(f"seed: must be >= 0, got {self.seed}")
         if not (self.rollout_s > 0 and math.isfinite(self.rollout_s)):

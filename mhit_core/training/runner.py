@@ -564,6 +564,35 @@ class Trainer:
             torch.set_num_threads(threads)
         return result
 
+    def periodic_evaluation(self, iteration: int) -> dict[str, float]:
+        """`eval/*` metrics of the policy after `iteration` iterations: the final evaluation's protocol on
+        `eval_episodes` episodes (its own seed per evaluation; the training RNG streams are left as they were, so
+        a resumed run continues identically)."""
+        from mhit_core.evaluation.evaluate import evaluate_policy
+
+        t0 = time.perf_counter()
+        self.set_privileged_for(None)
+        threads = torch.get_num_threads()
+        try:
+            res = evaluate_policy(
+                self.alg.get_policy(),
+                self.cfg,
+                episodes=self.cfg.eval_episodes,
+                seed=self.cfg.seed + iteration,
+            )
+        finally:
+            torch.set_num_threads(threads)
+        out = {
+            f"eval/{k}": float(v)
+            for k, v in res.items()
+            if isinstance(v, int | float)
+            and not isinstance(v, bool)
+            and k not in ("seed", "episodes")
+            and not k.endswith("_std")
+        }
+        out["perf/eval_s"] = time.perf_counter() - t0
+        return {k: v for k, v in out.items() if math.isfinite(v)}
+
     def _loop(self) -> int:
         rd, cfg = self.run_dir, self.cfg
         bar = None
@@ -581,10 +610,13 @@ class Trainer:
             )
         self.alg.train_mode()
         last_saved = self.start_iteration
+        last_eval: float | None = None  # the progress bar's latest evaluation success
         try:
             with rd.metrics.open("a") as fh:
                 for it in range(self.start_iteration, cfg.iterations):
                     metrics = self.iteration(it)
+                    if cfg.eval_every and (it + 1) % cfg.eval_every == 0:
+                        metrics.update(self.periodic_evaluation(it + 1))
                     rd.append_metrics(it, metrics, fh)
                     done = it + 1
                     if done % cfg.checkpoint_every == 0 or done == cfg.iterations or self._signal is not None:
@@ -602,6 +634,10 @@ class Trainer:
                             post["return"] = f"{metrics['return']:.2f}"
                         if "success_rate" in metrics:
                             post["success"] = f"{metrics['success_rate']:.2f}"
+                        if "eval/success_rate" in metrics:
+                            last_eval = metrics["eval/success_rate"]
+                        if last_eval is not None:
+                            post["eval"] = f"{last_eval:.2f}"
                         if "lam" in metrics:
                             post["lam"] = f"{metrics['lam']:.4f}"
                         bar.set_postfix(post, refresh=False)

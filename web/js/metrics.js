@@ -31,6 +31,7 @@ function isRewardTerm(key) {
 
 const HEADLINE = [
   { match: (k) => /success/i.test(k) && !k.includes("/"), label: "Success rate" },
+  { match: (k) => k === "eval/success_rate", label: "Success rate (evaluation)" },
   { match: (k) => /^(lam|lambda|homotopy\/lam(bda)?)$/i.test(k), label: "λ (homotopy)" },
   { match: (k) => /^(episode_length|mean_episode_length|train\/mean_episode_length)$/i.test(k), label: "Episode length" },
 ];
@@ -39,6 +40,7 @@ const LABELS = {
   return: "Mean return",
   "Train/mean_reward": "Mean return",
   success_rate: "Success rate",
+  "eval/success_rate": "Success rate (evaluation)",
   lam: "λ (homotopy)",
   lambda: "λ (homotopy)",
   episode_length: "Episode length",
