@@ -217,18 +217,45 @@ def test_mid_starts_restart_flips_before_the_landing_and_stay_out_of_the_statist
     n = 64
     env = make_env("backflip", num_envs=n, mid_starts=0.5, seed=3)
     m = get_motion("backflip")
+    assert m.mid_start.mode == "arrival"
     mid = ~env.full_episode
     assert 0 < int(mid.sum()) < n  # about half
-    a1 = m.air_interval()[1]
-    lo, hi = a1 + m.mid_start.window[0], a1 + m.mid_start.window[1]
-    start = env.episode_length_buf[mid].double() * DT
-    assert bool(((start >= lo - DT) & (start <= hi + DT)).all())
     assert bool((env.episode_length_buf[~mid] == 0).all())
+    # every restart is a ballistic arc that reaches the touch-down height at a drawn time, sink rate and
+    # orientation error: solve the arc forward and check each drawn quantity lands in its range
     s = env.backend.state()
-    lo_z, hi_z = m.mid_start.height
-    assert bool(((s.pos[mid, 2] >= lo_z - 1e-6) & (s.pos[mid, 2] <= hi_z + 1e-6)).all())
-    rate = s.ang_vel[mid] @ env.axis  # turning about the motion axis, in its direction
-    assert bool((rate >= m.mid_start.rate[0] - 1e-4).all())
+    a, ms, g = env.axis.double(), m.mid_start, 9.81
+    z0, vz0 = s.pos[mid, 2].double(), s.lin_vel[mid, 2].double()
+    lead = (vz0 + torch.sqrt(vz0**2 + 2 * g * (z0 - ms.arrive_height))) / g
+    assert bool(((lead > ms.arrive_lead[0] - 1e-4) & (lead < ms.arrive_lead[1] + 1e-4)).all())
+    v_td = vz0 - g * lead
+    assert bool(((v_td > ms.arrive_vz[0] - 1e-3) & (v_td < ms.arrive_vz[1] + 1e-3)).all())
+    a1 = m.air_interval()[1]
+    t_td = env.episode_length_buf[mid].double() * DT + lead
+    assert bool(((t_td > a1 + ms.arrive_window[0] - DT) & (t_td < a1 + ms.arrive_window[1] + DT)).all())
+    rot = s.rot[mid].double()
+    vee = torch.stack(
+        [rot[:, 2, 1] - rot[:, 1, 2], rot[:, 0, 2] - rot[:, 2, 0], rot[:, 1, 0] - rot[:, 0, 1]], -1
+    )
+    angle = torch.atan2((vee @ a) / 2, (rot.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2)  # about alpha
+    rate = s.ang_vel[mid].double() @ a
+    err = angle + rate * lead  # the orientation about alpha at the touch-down
+    assert bool(((err > ms.arrive_error[0] - 1e-3) & (err < ms.arrive_error[1] + 1e-3)).all())
+    assert bool(((rate >= ms.rate[0] - 1e-4) & (rate <= ms.rate[1] + 1e-4)).all())
+
+    ys = make_env("yawspin", num_envs=n, mid_starts=1.0, seed=3)  # the "window" box
+    w = get_motion("yawspin").mid_start
+    assert w.mode == "window"
+    lo, hi = (
+        get_motion("yawspin").air_interval()[1] + w.window[0],
+        get_motion("yawspin").air_interval()[1] + w.window[1],
+    )
+    start = ys.episode_length_buf.double() * DT
+    assert bool(((start >= lo - DT) & (start <= hi + DT)).all())
+    z = ys.backend.state().pos[:, 2]
+    assert bool(((z >= w.height[0] - 1e-6) & (z <= w.height[1] + 1e-6)).all())
+    with pytest.raises(ValueError, match="mode"):
+        get_motion("backflip", mid_start={"mode": "box"}).mid_start_state(2, DT, "cpu", torch.Generator())
 
     venv = MotionVecEnv(env)
     venv.reset()

@@ -45,12 +45,29 @@ class MidStart:
     success, return or length statistics, and evaluation always starts standing at t = 0.
     """
 
+    # "window": the box below (start time, orientation, height and velocities drawn independently);
+    # "arrival": a ballistic arc drawn by its touch-down instead (the `arrive_*` fields), so every restart is a
+    # flight that reaches the ground at a drawn time, sink rate, spin and orientation error, as the policy's own
+    # flights do; an independent box makes many restarts that no landing can save (docs/motions.md)
+    mode: str = "window"
     window: tuple[float, float] = (-0.15, 0.35)  # s, start times relative to the end of the air gate
     remaining: tuple[float, float] = (-0.2, 1.2)  # rad short of upright about alpha at the start
-    rate: tuple[float, float] = (3.0, 10.0)  # rad/s about alpha
+    rate: tuple[float, float] = (3.0, 10.0)  # rad/s about alpha (both modes)
     height: tuple[float, float] = (0.4, 1.3)  # m, base height
     vz: tuple[float, float] = (-4.5, 0.5)  # m/s
-    vxy: float = 0.5  # m/s, half-width per horizontal axis
+    vxy: float = 0.5  # m/s, half-width per horizontal axis (both modes)
+    arrive_window: tuple[float, float] = (
+        0.0,
+        0.45,
+    )  # s, touch-down times relative to the end of the air gate
+    arrive_lead: tuple[float, float] = (0.05, 0.35)  # s, the restart comes this long before the touch-down
+    arrive_vz: tuple[float, float] = (-4.5, -1.0)  # m/s, vertical velocity at the touch-down
+    arrive_error: tuple[float, float] = (-0.3, 0.3)  # rad about alpha at the touch-down (+: past upright)
+    arrive_height: float = 0.32  # m, base height at the touch-down (legs about extended)
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("window", "arrival"):
+            raise ValueError(f"mid_start.mode must be 'window' or 'arrival', got {self.mode!r}")
 
 
 def _flip_success(min_rotation: float) -> SuccessConfig:
@@ -116,17 +133,29 @@ class Flip(Motion):
             return lo + (hi - lo) * torch.rand(shape, device=device, generator=generator)
 
         a1 = self.air_interval()[1]
-        t0 = u((a1 + m.window[0], a1 + m.window[1]))
-        steps = (t0 / control_dt).round().long().clamp(1, int(round(self.duration / control_dt)) - 2)
         axis = torch.tensor(self.axis, dtype=torch.float32, device=device)
-        rot = so3_exp(-u(m.remaining)[:, None] * axis)
+        rate = u(m.rate)
         pos = torch.zeros(n, 3, device=device)
-        pos[:, 2] = u(m.height)
         lin = torch.zeros(n, 3, device=device)
         lin[:, :2] = u((-m.vxy, m.vxy), (n, 2))
-        lin[:, 2] = u(m.vz)
-        ang = u(m.rate)[:, None] * axis
-        return steps, BodyInit(pos=pos, rot=rot, lin_vel=lin, ang_vel=ang)
+        if (
+            m.mode == "arrival"
+        ):  # back along the arc from the touch-down: z(T) = arrive_height, vz(T) = arrive_vz
+            g = 9.81
+            lead = u(m.arrive_lead)
+            t0 = a1 + u(m.arrive_window) - lead
+            v_td = u(m.arrive_vz)
+            pos[:, 2] = m.arrive_height - v_td * lead - 0.5 * g * lead * lead
+            lin[:, 2] = v_td + g * lead
+            remaining = rate * lead - u(m.arrive_error)
+        else:
+            t0 = u((a1 + m.window[0], a1 + m.window[1]))
+            remaining = u(m.remaining)
+            pos[:, 2] = u(m.height)
+            lin[:, 2] = u(m.vz)
+        steps = (t0 / control_dt).round().long().clamp(1, int(round(self.duration / control_dt)) - 2)
+        rot = so3_exp(-remaining[:, None] * axis)
+        return steps, BodyInit(pos=pos, rot=rot, lin_vel=lin, ang_vel=rate[:, None] * axis)
 
     def keyframes(self) -> list[Keyframe]:
         a0, a1 = self.air_interval()
@@ -151,14 +180,21 @@ class Flip(Motion):
         return flip_terms(inp, self.rewards)
 
 
+def _arrivals() -> MidStart:
+    return MidStart(mode="arrival")
+
+
 def backflip(**overrides) -> Flip:
-    return Flip(name="backflip", **overrides)
+    kw: dict = dict(mid_start=_arrivals())
+    kw.update(overrides)
+    return Flip(name="backflip", **kw)
 
 
 def sideflip(**overrides) -> Flip:
     kw = dict(
         air=((0.15, 0.7), (0.30, 0.85), (0.15, 0.7), (0.30, 0.85)),  # right legs first, then left
         axis=(1.0, 0.0, 0.0),
+        mid_start=_arrivals(),
     )
     kw.update(overrides)
     return Flip(name="sideflip", **kw)
