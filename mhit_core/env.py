@@ -65,6 +65,9 @@ class MotionEnvConfig:
     # s after an episode's start from which it terminates when the base is outside the motion's final-state band
     # (Motion.settled; the trainer sets the motion's `train_settle_s`); None: never
     settle_from_s: float | None = None
+    # s of unplanned flight (no foot in contact while the plan has a foot in stance) after which an episode
+    # terminates (the trainer sets the motion's `train_flight_grace_s`); None: never
+    flight_grace_s: float | None = None
     # SRB: the fused step compiled whole (docs/srb.md "Speed"); other backends: the task's per-step math compiled
     compile: bool = False
     # SRB: switch to the compiled fused step after this many steps (None: never, unless `compile`): short runs
@@ -82,6 +85,8 @@ class MotionEnvConfig:
             raise ValueError(f"compile_after must be a step count >= 0 or None, got {self.compile_after!r}")
         if not 0.0 <= self.mid_starts <= 1.0:
             raise ValueError(f"mid_starts must be in [0, 1], got {self.mid_starts}")
+        if self.flight_grace_s is not None and not self.flight_grace_s > 0:
+            raise ValueError(f"flight_grace_s must be > 0 or None, got {self.flight_grace_s}")
         if self.settle_from_s is not None and not self.settle_from_s >= 0:
             raise ValueError(f"settle_from_s must be >= 0 or None, got {self.settle_from_s}")
         if self.episode_length_s is not None and not self.episode_length_s > 0:
@@ -449,6 +454,12 @@ class MotionEnv:
         terms = {**neg, **pos}
         track = self._track(inp, reward)
         terminated = s1.nonfinite.to(torch.bool)
+        if self.cfg.flight_grace_s is not None:
+            airborne = ~s1.contact.to(torch.bool).any(-1)
+            planned = self._take("stance", row, rows).to(torch.bool).any(-1)
+            flight = torch.where(airborne, self.tracker.flight + planned.float() * self.control_dt, 0.0)
+            track["flight"] = flight
+            terminated = terminated | (flight > self.cfg.flight_grace_s + 1e-6)
         if self.cfg.terminate_on_trunk_contact:
             terminated = terminated | s1.trunk_contact.to(torch.bool)
         if self.motion.kind == "gait":
@@ -485,6 +496,8 @@ class MotionEnv:
             if key in track:
                 tr.sums[key] += track[key]
         tr.steps += 1.0
+        if "flight" in track:
+            tr.flight.copy_(track["flight"])
         tr.trunk_contact |= s.trunk_contact.to(torch.bool)
         if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
             tr.wall_contact |= self._wall_touch(s)
@@ -530,6 +543,7 @@ class MotionEnv:
                 setattr(b, name, getattr(b, name).clone())
             b.trunk_contact, b.nonfinite, b._state = b.trunk_contact.clone(), b.nonfinite.clone(), None
             tr.rotation, tr.steps, tr.ori_steps = tr.rotation.clone(), tr.steps.clone(), tr.ori_steps.clone()
+            tr.flight = tr.flight.clone()
             tr.trunk_contact, tr.wall_contact = tr.trunk_contact.clone(), tr.wall_contact.clone()
             tr.sums = {k: v.clone() for k, v in tr.sums.items()}
             init = self.motion.initial_state(n, dev)
@@ -769,6 +783,7 @@ class MotionEnv:
         tr.sums = {k: torch.where(done, 0.0, v) for k, v in tr.sums.items()}
         tr.steps = torch.where(done, 0.0, tr.steps)
         tr.ori_steps = torch.where(done, 0.0, tr.ori_steps)
+        tr.flight = torch.where(done, 0.0, tr.flight)
         tr.trunk_contact = tr.trunk_contact & ~done
         tr.wall_contact = tr.wall_contact & ~done
         phase, pol, crit = self._observe_groups(s, step, commands, rows)
@@ -791,6 +806,7 @@ class MotionEnv:
         tr.ori_steps = tr.ori_steps + track["ori_steps"]
         tr.sums = {k: (v + track[k] if k in track else v) for k, v in tr.sums.items()}
         tr.steps = tr.steps + 1.0
+        tr.flight = track.get("flight", tr.flight)
         tr.trunk_contact = tr.trunk_contact | s.trunk_contact.to(torch.bool)
         if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
             tr.wall_contact = tr.wall_contact | self._wall_touch(s)

@@ -189,7 +189,10 @@ def test_fused_step_matches_the_generic_step_with_the_training_settings(name):
     """The same lockstep with a flip's training devices on: half of the resets restart before the landing
     (`mid_starts`) and episodes end when not settled from 0.8 s (`settle_from_s`), over a 3 s hold."""
     m = get_motion(name)
-    kw = dict(seed=7, mid_starts=0.5 if m.kind == "flip" else 0.0, settle_from_s=0.8, episode_length_s=3.0)
+    kw = dict(
+        seed=7, mid_starts=0.5 if m.kind == "flip" else 0.0, settle_from_s=0.8, flight_grace_s=0.1,
+        episode_length_s=3.0,
+    )  # fmt: skip
     ref = make_env(name, num_envs=16, **kw)
     fused = MotionEnv(m, SRBSim(16, SRBConfig(scene=m.scene)), MotionEnvConfig(**kw), fused=True)
     assert torch.equal(ref.full_episode, fused.full_episode) and torch.equal(
@@ -221,7 +224,9 @@ def test_compiled_step_matches_the_eager_step_without_recompiles():
 
     from torch._dynamo.utils import counters
 
-    kw = dict(seed=11, mid_starts=0.3, settle_from_s=1.7, episode_length_s=3.0)  # the training settings
+    kw = dict(
+        seed=11, mid_starts=0.3, settle_from_s=1.7, flight_grace_s=0.4, episode_length_s=3.0
+    )  # training
     ref = make_env("backflip", num_envs=32, **kw)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -336,8 +336,10 @@ def test_settle_termination_ends_a_training_episode_that_leaves_the_final_band()
     from mhit_core.training.methods import METHOD_SPECS
     from mhit_core.training.runner import build_env
 
-    def run(settle):
-        env = make_env("yawspin", num_envs=2, settle_from_s=settle, episode_length_s=0.5, seed=1)
+    def run(settle, flight=None):
+        env = make_env(
+            "yawspin", num_envs=2, settle_from_s=settle, flight_grace_s=flight, episode_length_s=0.5, seed=1
+        )
         init = env.motion.initial_state(2)
         init.pos[1, 2] = 1.0  # the second one starts high, falling
         env.backend.reset(torch.arange(2), BodyInit(init.pos, init.rot, init.lin_vel, init.ang_vel))
@@ -356,9 +358,15 @@ def test_settle_termination_ends_a_training_episode_that_leaves_the_final_band()
     assert ended[1] == (env.settle_step, True)  # 1 m up at 0.1 s: out of the 0.3 +- 0.1 m band
     ended, env = run(None)
     assert ended[1][0] > 4
+    # the unplanned-flight termination: falling from 1 m through the plan's first stance phase, no foot touches
+    # for > 0.1 s (5 periods): ended at the 6th step; the standing one is never airborne
+    ended, env = run(None, flight=0.1)
+    assert ended[0] == (env.max_episode_length - 1, False)
+    assert ended[1] == (5, True)
     cfg = TrainConfig(motion="backflip", method="srb", num_envs=4).validate()
     train = build_env(cfg, METHOD_SPECS["srb"], training=True)
     assert train.cfg.settle_from_s == get_motion("backflip").train_settle_s is not None
+    assert train.cfg.flight_grace_s == get_motion("backflip").train_flight_grace_s is not None
     assert build_env(cfg, METHOD_SPECS["srb"]).settle_step is None  # evaluation: judged at the end only
     trot = TrainConfig(motion="trot", method="srb", num_envs=4).validate()
     assert build_env(trot, METHOD_SPECS["srb"], training=True).settle_step is None

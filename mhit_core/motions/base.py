@@ -216,6 +216,9 @@ class Motion:
     # aligned with the success, so a bounce or a crouch after the landing costs the rest of the episode's reward
     # (Table II's r_p and r_o are too flat to tell them from standing; docs/motions.md "Learning the landing")
     train_settle_s: float | None = None
+    # s of unplanned flight after which a training episode terminates: no foot in contact while the plan has a
+    # foot in stance (a bounce, a jump far higher or longer than the plan's flight); None: never
+    train_flight_grace_s: float | None = None
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
     grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
@@ -311,6 +314,8 @@ class Motion:
             out["episode_length_s"] = float(self.duration) + float(self.train_hold_s)
         if self.kind != "gait" and self.train_settle_s is not None:
             out["settle_from_s"] = float(self.train_settle_s)
+        if self.kind != "gait" and self.train_flight_grace_s is not None:
+            out["flight_grace_s"] = float(self.train_flight_grace_s)
         return out
 
     def settled(self, final: BodyState) -> torch.Tensor:
@@ -367,6 +372,8 @@ class MotionTracker:
         self.ori_steps = torch.zeros(n, device=self.device)
         self.trunk_contact = torch.zeros(n, dtype=torch.bool, device=self.device)
         self.wall_contact = torch.zeros(n, dtype=torch.bool, device=self.device)
+        # s airborne (no foot in contact) while the plan has a foot in stance, since the last contact
+        self.flight = torch.zeros(n, device=self.device)
 
     def reset(self, ids: torch.Tensor) -> None:
         self.rotation[ids] = 0.0
@@ -376,6 +383,7 @@ class MotionTracker:
         self.ori_steps[ids] = 0.0
         self.trunk_contact[ids] = False
         self.wall_contact[ids] = False
+        self.flight[ids] = 0.0
 
     def mean(self, key: str) -> torch.Tensor:
         denom = self.ori_steps if key == "ori_err" else self.steps

@@ -101,6 +101,7 @@ class Flip(Motion):
     train_mid_starts: float = 0.3  # fraction of training resets that are MidStart restarts (0: none)
     train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
     train_settle_s: float | None = 1.7  # s; from here on a training episode ends when not settled (Motion)
+    train_flight_grace_s: float | None = 0.4  # s of unplanned flight ending a training episode (Motion)
     rewards: FlipRewards = field(default_factory=FlipRewards)
     success_cfg: SuccessConfig = field(default_factory=lambda: _flip_success(2 * math.pi - 0.5))
 

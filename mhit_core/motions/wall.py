@@ -108,6 +108,7 @@ class WallMotion(Motion):
     rewards: WallRewards = field(default_factory=WallRewards)
     train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
     train_settle_s: float | None = 2.0  # s; over the hold a training episode ends when not settled (Motion)
+    train_flight_grace_s: float | None = 0.4  # s of unplanned flight ending a training episode (Motion)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     def contact_plan(self) -> ContactPlan:
