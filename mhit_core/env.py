@@ -378,7 +378,27 @@ class MotionEnv:
             success = self.motion.success(s1, self.tracker) & time_outs & self.full_episode
         n_bad = int(nonfinite.sum())
         self.nonfinite_total += n_bad
-        info: dict[str, Any] = {
+        info = self._info(terms, time_outs, terminated, success, done, nonfinite, n_bad)
+        # 8. resets, observations
+        if bool(done.any()):
+            info["episode_metrics"] = self.tracker.metrics()
+            self._reset_ids(done.nonzero().squeeze(-1))
+            s1 = None  # the backend state changed for the reset environments
+        self._obs = self._observe(s1)
+        return self._obs, reward, done, info
+
+    def _info(
+        self,
+        terms: dict[str, torch.Tensor],
+        time_outs: torch.Tensor,
+        terminated: torch.Tensor,
+        success: torch.Tensor,
+        done: torch.Tensor,
+        nonfinite: torch.Tensor,
+        n_bad: int,
+    ) -> dict[str, Any]:
+        """The step's `info` (both step paths): per-environment flags of the step, before its resets."""
+        return {
             "reward_terms": terms,
             "time_outs": time_outs,
             "terminated": terminated,
@@ -388,13 +408,6 @@ class MotionEnv:
             "nonfinite_count": n_bad,
             "full_episode": self.full_episode.clone(),
         }
-        # 8. resets, observations
-        if bool(done.any()):
-            info["episode_metrics"] = self.tracker.metrics()
-            self._reset_ids(done.nonzero().squeeze(-1))
-            s1 = None  # the backend state changed for the reset environments
-        self._obs = self._observe(s1)
-        return self._obs, reward, done, info
 
     def _command(
         self,
@@ -602,19 +615,9 @@ class MotionEnv:
             n_bad = int(n_bad)
             self.nonfinite_total += n_bad
             b.nonfinite_total += n_bad
-            info: dict[str, Any] = {
-                "reward_terms": terms,
-                "time_outs": time_outs,
-                "terminated": terminated,
-                "success": success,
-                "episode_done": done,
-                "nonfinite": nonfinite,
-                "nonfinite_count": n_bad,
-            }
             if self.mid_starts > 0:
                 success = success & self.full_episode
-                info["success"] = success
-            info["full_episode"] = self.full_episode.clone()
+            info = self._info(terms, time_outs, terminated, success, done, nonfinite, n_bad)
             ids = done.nonzero().squeeze(-1)
             n = int(ids.numel())
             if n > 0:
