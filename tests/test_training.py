@@ -25,6 +25,20 @@ def test_paper_defaults():
     assert cfg.num_envs == 100 and cfg.rollout_s == 4.0 and cfg.ppo.num_learning_epochs == 8
 
 
+def test_entropy_coefficient_defaults_to_the_motions():
+    from mhit_core.training.runner import entropy_coef
+
+    assert entropy_coef(TrainConfig(motion="trot")) == 0.01  # rsl-rl-lib's default
+    assert (
+        entropy_coef(TrainConfig(motion="backflip"))
+        == entropy_coef(TrainConfig(motion="wall_jump"))
+        == 0.0025
+    )
+    assert entropy_coef(apply_overrides(TrainConfig(motion="backflip"), ["ppo.entropy_coef=0.02"])) == 0.02
+    with pytest.raises(ConfigError, match="entropy_coef"):
+        apply_overrides(TrainConfig(), ["ppo.entropy_coef=-1"]).validate()
+
+
 @pytest.mark.parametrize(
     ("override", "field"),
     [

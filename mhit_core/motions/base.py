@@ -219,6 +219,8 @@ class Motion:
     # s of unplanned flight after which a training episode terminates: no foot in contact while the plan has a
     # foot in stance (a bounce, a jump far higher or longer than the plan's flight); None: never
     train_flight_grace_s: float | None = None
+    # PPO's entropy coefficient when the run's `ppo.entropy_coef` is null (training/config.py)
+    train_entropy_coef: float = 0.01
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
     grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)

@@ -102,6 +102,7 @@ class Flip(Motion):
     train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
     train_settle_s: float | None = 1.7  # s; from here on a training episode ends when not settled (Motion)
     train_flight_grace_s: float | None = 0.4  # s of unplanned flight ending a training episode (Motion)
+    train_entropy_coef: float = 0.0025  # PPO entropy coefficient unless the run sets one (Motion)
     rewards: FlipRewards = field(default_factory=FlipRewards)
     success_cfg: SuccessConfig = field(default_factory=lambda: _flip_success(2 * math.pi - 0.5))
 

@@ -109,6 +109,7 @@ class WallMotion(Motion):
     train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
     train_settle_s: float | None = 2.0  # s; over the hold a training episode ends when not settled (Motion)
     train_flight_grace_s: float | None = 0.4  # s of unplanned flight ending a training episode (Motion)
+    train_entropy_coef: float = 0.0025  # PPO entropy coefficient unless the run sets one (Motion)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     def contact_plan(self) -> ContactPlan:

@@ -35,7 +35,9 @@ class PPOConfig:
     gamma: float = 0.99
     lam: float = 0.95
     value_loss_coef: float = 1.0
-    entropy_coef: float = 0.01
+    # None: the motion's `train_entropy_coef` (gaits 0.01, the rsl-rl-lib default; flips and wall motions
+    # 0.0025: at 0.01 their action noise grew instead of shrinking and the landing never became precise)
+    entropy_coef: float | None = None
     learning_rate: float = 1.0e-3
     max_grad_norm: float = 1.0
     optimizer: str = "adam"
@@ -296,7 +298,7 @@ class TrainConfig:
         for name in ("gamma", "lam"):
             if not 0.0 < getattr(p, name) <= 1.0:
                 raise ConfigError(f"ppo.{name}: must be in (0, 1], got {getattr(p, name)}")
-        if p.entropy_coef < 0 or p.value_loss_coef < 0:
+        if (p.entropy_coef is not None and p.entropy_coef < 0) or p.value_loss_coef < 0:
             raise ConfigError("ppo.entropy_coef / ppo.value_loss_coef: must be >= 0")
         if p.optimizer not in ("adam", "adamw", "sgd", "rmsprop"):
             raise ConfigError(f"ppo.optimizer: unknown optimizer {p.optimizer!r} (adam, adamw, sgd, rmsprop)")

@@ -140,6 +140,15 @@ def apply_lambda(env: Any, lam: float | None) -> None:
     raise TrainingError(f"the {type(env).__name__} has no set_lambda(); cannot train at lambda = {lam}")
 
 
+def entropy_coef(cfg: TrainConfig) -> float:
+    """PPO's entropy coefficient of a run: `ppo.entropy_coef`, or the motion's `train_entropy_coef` when null."""
+    if cfg.ppo.entropy_coef is not None:
+        return float(cfg.ppo.entropy_coef)
+    from mhit_core.motions import get_motion
+
+    return float(get_motion(cfg.motion).train_entropy_coef)
+
+
 def rsl_train_cfg(cfg: TrainConfig, spec: MethodSpec, num_steps_per_env: int) -> dict[str, Any]:
     """The rsl-rl-lib 5.5 train config of a run (actor needs `distribution_cfg`; obs sets actor/critic)."""
     p, q = cfg.ppo, cfg.policy
@@ -173,7 +182,7 @@ def rsl_train_cfg(cfg: TrainConfig, spec: MethodSpec, num_steps_per_env: int) ->
             "gamma": p.gamma,
             "lam": p.lam,
             "value_loss_coef": p.value_loss_coef,
-            "entropy_coef": p.entropy_coef,
+            "entropy_coef": entropy_coef(cfg),
             "learning_rate": p.learning_rate,
             "max_grad_norm": p.max_grad_norm,
             "optimizer": p.optimizer,
