@@ -8,7 +8,9 @@ One `step(actions)`, in the order it runs:
   4. the motion's nominal swing point + residual -> the swing target; `LegCommand` -> `backend.step`;
   5. rewards from the state after the step (Table II; every term returned), the per-episode tracker;
   6. termination: trunk contact (everything), a fall for gaits (R_z . z < `gait_fall_cos`), a non-finite state
-     the backend had to reset; timeout at the motion's end (gaits: `episode_length_s`);
+     the backend had to reset, and two training devices when set: an unplanned flight longer than
+     `flight_grace_s`, leaving the success band from `settle_from_s` on; timeout at the motion's end (gaits:
+     `episode_length_s`);
   7. success of the episodes that ended by timeout (the motion's criterion; a terminated episode failed);
   8. resets of the finished environments (motion initial state + `InitNoise`, new gait commands), observations.
 
