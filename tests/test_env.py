@@ -190,7 +190,7 @@ def test_fused_step_matches_the_generic_step_with_the_training_settings(name):
     (`mid_starts`) and episodes end when not settled from 0.8 s (`settle_from_s`), over a 3 s hold."""
     m = get_motion(name)
     kw = dict(
-        seed=7, mid_starts=0.5 if m.kind == "flip" else 0.0, settle_from_s=0.8, flight_grace_s=0.1,
+        seed=7, mid_starts=0.5, settle_from_s=0.8, flight_grace_s=0.1,
         episode_length_s=3.0,
     )  # fmt: skip
     ref = make_env(name, num_envs=16, **kw)
@@ -201,7 +201,7 @@ def test_fused_step_matches_the_generic_step_with_the_training_settings(name):
     d = _lockstep(ref, fused, 160)
     assert d["resets"] >= 16
     assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
-    assert (d["mid_steps"] > 0) == (m.kind == "flip")
+    assert d["mid_steps"] > 0
 
 
 def test_fused_env_built_under_inference_mode_steps_in_either_mode():

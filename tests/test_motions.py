@@ -370,3 +370,26 @@ def test_settle_termination_ends_a_training_episode_that_leaves_the_final_band()
     assert build_env(cfg, METHOD_SPECS["srb"]).settle_step is None  # evaluation: judged at the end only
     trot = TrainConfig(motion="trot", method="srb", num_envs=4).validate()
     assert build_env(trot, METHOD_SPECS["srb"], training=True).settle_step is None
+
+
+@pytest.mark.parametrize("name", ["wall_turn", "wall_jump", "wall_backflip"])
+def test_wall_arrival_restarts_fall_into_the_landing_keyframe(name):
+    """The wall motions' training restarts: ballistic arcs that reach the landing target's height (+2 cm) within
+    the drawn window after the landing keyframe starts, near its target, oriented as its target."""
+    from mhit_core.env import make_env
+
+    m = get_motion(name)
+    env = make_env(name, num_envs=64, mid_starts=1.0, seed=4)
+    a, land, g = m.mid_start, m.keyframes()[-1], 9.81
+    s = env.backend.state()
+    z0, vz0 = s.pos[:, 2].double(), s.lin_vel[:, 2].double()
+    h = land.pos[2] + a.height_above
+    lead = (vz0 + torch.sqrt(vz0**2 + 2 * g * (z0 - h))) / g
+    assert bool(((lead > a.lead[0] - 1e-4) & (lead < a.lead[1] + 1e-4)).all())
+    t_td = env.episode_length_buf.double() * DT + lead
+    assert bool(((t_td > land.start + a.window[0] - DT) & (t_td < land.start + a.window[1] + DT)).all())
+    xy = s.pos[:, :2].double() + s.lin_vel[:, :2].double() * lead[:, None]
+    assert float((xy - torch.tensor(land.pos[:2], dtype=torch.float64)).abs().max()) <= a.spread + 1e-4
+    err = (s.rot.double() - torch.tensor(land.rot, dtype=torch.float64)).flatten(1).norm(dim=-1)
+    assert float(err.max()) < 0.6  # within the tilt of the target orientation
+    assert not bool(env.full_episode.any())

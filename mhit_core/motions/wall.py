@@ -38,7 +38,8 @@ from mhit_core.motions.base import (
 )
 from mhit_core.rewards import RewardInputs, WallRewards, wall_terms
 from mhit_core.robot.scenes import SceneConfig
-from mhit_core.srb.dynamics import mv_add
+from mhit_core.srb.dynamics import mv_add, so3_exp
+from mhit_core.state import BodyInit
 
 Rot = tuple[tuple[float, ...], ...]
 IDENTITY: Rot = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
@@ -90,6 +91,30 @@ BACKFLIP_REAR: tuple[Interval, ...] = ((0.0, 0.30), (0.45, 0.70), (0.90, 1.10), 
 
 
 @dataclass
+class WallArrival:
+    """Training restarts on a ballistic arc into the landing keyframe (the wall motions' form of the flips'
+    `MidStart` "arrival"; docs/motions.md "Learning the landing").
+
+    Why: the wall-turn runs learned the bound, the jump and the push off the wall, then fell from 1.5-1.7 m onto
+    the landing at ~5 m/s and crashed in the last 0.1 s of every episode: the landing got a handful of samples per
+    iteration. Each restart reaches the touch-down height above the landing target `window` s after the landing
+    keyframe starts, `lead` s after the restart, sinking at `vz`, with horizontal velocity in `vx` / `vy`, within
+    `spread` m of the target horizontally, oriented as the landing keyframe up to `tilt` rad per axis (rotation
+    vector) and turning at up to `spin` rad/s per axis.
+    """
+
+    window: tuple[float, float] = (0.0, 0.3)  # s after the landing keyframe's start
+    lead: tuple[float, float] = (0.1, 0.35)  # s from the restart to the touch-down
+    vz: tuple[float, float] = (-5.0, -1.0)  # m/s at the touch-down
+    vx: tuple[float, float] = (-1.2, 0.5)  # m/s (world; the turn and backflip come back from the wall)
+    vy: tuple[float, float] = (-0.3, 0.3)  # m/s
+    spread: float = 0.15  # m, half-width of the touch-down point about the target, per horizontal axis
+    tilt: float = 0.2  # rad, half-width per axis of the orientation error (rotation vector)
+    spin: float = 1.5  # rad/s, half-width per axis of the angular velocity
+    height_above: float = 0.02  # m, base height at the touch-down above the landing target's
+
+
+@dataclass
 class WallMotion(Motion):
     name: str = "wall_turn"
     kind: str = "wall"
@@ -110,6 +135,8 @@ class WallMotion(Motion):
     train_settle_s: float | None = 2.0  # s; over the hold a training episode ends when not settled (Motion)
     train_flight_grace_s: float | None = 0.4  # s of unplanned flight ending a training episode (Motion)
     train_entropy_coef: float = 0.0025  # PPO entropy coefficient unless the run sets one (Motion)
+    mid_start: WallArrival = field(default_factory=WallArrival)
+    train_mid_starts: float = 0.3  # fraction of training resets that are WallArrival restarts (0: none)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     def contact_plan(self) -> ContactPlan:
@@ -133,6 +160,34 @@ class WallMotion(Motion):
             if kf.name == "landing":
                 landing |= inside
         return air, landing
+
+    def mid_start_state(
+        self, n: int, control_dt: float, device: torch.device | str, generator: torch.Generator
+    ) -> tuple[torch.Tensor, BodyInit]:
+        m = self.mid_start if isinstance(self.mid_start, WallArrival) else WallArrival(**self.mid_start)
+
+        def u(lo_hi: tuple[float, float], shape: tuple[int, ...] = (n,)) -> torch.Tensor:
+            lo, hi = float(lo_hi[0]), float(lo_hi[1])
+            return lo + (hi - lo) * torch.rand(shape, device=device, generator=generator)
+
+        land = self.keyframes()[-1]
+        g = 9.81
+        lead = u(m.lead)
+        t0 = land.start + u(m.window) - lead
+        steps = (t0 / control_dt).round().long().clamp(1, int(round(self.duration / control_dt)) - 2)
+        target = torch.tensor(land.pos, dtype=torch.float32, device=device)
+        v_td = u(m.vz)
+        lin = torch.stack([u(m.vx), u(m.vy), v_td + g * lead], dim=-1)
+        touch = target.expand(n, 3) + torch.cat(
+            [u((-m.spread, m.spread), (n, 2)), torch.full((n, 1), m.height_above, device=device)], dim=-1
+        )
+        pos = touch.clone()
+        pos[:, :2] = touch[:, :2] - lin[:, :2] * lead[:, None]
+        pos[:, 2] = touch[:, 2] - v_td * lead - 0.5 * g * lead * lead
+        base_rot = torch.tensor(land.rot, dtype=torch.float32, device=device)
+        rot = so3_exp(u((-m.tilt, m.tilt), (n, 3))) @ base_rot
+        ang = u((-m.spin, m.spin), (n, 3))
+        return steps, BodyInit(pos=pos, rot=rot, lin_vel=lin, ang_vel=ang)
 
     def nominal_swing(self, ctx: StepContext, shoulders_b: torch.Tensor, nominal_feet_b: torch.Tensor):
         s = ctx.state
