@@ -368,6 +368,9 @@ def test_settle_termination_ends_a_training_episode_that_leaves_the_final_band()
     assert train.cfg.settle_from_s == get_motion("backflip").train_settle_s is not None
     assert train.cfg.flight_grace_s == get_motion("backflip").train_flight_grace_s is not None
     assert build_env(cfg, METHOD_SPECS["srb"]).settle_step is None  # evaluation: judged at the end only
+    cfg.env.update(settle_from_s=1.0, flight_grace_s=0.2)  # even when a run sets them
+    ev = build_env(cfg, METHOD_SPECS["srb"])
+    assert ev.settle_step is None and ev.cfg.flight_grace_s is None
     trot = TrainConfig(motion="trot", method="srb", num_envs=4).validate()
     assert build_env(trot, METHOD_SPECS["srb"], training=True).settle_step is None
 

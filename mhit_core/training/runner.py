@@ -93,7 +93,7 @@ def build_env(
     """The MotionEnv of a run: its motion on its method's backend, with the run's env overrides.
 
     `training`: the environment PPO collects from, where the motion's training settings apply on the SRB
-    (`Motion.training_env`: restarts before the landing, landing hold, settle termination), each unless the
+    (`Motion.training_env`: restarts before the landing, landing hold, settle and flight terminations), each unless the
     run's env config sets it; every other environment (evaluation, the viewer) runs the motion's own episodes
     from t = 0, and success is judged at their end."""
     from mhit_core.env import make_env
@@ -103,7 +103,8 @@ def build_env(
     kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
     if not training:
         kwargs["mid_starts"] = 0.0
-        kwargs.pop("settle_from_s", None)
+        for key in ("settle_from_s", "flight_grace_s"):  # training terminations: evaluation judges at the end
+            kwargs.pop(key, None)
     elif spec.backend == "srb":
         motion = get_motion(cfg.motion, **kwargs.get("motion", {}))
         for key, value in motion.training_env().items():
