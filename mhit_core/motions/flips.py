@@ -140,9 +140,8 @@ class Flip(Motion):
         pos = torch.zeros(n, 3, device=device)
         lin = torch.zeros(n, 3, device=device)
         lin[:, :2] = u((-m.vxy, m.vxy), (n, 2))
-        if (
-            m.mode == "arrival"
-        ):  # back along the arc from the touch-down: z(T) = arrive_height, vz(T) = arrive_vz
+        if m.mode == "arrival":
+            # back along the arc from the touch-down: z(T) = arrive_height, vz(T) = arrive_vz
             g = 9.81
             lead = u(m.arrive_lead)
             t0 = a1 + u(m.arrive_window) - lead
