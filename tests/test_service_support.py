@@ -16,6 +16,8 @@ from pathlib import Path
 
 import httpx
 
+from mhit_core.viewer import browser as _browser
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -166,16 +168,9 @@ def wait_for(predicate, timeout: float, interval: float = 0.2, what: str = "cond
     raise AssertionError(f"timed out after {timeout} s waiting for {what} (last: {last!r})")
 
 
-# Debian's chromium, as every browser test launches it (Playwright's own browsers are not installed)
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
+# Debian's chromium, as every browser test launches it (Playwright's own browsers are not installed); the
+# dashboard and docs pages need no WebGL, so the base flags of the viewer's launcher
+CHROMIUM, CHROMIUM_ARGS = _browser.CHROMIUM, _browser.CHROMIUM_BASE_ARGS
 
 
 def claim_until_empty(url: str, name: str, out, barrier=None) -> None:

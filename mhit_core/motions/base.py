@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from mhit_core.actions import DEFAULT_GRF_SCALE
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig
 from mhit_core.state import BodyInit, BodyState
@@ -211,6 +212,8 @@ class Motion:
     # s of landing phase the trainer appends to a non-periodic motion's episodes (`build_env(training=True)`):
     # the policy must stay landed, not bounce into a jump still airborne when the 2 s end (docs/motions.md)
     train_hold_s: float = 0.0
+    # fraction of training resets that restart inside the motion (`mid_start_state`); flips and wall motions
+    train_mid_starts: float = 0.0
     # s from the start of a training episode after which it terminates as soon as the base leaves the success
     # criterion's final-state band (`settled`: upright, height, final pose); None: never. An early termination
     # aligned with the success, so a bounce or a crouch after the landing costs the rest of the episode's reward
@@ -222,7 +225,7 @@ class Motion:
     # PPO's entropy coefficient when the run's `ppo.entropy_coef` is null (training/config.py)
     train_entropy_coef: float = 0.01
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
-    grf_scale: tuple[float, float, float] = (25.0, 25.0, 50.0)
+    grf_scale: tuple[float, float, float] = DEFAULT_GRF_SCALE
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     # -- structure ----------------------------------------------------------------------------------------
@@ -311,7 +314,7 @@ class Motion:
         """The environment settings of this motion's training episodes (`build_env(training=True)`, SRB): the
         restarts before the landing, the landing hold and the settle termination. Evaluation and the viewer run
         the motion's own episodes without them."""
-        out: dict[str, float] = {"mid_starts": float(getattr(self, "train_mid_starts", 0.0))}
+        out: dict[str, float] = {"mid_starts": float(self.train_mid_starts)}
         if self.kind != "gait" and self.train_hold_s > 0:
             out["episode_length_s"] = float(self.duration) + float(self.train_hold_s)
         if self.kind != "gait" and self.train_settle_s is not None:
@@ -404,6 +407,14 @@ class MotionTracker:
             "episode_return": self.sums["return"].clone(),
             "episode_length": self.steps.clone(),
         }
+
+
+def uniform(
+    lo_hi: tuple[float, float], shape: tuple[int, ...], generator: torch.Generator, device: torch.device | str
+) -> torch.Tensor:
+    """Draws uniform in [lo, hi) from `generator` (the training-restart distributions, `mid_start_state`)."""
+    lo, hi = float(lo_hi[0]), float(lo_hi[1])
+    return lo + (hi - lo) * torch.rand(shape, device=device, generator=generator)
 
 
 def cached_rows(

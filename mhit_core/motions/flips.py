@@ -25,6 +25,7 @@ from mhit_core.motions.base import (
     SuccessConfig,
     cached_rows,
     quad_bezier_feet,
+    uniform,
 )
 from mhit_core.rewards import FlipRewards, RewardInputs, flip_terms
 from mhit_core.srb.dynamics import mv_add, so3_exp
@@ -131,8 +132,7 @@ class Flip(Motion):
         m = self.mid_start if isinstance(self.mid_start, MidStart) else MidStart(**self.mid_start)
 
         def u(lo_hi: tuple[float, float], shape: tuple[int, ...] = (n,)) -> torch.Tensor:
-            lo, hi = float(lo_hi[0]), float(lo_hi[1])
-            return lo + (hi - lo) * torch.rand(shape, device=device, generator=generator)
+            return uniform(lo_hi, shape, generator, device)
 
         a1 = self.air_interval()[1]
         axis = torch.tensor(self.axis, dtype=torch.float32, device=device)

@@ -35,6 +35,7 @@ from mhit_core.motions.base import (
     quad_bezier_feet,
     rot_y,
     rot_z,
+    uniform,
 )
 from mhit_core.rewards import RewardInputs, WallRewards, wall_terms
 from mhit_core.robot.scenes import SceneConfig
@@ -167,8 +168,7 @@ class WallMotion(Motion):
         m = self.mid_start if isinstance(self.mid_start, WallArrival) else WallArrival(**self.mid_start)
 
         def u(lo_hi: tuple[float, float], shape: tuple[int, ...] = (n,)) -> torch.Tensor:
-            lo, hi = float(lo_hi[0]), float(lo_hi[1])
-            return lo + (hi - lo) * torch.rand(shape, device=device, generator=generator)
+            return uniform(lo_hi, shape, generator, device)
 
         land = self.keyframes()[-1]
         g = 9.81

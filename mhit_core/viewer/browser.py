@@ -10,16 +10,17 @@ import time
 from pathlib import Path
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS: list[str] = [
+# the flags every headless launch here uses (no sandbox, no GPU, no background traffic)
+CHROMIUM_BASE_ARGS: list[str] = [
     "--no-sandbox",
     "--disable-gpu",
     "--disable-background-networking",
     "--disable-component-update",
     "--disable-sync",
     "--no-first-run",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
 ]
+# the viewer's: WebGL on SwiftShader as well
+CHROMIUM_ARGS: list[str] = [*CHROMIUM_BASE_ARGS, "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
 
 def screenshot(url: str, path: str | Path, wait_s: float = 4.0, width: int = 1280, height: int = 800) -> Path:
