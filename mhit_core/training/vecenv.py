@@ -188,10 +188,8 @@ class MotionVecEnv(VecEnv):
         if bool(done.any()):
             ended = done.nonzero(as_tuple=False).flatten()
             ids = ended
-            full = info.get("full_episode")
-            if isinstance(
-                full, torch.Tensor
-            ):  # mid-motion restarts (training only) stay out of the statistics
+            full = info.get("full_episode")  # mid-motion restarts (training only) stay out of the statistics
+            if isinstance(full, torch.Tensor):
                 ids = ended[full.reshape(-1)[ended]]
             rets = self._ret[ids].tolist()
             s.returns += rets
