@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -59,6 +60,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--from", dest="init_from", default=None, help="--iteration: SRB checkpoint (mhit, dt, it)"
     )
     parser.add_argument("--iterations", type=int, default=2, help="--iteration: timed iterations (default 2)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="--iteration: a run-config override, as `mhit train --set` (repeatable)",
+    )
+    parser.add_argument(
+        "--solver-study",
+        action="store_true",
+        help="instead: one mj_step's cost under the solver options of FullBodyConfig.physics (docs/physics.md)",
+    )
     parser.add_argument(
         "--dt-study",
         action="store_true",
@@ -200,20 +214,27 @@ def _measure(n: int, threads: int, steps: int, lam: float, repeats: int, convers
     }
 
 
-def _dt_run(lam: float, mode: str, substeps: int | None, scale_armature: bool, n: int = 16) -> dict:
-    """75 control periods (1.5 s) of a drop (zero torque, from 0.45 m, random spin) or random commands."""
+def _dt_run(
+    lam: float, mode: str, substeps: int | None, scale_armature: bool, nominal_dt: float = 0.002, n: int = 16
+) -> dict:
+    """75 control periods (1.5 s) of a drop (zero torque, from 0.45 m, random spin) or random commands.
+
+    `substeps` fixes the step at control_dt / substeps at every lambda; None uses the dt(lambda) rule over the
+    nominal step `nominal_dt`."""
     import torch
 
     from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
     from mhit_core.homotopy import HomotopyConfig
     from mhit_core.state import BodyInit, LegCommand
+    from mhit_core.timestep import TimestepConfig
 
     torch.set_num_threads(1)
     cfg = FullBodyConfig(
-        num_envs=n, lam=lam, threads=1, adaptive_dt=substeps != 10, homotopy=HomotopyConfig(scale_armature)
-    )
+        num_envs=n, lam=lam, threads=1, adaptive_dt=substeps is None, homotopy=HomotopyConfig(scale_armature),
+        timestep=TimestepConfig(nominal_dt=nominal_dt),
+    )  # fmt: skip
     sim = FullBodySim(cfg)
-    if substeps not in (None, 10):  # a fixed fine step (the reference)
+    if substeps is not None and substeps != sim.substeps:  # a fixed step other than the nominal one
         sim.batch.expand("opt.timestep")[:] = sim.control_dt / substeps
         sim.substeps, sim.dt = substeps, sim.control_dt / substeps
     g = torch.Generator().manual_seed(0)
@@ -247,31 +268,113 @@ def _dt_run(lam: float, mode: str, substeps: int | None, scale_armature: bool, n
     }
 
 
-def _dt_study(as_json: bool) -> int:
+def _dt_study(as_json: bool, nominal_dts: tuple[float, ...] = (0.002, 0.004)) -> int:
+    """Each nominal step fixed at every lambda and under the dt(lambda) rule, against a 0.25 ms fixed step."""
     rows = []
     for mode in ("drop", "random"):
         for lam in (0.01, 0.1, 1.0):
             for arm in (False, True):
                 ref = _dt_run(lam, mode, 80, arm)
-                for name, sub in (("nominal", 10), ("rule", None)):
-                    r = _dt_run(lam, mode, sub, arm)
-                    dev = np.abs(r["traj"] - ref["traj"]).max(axis=(1, 2))
-                    rows.append({
-                        "mode": mode, "lam": lam, "scale_armature": arm, "dt": name, "substeps": r["substeps"],
-                        "nonfinite": r["nonfinite"], "max_leg_qvel": r["max_leg_qvel"],
-                        "dev_0_2s_mm": float(dev[9] * 1e3), "dev_1_5s_mm": float(dev[-1] * 1e3),
-                        "ref_nonfinite": ref["nonfinite"], "ms_per_step": r["ms_per_step"],
-                    })  # fmt: skip
-                    if not as_json:
-                        x = rows[-1]
-                        print(
-                            f"{mode:6s} lam={lam:<4} scale_armature={arm!s:5} {name:7s} substeps={x['substeps']:2d} "
-                            f"nonfinite={x['nonfinite']} max|qd_leg|={x['max_leg_qvel']:5.1f} rad/s  base deviation "
-                            f"from a 0.25 ms reference: {x['dev_0_2s_mm']:6.2f} mm at 0.2 s, {x['dev_1_5s_mm']:6.1f} mm "
-                            f"at 1.5 s  ({x['ms_per_step']:.1f} ms per control step, 16 copies, 1 thread)"
-                        )
+                for nominal_dt in nominal_dts:
+                    n_nom = round(0.02 / nominal_dt)
+                    for name, sub in (("nominal", n_nom), ("rule", None)):
+                        if lam >= 0.25 and name == "rule":  # the rule is the nominal step there
+                            continue
+                        r = _dt_run(lam, mode, sub, arm, nominal_dt)
+                        dev = np.abs(r["traj"] - ref["traj"]).max(axis=(1, 2))
+                        rows.append({
+                            "mode": mode, "lam": lam, "scale_armature": arm, "nominal_dt": nominal_dt, "dt": name,
+                            "substeps": r["substeps"], "nonfinite": r["nonfinite"], "max_leg_qvel": r["max_leg_qvel"],
+                            "dev_0_2s_mm": float(dev[9] * 1e3), "dev_1_5s_mm": float(dev[-1] * 1e3),
+                            "ref_nonfinite": ref["nonfinite"], "ms_per_step": r["ms_per_step"],
+                        })  # fmt: skip
+                        if not as_json:
+                            x = rows[-1]
+                            print(
+                                f"{mode:6s} lam={lam:<4} scale_armature={arm!s:5} nominal {nominal_dt * 1e3:.0f} ms "
+                                f"{name:7s} substeps={x['substeps']:2d} nonfinite={x['nonfinite']} "
+                                f"max|qd_leg|={x['max_leg_qvel']:5.1f} rad/s  base deviation from a 0.25 ms "
+                                f"reference: {x['dev_0_2s_mm']:6.2f} mm at 0.2 s, {x['dev_1_5s_mm']:6.1f} mm at "
+                                f"1.5 s  ({x['ms_per_step']:.1f} ms per control step, 16 copies, 1 thread)"
+                            )
     if as_json:
         print(json.dumps({"benchmark": "fullbody-dt-study", "rows": rows}))
+    return 0
+
+
+SOLVER_VARIANTS: tuple[tuple[str, dict], ...] = (
+    ("as built (elliptic, impratio 100, frictionloss 0.2)", {}),
+    ("joint frictionloss 0", {"joint_frictionloss": 0.0}),
+    ("impratio 1", {"impratio": 1.0}),
+    ("pyramidal", {"cone": "pyramidal"}),
+    ("pyramidal, frictionloss 0", {"cone": "pyramidal", "joint_frictionloss": 0.0}),
+    ("no constraints at all (floor)", {"disable_constraints": True}),
+)
+
+
+def _solver_study(as_json: bool) -> int:
+    """Single-thread mj_step cost on real trot states (the zoo's SRB trot run in the full body at lambda = 1) under
+    the solver options of `FullBodyConfig.physics`; the baseline is the model as built, in the same run."""
+    import copy
+
+    import mujoco
+    import torch
+
+    from mhit_core.fullbody.sim import PhysicsOptions
+    from mhit_core.training.checkpoints import bind_policy, load_actor
+    from mhit_core.training.methods import METHOD_SPECS
+    from mhit_core.training.runner import build_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    torch.set_num_threads(1)
+    actor, cfg, _ = load_actor(str(Path(__file__).resolve().parents[1] / "zoo" / "trot" / "policy.pt"))
+    cfg.method, cfg.env = "vanilla", {**cfg.env, "threads": 1}
+    env = build_env(cfg, METHOD_SPECS["vanilla"], num_envs=50, seed=3)
+    sim = env.backend
+    venv = MotionVecEnv(env)
+    venv, policy = bind_policy(actor, venv)
+    obs = venv.reset()
+    states = []
+    with torch.no_grad():
+        for k in range(100):
+            obs, _, _, _ = venv.step(policy(obs))
+            if k % 10 == 9:
+                b = sim.batch
+                states += list(
+                    zip(b.bind("qpos").copy(), b.bind("qvel").copy(), b.bind("ctrl").copy(), strict=True)
+                )
+    rows = []
+    for label, opts in SOLVER_VARIANTS:
+        m = copy.deepcopy(sim.model)
+        if opts.get("disable_constraints"):
+            m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+        else:
+            PhysicsOptions(**opts).apply(m)
+        d = mujoco.MjData(m)
+        total, ncon, niter = 0.0, 0, 0
+        for qpos, qvel, ctrl in states:
+            d.qpos[:], d.qvel[:], d.ctrl[:] = qpos, qvel, ctrl
+            mujoco.mj_forward(m, d)
+            t0 = time.perf_counter()
+            for _ in range(10):
+                mujoco.mj_step(m, d)
+            total += time.perf_counter() - t0
+            ncon, niter = ncon + d.ncon, niter + int(d.solver_niter[0])
+        rows.append({
+            "variant": label, "options": opts, "us_per_step": total / (10 * len(states)) * 1e6,
+            "contacts": ncon / len(states), "newton_iterations": niter / len(states),
+        })  # fmt: skip
+    base = rows[0]["us_per_step"]
+    for r in rows:
+        r["ratio"] = r["us_per_step"] / base
+    if as_json:
+        print(json.dumps({"benchmark": "fullbody-solver-study", "states": len(states), "rows": rows}))
+    else:
+        for r in rows:
+            print(
+                f"{r['variant']:52s} {r['us_per_step']:6.1f} us per mj_step (x{r['ratio']:.2f})  contacts "
+                f"{r['contacts']:.2f}  Newton iterations {r['newton_iterations']:.2f}"
+            )
     return 0
 
 
@@ -281,13 +384,18 @@ def _iteration(args: argparse.Namespace) -> int:
 
     import torch
 
-    from mhit_core.training.config import TrainConfig
+    from jobs.cli import UsageError
+    from mhit_core.training.config import ConfigError, TrainConfig, apply_overrides
     from mhit_core.training.runner import Trainer
 
     cfg = TrainConfig(
         motion=args.motion, method=args.method, iterations=args.iterations + 1, threads=args.threads,
         init_checkpoint=args.init_from, env={"threads": args.threads},
-    ).validate()  # fmt: skip
+    )  # fmt: skip
+    try:
+        cfg = apply_overrides(cfg, args.overrides).validate()
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, tmp, progress=False, evaluate=False)
         tr._setup()
@@ -352,6 +460,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.dt_study:
         return _dt_study(args.json)
+    if args.solver_study:
+        return _solver_study(args.json)
     if args.iteration:
         if args.iterations < 1 or args.threads < 1:
             raise UsageError("--iterations and --threads must be >= 1")

@@ -22,10 +22,10 @@ from dataclasses import asdict, dataclass
 
 @dataclass
 class TimestepConfig:
-    """dt(lambda) rule (JSON-serialisable). Defaults: 50 Hz policy over a 2 ms nominal physics step."""
+    """dt(lambda) rule (JSON-serialisable). Defaults: 50 Hz policy over a 4 ms nominal physics step (docs/physics.md gives the measurement)."""
 
     control_dt: float = 0.02  # s, policy period; fixed for the run
-    nominal_dt: float = 0.002  # s, physics step at lambda >= lam_nominal (the MJCF's)
+    nominal_dt: float = 0.004  # s, physics step at lambda >= lam_nominal (the MJCF's; docs/physics.md)
     lam_nominal: float = 0.25  # lambda from which the nominal step is used
     exponent: float = 0.5  # n grows like (lam_nominal / lambda) ** exponent below lam_nominal
     max_substeps: int = 40  # cap (0.5 ms at a 20 ms control period)

@@ -60,7 +60,7 @@ def test_standing_with_mg_over_4_per_foot(lam):
 def test_drop_with_zero_torque_comes_to_rest(lam):
     n = 3
     sim = FullBodySim(FullBodyConfig(num_envs=n, lam=lam, threads=1, adaptive_dt=True))
-    assert sim.substeps == (10 if lam == 1.0 else 40)
+    assert sim.substeps == (5 if lam == 1.0 else 25)  # 4 ms nominal; 0.8 ms at 0.01 (5 * sqrt(25))
     sim.reset(
         torch.arange(n), _init(n, 0.5, torch.tensor([[0.0, 0, 0], [1.0, -0.5, 0.3], [-1.0, 0.8, -0.6]]))
     )
@@ -159,13 +159,13 @@ def test_set_lambda_between_steps_without_rebuild():
     sim.set_lambda(0.01)
     assert sim.batch is batch and sim.model is model
     np.testing.assert_array_equal(sim.batch.bind("qpos"), qpos)  # mj_setConst did not clobber the state
-    assert sim.substeps == 40 and sim.dt == pytest.approx(0.0005)
+    assert sim.substeps == 25 and sim.dt == pytest.approx(0.0008)
     m0 = sim.batch.get_model(0)
-    assert m0.opt.timestep == pytest.approx(0.0005)
+    assert m0.opt.timestep == pytest.approx(0.0008)
     assert m0.body_mass[m0.body("FR_calf").id] == pytest.approx(0.01 * 0.195862)
     assert sim.total_mass() == pytest.approx(go1.TOTAL_MASS_M, abs=1e-9)
     sim.set_lambda(1.0)
-    assert sim.substeps == 10 and sim.batch.get_model(1).body_mass[1] == pytest.approx(5.204)
+    assert sim.substeps == 5 and sim.batch.get_model(1).body_mass[1] == pytest.approx(5.204)
 
 
 def test_reset_pose_and_nominal_feet():
@@ -365,14 +365,14 @@ def test_backend_under_motion_env():
     SRB's plus proprio, lambda switched through the env, a corrupted copy reported in the step's info."""
     env_mod = pytest.importorskip("mhit_core.env")
     env = env_mod.make_env("backflip", backend="fullbody", num_envs=3, threads=1, lam=0.05)
-    assert isinstance(env.backend, FullBodySim) and env.backend.substeps == 23  # dt(0.05): 10 * sqrt(5)
+    assert isinstance(env.backend, FullBodySim) and env.backend.substeps == 12  # dt(0.05): ceil(5 * sqrt(5))
     g = torch.Generator().manual_seed(0)
     for _ in range(5):
         obs, rew, done, info = env.step(torch.randn(3, 12, generator=g))
     assert obs["policy"].shape == (3, 30) and obs["proprio"].shape == (3, 36)
     assert all(torch.isfinite(v).all() for v in obs.values()) and torch.isfinite(rew).all()
     env.set_lambda(1.0)
-    assert env.backend.substeps == 10
+    assert env.backend.substeps == 5
     env.backend.batch.bind("qvel")[2, 10] = np.nan
     obs, rew, done, info = env.step(torch.zeros(3, 12))
     assert info["nonfinite_count"] == 1 and bool(info["nonfinite"][2]) and bool(done[2])

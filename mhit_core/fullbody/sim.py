@@ -64,6 +64,37 @@ def _route_mujoco_warnings() -> None:
 
 
 @dataclass
+class PhysicsOptions:
+    """MuJoCo solver and joint options applied over the MJCF's own (docs/physics.md, "Solver options").
+
+    The MJCF holds MuJoCo Menagerie's Go1 choices (elliptic cone, impratio 100, joint frictionloss 0.2 N m); these
+    fields let a run change them without editing the robot file, and record what it ran. None keeps the MJCF's.
+    """
+
+    cone: Literal["elliptic", "pyramidal"] | None = None
+    impratio: float | None = None
+    joint_frictionloss: float | None = None  # N m on each leg joint (a dry-friction constraint row per joint)
+
+    def __post_init__(self) -> None:
+        if self.cone not in (None, "elliptic", "pyramidal"):
+            raise ValueError(f"physics.cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
+        if self.impratio is not None and not self.impratio >= 1.0:
+            raise ValueError(f"physics.impratio must be >= 1, got {self.impratio}")
+        if self.joint_frictionloss is not None and not self.joint_frictionloss >= 0.0:
+            raise ValueError(f"physics.joint_frictionloss must be >= 0, got {self.joint_frictionloss}")
+
+    def apply(self, model: mujoco.MjModel) -> None:
+        if self.cone is not None:
+            model.opt.cone = (
+                mujoco.mjtCone.mjCONE_ELLIPTIC if self.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL
+            )
+        if self.impratio is not None:
+            model.opt.impratio = self.impratio
+        if self.joint_frictionloss is not None:
+            model.dof_frictionloss[6:] = self.joint_frictionloss
+
+
+@dataclass
 class FullBodyConfig:
     """Everything that defines a full-body environment batch (JSON-serialisable; docs/physics.md).
 
@@ -82,6 +113,7 @@ class FullBodyConfig:
       load unchanged).
     sim2real: the Sec. V-C options (rotor inertia, latency, torque-speed limits, domain randomisation, sensor noise),
       all off by default (`fullbody.sim2real`, docs/sim2real.md).
+    physics: solver and joint options over the MJCF's (`PhysicsOptions`).
     """
 
     num_envs: int = 64
@@ -97,8 +129,11 @@ class FullBodyConfig:
     use_kernel: bool = True
     device: str = "cpu"
     sim2real: s2r.Sim2RealConfig = field(default_factory=s2r.Sim2RealConfig)
+    physics: PhysicsOptions = field(default_factory=PhysicsOptions)
 
     def __post_init__(self) -> None:
+        if isinstance(self.physics, dict):
+            self.physics = PhysicsOptions(**self.physics)
         if isinstance(self.sim2real, dict):
             self.sim2real = s2r.Sim2RealConfig.from_dict(self.sim2real)
         if self.num_envs < 1:
@@ -174,6 +209,7 @@ class FullBodySim:
         )
         _route_mujoco_warnings()
         self.model = build_model(cfg.scene)
+        cfg.physics.apply(self.model)
         self._full = homotopy.full_params(self.model)
         self.batch = mjbatch.Batch(self.model, n, nthread=self.threads, persistent=True)
         self._qpos = self.batch.bind("qpos")
@@ -194,6 +230,7 @@ class FullBodySim:
         self._user = self.batch.bind("userdata")
         self.set_conversion(cfg.conversion)
         self.nonfinite_total = 0
+        self._state: BodyState | None = None  # state() of the current physics state (invalidate_state)
         self.lam = cfg.lam
         self.substeps = cfg.timestep.nominal_substeps
         self.dt = cfg.timestep.nominal_dt
@@ -314,6 +351,7 @@ class FullBodySim:
         if self._dr_trunk:
             self._apply_trunk(np.arange(self.num_envs))
         self.batch.forward(stage=self._stage_vel)
+        self.invalidate_state()
         self.lam, self.substeps, self.dt = lam, n_sub, self.control_dt / n_sub
 
     # ------------------------------------------------------------------------------------------------ reset
@@ -368,6 +406,7 @@ class FullBodySim:
         if self._wrench_on:  # mj_resetData clears xfrc_applied
             self._xfrc[idx, self._trunk_id, :] = self._wrench[idx]
         self.batch.forward(idx, stage=self._stage_vel)
+        self.invalidate_state()
         self._cmd_fresh[idx] = True
         if self._sense_on and self._sense_rings:  # the delayed observation starts at the reset state
             now = self._sensed_now()
@@ -589,6 +628,7 @@ class FullBodySim:
 
     def _guard(self, t_start: np.ndarray) -> None:
         """Find copies whose state is non-finite, ran away, or was reset by MuJoCo itself; reset and count them."""
+        self.invalidate_state()  # the end of every step
         q, v = self._qpos, self._qvel
         bad = ~np.isfinite(q).all(1) | ~np.isfinite(v).all(1)
         bad |= np.abs(np.nan_to_num(v, nan=0.0)).max(1) > self.cfg.max_qvel
@@ -620,8 +660,20 @@ class FullBodySim:
     def _t(self, a: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         return torch.as_tensor(np.ascontiguousarray(a)).to(device=self.device, dtype=dtype)
 
+    def invalidate_state(self) -> None:
+        """Forget the cached `state()`: every step, reset and lambda change calls it; code that writes the
+        batch's qpos / qvel directly (imitation's reference-state initialisation) must call it too."""
+        self._state = None
+
     def state(self) -> BodyState:
-        """The true state (rewards, termination, success, the critic)."""
+        """The true state (rewards, termination, success, the critic). Computed once per physics state: the
+        env reads it up to four times a step (before the command, after the step, after resets, to observe);
+        the tensors are shared, so treat them as read-only."""
+        if self._state is None:
+            self._state = self._compute_state()
+        return self._state
+
+    def _compute_state(self) -> BodyState:
         s = self._state_np()
         found = s["contact"]
         robot_env = self._sens[:, 16 : 16 + self._n_env_geoms].sum(1)

@@ -44,7 +44,7 @@ class SceneConfig:
     platform_depth: float = 0.6  # m, extent along x
     platform_x: float | None = None  # m, near edge; None = against the wall face
     friction: float = 0.8  # sliding friction of every robot-environment contact
-    timestep: float = 0.002  # s, the nominal physics step written into the model (lambda = 1)
+    timestep: float = 0.004  # s, the nominal physics step written into the model (lambda = 1)
     self_collision: bool = False
 
     def __post_init__(self) -> None:
@@ -123,7 +123,7 @@ def scene_xml(cfg: SceneConfig | None = None, sensors: bool = True) -> str:
     """The full MJCF text of the robot in the configured scene, by default with the contact sensors."""
     cfg = cfg or SceneConfig()
     xml = go1.MJCF_PATH.read_text()
-    xml = xml.replace('<option timestep="0.002"', f'<option timestep="{cfg.timestep:.12g}"', 1)
+    xml = xml.replace('<option timestep="0.004"', f'<option timestep="{cfg.timestep:.12g}"', 1)
     if sensors:  # the per-copy block of the in-step conversion (fullbody.in_step)
         xml = xml.replace("  <option", f'  <size nuserdata="{USERDATA_SIZE}"/>\n  <option', 1)
     if cfg.self_collision:

@@ -49,10 +49,12 @@ class PPOConfig:
 
 @dataclass
 class PolicyConfig:
-    """Actor and critic MLPs (the paper says only "MLP")."""
+    """Actor and critic MLPs (the paper says only "MLP"). Two ELU layers of 128: every zoo policy was trained
+    with them, and the full-body PPO update costs ~25 % less than with legged-gym's [256, 128, 64]
+    (docs/training.md)."""
 
-    actor_hidden_dims: list[int] = field(default_factory=lambda: [256, 128, 64])
-    critic_hidden_dims: list[int] = field(default_factory=lambda: [256, 128, 64])
+    actor_hidden_dims: list[int] = field(default_factory=lambda: [128, 128])
+    critic_hidden_dims: list[int] = field(default_factory=lambda: [128, 128])
     activation: str = "elu"
     obs_normalization: bool = True
     init_std: float = 1.0

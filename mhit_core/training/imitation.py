@@ -396,6 +396,7 @@ def set_joint_state(sim: Any, ids: torch.Tensor, joints: torch.Tensor, joint_vel
     sim._qpos[idx, 7:] = joints.detach().cpu().double().numpy()
     sim._qvel[idx, 6:] = joint_vel.detach().cpu().double().numpy()
     sim.batch.forward(idx, stage=int(mujoco.mjtStage.mjSTAGE_VEL))
+    sim.invalidate_state()
 
 
 def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Tensor]:
