@@ -246,9 +246,15 @@ class EstimatorActor(MLPModel):
 
     def estimator_loss(self, obs: TensorDict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_est = ||v_hat - v||^2 + w ||c_hat - c||^2 (per sample, batch mean) and detached diagnostics."""
+        return self.estimator_loss_of(self.estimator_input(obs), *self.targets(obs))
+
+    def estimator_loss_of(
+        self, x: torch.Tensor, v_true: torch.Tensor, c_true: torch.Tensor
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """`estimator_loss` on the estimator's input rows and their targets (the update gathers minibatches of
+        these three tensors instead of indexing every observation group of the rollout)."""
         c = self.estimator_cfg
-        out = self.estimator_logits(obs)
-        v_true, c_true = self.targets(obs)
+        out = self.estimator(self.estimator_normalizer(x))
         v_hat, logits = out[:, :VEL_DIM], out[:, VEL_DIM:]
         prob = torch.sigmoid(logits)
         vel_sq = (v_hat - v_true).square().sum(-1)
@@ -425,10 +431,11 @@ class EstimatorPPO(PPO):
         obs = self.storage.observations.flatten(
             0, 1
         )  # PPO's clear() only rewinds the cursor: still valid after
+        data = (actor.estimator_input(obs), *actor.targets(obs))  # the estimator's rows, gathered once
         with torch.no_grad():
-            _, before = actor.estimator_loss(obs)
+            _, before = actor.estimator_loss_of(*data)
         losses = super().update()
-        train_loss = self._update_estimator(actor, obs)
+        train_loss = self._update_estimator(actor, data)
         losses["estimator"] = train_loss
         self.estimator_metrics = {
             "estimator/loss": float(before["loss"]),
@@ -440,17 +447,19 @@ class EstimatorPPO(PPO):
         }
         return losses
 
-    def _update_estimator(self, actor: EstimatorActor, obs: TensorDict) -> float:
+    def _update_estimator(
+        self, actor: EstimatorActor, data: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    ) -> float:
         c = self.estimator_cfg
-        n = obs.batch_size[0]
+        n = data[0].shape[0]
         size = max(1, n // c.num_mini_batches)
         params = actor.estimator_parameters()
         total, count = 0.0, 0
         for _ in range(c.num_learning_epochs):
-            perm = torch.randperm(n, device=obs.device)
+            perm = torch.randperm(n, device=data[0].device)
             for i in range(c.num_mini_batches):
                 idx = perm[i * size : (i + 1) * size]
-                loss, _ = actor.estimator_loss(obs[idx])
+                loss, _ = actor.estimator_loss_of(*(t.index_select(0, idx) for t in data))
                 self.estimator_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(params, c.max_grad_norm)
