@@ -134,7 +134,9 @@ class WallMotion(Motion):
     rewards: WallRewards = field(default_factory=WallRewards)
     train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)
     train_settle_s: float | None = 2.0  # s; over the hold a training episode ends when not settled (Motion)
-    train_flight_grace_s: float | None = 0.4  # s of unplanned flight ending a training episode (Motion)
+    # s of unplanned flight ending a training episode (Motion). Shorter than the flips' 0.4 s: the plan's stance
+    # intervals are 0.15-0.4 s, and at 0.4 s a policy skipped the jump-up stance whole (docs/motions.md)
+    train_flight_grace_s: float | None = 0.1
     train_entropy_coef: float = 0.0025  # PPO entropy coefficient unless the run sets one (Motion)
     mid_start: WallArrival = field(default_factory=WallArrival)
     train_mid_starts: float = 0.3  # fraction of training resets that are WallArrival restarts (0: none)
