@@ -396,3 +396,24 @@ def test_wall_arrival_restarts_fall_into_the_landing_keyframe(name):
     err = (s.rot.double() - torch.tensor(land.rot, dtype=torch.float64)).flatten(1).norm(dim=-1)
     assert float(err.max()) < 0.6  # within the tilt of the target orientation
     assert not bool(env.full_episode.any())
+
+
+@pytest.mark.parametrize("name", ["wall_turn", "wall_jump", "wall_backflip"])
+def test_wall_arrival_restarts_touch_down_within_the_flight_grace(name):
+    """A landing restart must be survivable under the motion's own training settings: until its first foot
+    contact it is airborne through the planned landing stance, and that time must stay within the unplanned-flight
+    grace (a touch-down window longer than the grace made every restart terminate before it landed)."""
+    from mhit_core.env import make_env
+
+    m = get_motion(name)
+    grace = m.train_flight_grace_s
+    env = make_env(name, num_envs=64, mid_starts=1.0, flight_grace_s=grace, seed=5)
+    landed = torch.zeros(64, dtype=torch.bool)
+    flight_ended = torch.zeros(64, dtype=torch.bool)
+    for _ in range(int(round((m.mid_start.lead[1] + 0.1) / DT))):
+        _, _, done, info = env.step(torch.zeros(64, 12))
+        contact = env.backend.state().contact.any(-1)
+        flight_ended |= info["terminated"] & ~landed & ~contact
+        landed |= contact | done
+    assert bool(landed.all())
+    assert not bool(flight_ended.any()), f"{int(flight_ended.sum())} restarts ended in flight before landing"

@@ -104,7 +104,9 @@ class WallArrival:
     vector) and turning at up to `spin` rad/s per axis.
     """
 
-    window: tuple[float, float] = (0.0, 0.3)  # s after the landing keyframe's start
+    # s after the landing keyframe's start: on time, within the flight grace (`train_flight_grace_s`; a later
+    # touch-down is airborne through planned stance for longer than the grace, and the restart would end at once)
+    window: tuple[float, float] = (0.0, 0.08)
     lead: tuple[float, float] = (0.1, 0.35)  # s from the restart to the touch-down
     vz: tuple[float, float] = (-5.0, -1.0)  # m/s at the touch-down
     vx: tuple[float, float] = (-1.2, 0.5)  # m/s (world; the turn and backflip come back from the wall)
@@ -113,6 +115,9 @@ class WallArrival:
     tilt: float = 0.2  # rad, half-width per axis of the orientation error (rotation vector)
     spin: float = 1.5  # rad/s, half-width per axis of the angular velocity
     height_above: float = 0.02  # m, base height at the touch-down above the landing target's
+    # m, least distance from the base to the wall face along x over the whole arc: the SRB trunk box's half-length
+    # (0.25 m) plus 5 cm. The wall jump lands 0.3 m from the wall; without it, restarts spawned inside the wall.
+    wall_clearance: float = 0.3
 
 
 @dataclass
@@ -183,6 +188,13 @@ class WallMotion(Motion):
         touch = target.expand(n, 3) + torch.cat(
             [u((-m.spread, m.spread), (n, 2)), torch.full((n, 1), m.height_above, device=device)], dim=-1
         )
+        if self.scene.kind in (
+            "wall",
+            "wall_platform",
+        ):  # the trunk clears the wall at the touch-down and before
+            x_max = self.scene.wall_distance - m.wall_clearance
+            touch[:, 0] = touch[:, 0].clamp(max=x_max)
+            lin[:, 0] = torch.maximum(lin[:, 0], (touch[:, 0] - x_max) / lead)
         pos = touch.clone()
         pos[:, :2] = touch[:, :2] - lin[:, :2] * lead[:, None]
         pos[:, 2] = touch[:, 2] - v_td * lead - 0.5 * g * lead * lead
