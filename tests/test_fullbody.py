@@ -437,3 +437,49 @@ def test_conversion_is_validated_and_falls_back_when_another_callback_is_install
         assert mujoco.get_mjcb_control() is foreign
     finally:
         mujoco.set_mjcb_control(ours)
+
+
+def test_state_is_computed_once_per_physics_state():
+    """`state()` is cached between physics changes; every step, reset and lambda change gives the new state, and
+    a direct qpos write is seen after `invalidate_state()` (a stale cache would show the old numbers)."""
+    sim = FullBodySim(FullBodyConfig(num_envs=3, threads=1))
+    s0 = sim.state()
+    assert sim.state() is s0
+    sim.step_torque(np.zeros(12))
+    s1 = sim.state()
+    assert s1 is not s0 and not torch.equal(s1.pos, s0.pos)  # the robots sank / moved during the period
+    fresh = sim._compute_state()
+    for name in ("pos", "rot", "lin_vel", "ang_vel", "feet", "proprio"):
+        assert torch.equal(getattr(s1, name), getattr(fresh, name))
+    init = BodyInit(torch.tensor([[0.3, 0.0, 0.5]]), torch.eye(3)[None], torch.zeros(1, 3), torch.zeros(1, 3))
+    sim.reset(torch.tensor([1]), init)
+    assert sim.state().pos[1].tolist() == pytest.approx([0.3, 0.0, 0.5])
+    before = sim.state()
+    sim.set_lambda(0.5)
+    assert sim.state() is not before and float(sim.state().pos[1, 0]) == pytest.approx(0.3)
+    sim.batch.bind("qpos")[2, 0] = 1.25
+    sim.invalidate_state()
+    assert float(sim.state().pos[2, 0]) == pytest.approx(1.25)
+
+
+def test_physics_options_apply_and_are_validated():
+    from mhit_core.fullbody.sim import PhysicsOptions
+
+    sim = FullBodySim(FullBodyConfig(num_envs=2, threads=1, physics={"cone": "pyramidal", "impratio": 10.0}))
+    assert sim.model.opt.cone == 0 and sim.model.opt.impratio == pytest.approx(10.0)
+    assert sim.batch.get_model(1).opt.impratio == pytest.approx(10.0)
+    assert float(sim.model.dof_frictionloss[6:].max()) == pytest.approx(0.2)  # None keeps the MJCF's
+    cfg = FullBodyConfig(physics={"joint_frictionloss": 0.0})
+    assert FullBodyConfig.from_dict(cfg.to_dict()).physics == cfg.physics
+    assert (
+        float(
+            FullBodySim(
+                FullBodyConfig(num_envs=1, threads=1, physics=cfg.physics)
+            ).model.dof_frictionloss.max()
+        )
+        == 0.0
+    )
+    with pytest.raises(ValueError, match="physics.cone"):
+        PhysicsOptions(cone="round")
+    with pytest.raises(ValueError, match="physics.impratio"):
+        PhysicsOptions(impratio=0.5)
