@@ -468,7 +468,7 @@ def test_physics_options_apply_and_are_validated():
     sim = FullBodySim(FullBodyConfig(num_envs=2, threads=1, physics={"cone": "pyramidal", "impratio": 10.0}))
     assert sim.model.opt.cone == 0 and sim.model.opt.impratio == pytest.approx(10.0)
     assert sim.batch.get_model(1).opt.impratio == pytest.approx(10.0)
-    assert float(sim.model.dof_frictionloss[6:].max()) == pytest.approx(0.2)  # None keeps the MJCF's
+    assert float(sim.model.dof_frictionloss[6:].max()) == pytest.approx(0.2)  # the default (Menagerie's)
     cfg = FullBodyConfig(physics={"joint_frictionloss": 0.0})
     assert FullBodyConfig.from_dict(cfg.to_dict()).physics == cfg.physics
     assert (

@@ -160,3 +160,20 @@ def test_lambda_change_changes_the_model_and_keeps_ppo_state(tmp_path, srb_check
     assert tr.alg is alg and tr.alg.optimizer is opt  # PPO, optimizer and normalisers are kept, not rebuilt
     assert max(int(s["step"]) for s in opt.state.values()) == 3 * steps0
     assert int(alg.get_policy().obs_normalizer.count) == n_init + 3 * (n0 - n_init)
+
+
+def test_resumed_fullbody_run_keeps_its_recorded_physics_step(tmp_path, srb_checkpoint):
+    """A default that changes between the run and its resume (the nominal step went from 2 to 4 ms) must not
+    change the run halfway: the resumed iterations use the step recorded in config.json's resolved settings."""
+    run = tmp_path / "dt"
+    _train("--motion", "backflip", "--method", "dt", "--from", srb_checkpoint, *TINY, "--iterations", "2",
+           "--out", str(run))  # fmt: skip
+    cfg_path = run / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    assert cfg["resolved"]["env"]["backend"]["timestep"]["nominal_dt"] == pytest.approx(0.004)
+    cfg["resolved"]["env"]["backend"]["timestep"]["nominal_dt"] = 0.002  # as an older version recorded it
+    cfg_path.write_text(json.dumps(cfg))
+    _train("--resume", str(run), "--iterations", "4", "--threads", "1", "--no-progress", "--no-eval")
+    dts = [json.loads(x)["metrics"]["dt"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert dts[:2] == pytest.approx([0.004, 0.004]) and dts[2:] == pytest.approx([0.002, 0.002])
+    assert json.loads(cfg_path.read_text())["env"]["timestep"]["nominal_dt"] == pytest.approx(0.002)

@@ -65,33 +65,27 @@ def _route_mujoco_warnings() -> None:
 
 @dataclass
 class PhysicsOptions:
-    """MuJoCo solver and joint options applied over the MJCF's own (docs/physics.md, "Solver options").
+    """MuJoCo solver and joint options, applied over the MJCF's when the batch is built (docs/physics.md, "Solver
+    options"). The defaults are MuJoCo Menagerie's Go1 choices, also written in go1.xml; holding them here, as
+    values, makes a run's config.json say which ones it ran (a resume keeps them: training/runner.py)."""
 
-    The MJCF holds MuJoCo Menagerie's Go1 choices (elliptic cone, impratio 100, joint frictionloss 0.2 N m); these
-    fields let a run change them without editing the robot file, and record what it ran. None keeps the MJCF's.
-    """
-
-    cone: Literal["elliptic", "pyramidal"] | None = None
-    impratio: float | None = None
-    joint_frictionloss: float | None = None  # N m on each leg joint (a dry-friction constraint row per joint)
+    cone: Literal["elliptic", "pyramidal"] = "elliptic"
+    impratio: float = 100.0  # friction-to-normal impedance ratio: near-hard friction, little slip under load
+    joint_frictionloss: float = 0.2  # N m on each leg joint (a dry-friction constraint row per joint)
 
     def __post_init__(self) -> None:
-        if self.cone not in (None, "elliptic", "pyramidal"):
+        if self.cone not in ("elliptic", "pyramidal"):
             raise ValueError(f"physics.cone must be 'elliptic' or 'pyramidal', got {self.cone!r}")
-        if self.impratio is not None and not self.impratio >= 1.0:
+        if not self.impratio >= 1.0:
             raise ValueError(f"physics.impratio must be >= 1, got {self.impratio}")
-        if self.joint_frictionloss is not None and not self.joint_frictionloss >= 0.0:
+        if not self.joint_frictionloss >= 0.0:
             raise ValueError(f"physics.joint_frictionloss must be >= 0, got {self.joint_frictionloss}")
 
     def apply(self, model: mujoco.MjModel) -> None:
-        if self.cone is not None:
-            model.opt.cone = (
-                mujoco.mjtCone.mjCONE_ELLIPTIC if self.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL
-            )
-        if self.impratio is not None:
-            model.opt.impratio = self.impratio
-        if self.joint_frictionloss is not None:
-            model.dof_frictionloss[6:] = self.joint_frictionloss
+        cones = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+        model.opt.cone = cones[self.cone]
+        model.opt.impratio = self.impratio
+        model.dof_frictionloss[6:] = self.joint_frictionloss
 
 
 @dataclass

@@ -258,6 +258,8 @@ class Trainer:
         torch.set_num_threads(self.update_threads)
         seed_everything(cfg.seed)
         self.use_estimator = self._uses_estimator()
+        if self.resume:
+            self._pin_recorded_physics()
         self.env = build_env(cfg, self.spec, training=True)
         self.reference = None
         if self.spec.imitation:  # IT: the DeepMimic env around the motion env (innermost wrapper)
@@ -302,6 +304,21 @@ class Trainer:
         }
         if self.reference is not None:
             cfg.resolved["imitation_reference"] = {"file": "reference.npz", **self.reference.summary()}
+
+    # the full-body backend's sections whose defaults a later version may change (the nominal step did)
+    PINNED_BACKEND_SECTIONS: tuple[str, ...] = ("timestep", "physics", "control", "homotopy")
+
+    def _pin_recorded_physics(self) -> None:
+        """A resumed full-body run keeps the physics it was recorded with: each backend section the run did not set
+        in `env` is set from `resolved.env.backend` of its config.json, so a changed default (the 4 ms nominal step
+        of 2026-12-14) does not change a run halfway; config.json then names them."""
+        recorded = ((self.cfg.resolved.get("env") or {}).get("backend") or {}) if self.cfg.resolved else {}
+        if self.spec.backend != "fullbody" or not isinstance(recorded, dict):
+            return
+        for key in self.PINNED_BACKEND_SECTIONS:
+            if key not in self.cfg.env and isinstance(recorded.get(key), dict):
+                # None was "the MJCF's own" in configs written before PhysicsOptions held values: the default
+                self.cfg.env[key] = {k: v for k, v in recorded[key].items() if v is not None}
 
     def _uses_estimator(self) -> bool:
         """The method's estimator, unless `estimator.enabled` is off; a resumed run keeps the actor it was built
