@@ -305,6 +305,7 @@ def _dt_study(as_json: bool, nominal_dts: tuple[float, ...] = (0.002, 0.004)) ->
 SOLVER_VARIANTS: tuple[tuple[str, dict], ...] = (
     ("as built (elliptic, impratio 100, frictionloss 0.2)", {}),
     ("joint frictionloss 0", {"joint_frictionloss": 0.0}),
+    ("impratio 10", {"impratio": 10.0}),
     ("impratio 1", {"impratio": 1.0}),
     ("pyramidal", {"cone": "pyramidal"}),
     ("pyramidal, frictionloss 0", {"cone": "pyramidal", "joint_frictionloss": 0.0}),
@@ -312,27 +313,67 @@ SOLVER_VARIANTS: tuple[tuple[str, dict], ...] = (
 )
 
 
-def _solver_study(as_json: bool) -> int:
+def _trot_policy_env(physics: dict, num_envs: int, seed: int = 3):
+    """The zoo's SRB trot policy bound to a full-body trot env at lambda = 1 with the given solver options."""
+    from mhit_core.training.checkpoints import bind_policy, load_actor
+    from mhit_core.training.methods import METHOD_SPECS
+    from mhit_core.training.runner import build_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    actor, cfg, _ = load_actor(str(Path(__file__).resolve().parents[1] / "zoo" / "trot" / "policy.pt"))
+    cfg.method, cfg.env = "vanilla", {**cfg.env, "threads": 1, "physics": physics}
+    env = build_env(cfg, METHOD_SPECS["vanilla"], num_envs=num_envs, seed=seed)
+    venv, policy = bind_policy(actor, MotionVecEnv(env))
+    return env, venv, policy
+
+
+def _contact_slip(physics: dict, steps: int = 100, n: int = 64) -> dict:
+    """Closed loop, the trot policy for `steps` periods: tangential speed of every foot's contact point (the calf
+    body's velocity at the sphere's contact point, not the sphere's centre, which also moves when it rolls) at
+    the end of each period, over feet in contact in episodes still running; and the episodes' survival."""
+    import torch
+
+    from mhit_core.robot import go1
+
+    env, venv, policy = _trot_policy_env(physics, n)
+    sim, m = env.backend, env.backend.model
+    calf = [m.body(f"{leg}_calf").id for leg in go1.LEGS]
+    site = [m.site(f"{leg}_foot").id for leg in go1.LEGS]
+    cvel, site_x, com = sim.batch.bind("cvel"), sim.batch.bind("site_xpos"), sim.batch.bind("subtree_com")
+    sens = sim.batch.bind("sensordata")
+    alive, speeds = np.ones(n, dtype=bool), []
+    obs = venv.reset()
+    with torch.no_grad():
+        for _ in range(steps):
+            obs, _, done, _ = venv.step(policy(obs))
+            alive &= ~done.numpy().astype(bool)
+            s = sens[:, :16].reshape(-1, 4, 4)  # per foot: found, normal (foot -> surface)
+            for j in range(4):
+                point = site_x[:, site[j]] + go1.FOOT_RADIUS * s[:, j, 1:4]
+                v = cvel[:, calf[j], 3:] + np.cross(
+                    cvel[:, calf[j], :3], point - com[:, 1]
+                )  # cvel is about the COM
+                ok = (s[:, j, 0] > 0.5) & alive
+                speeds.append(np.linalg.norm(v[ok, :2], axis=-1))
+    sp = np.concatenate(speeds)
+    return {"slip_median_m_s": float(np.median(sp)), "slip_p95_m_s": float(np.quantile(sp, 0.95)),
+            "survival": float(alive.mean())}  # fmt: skip
+
+
+def _solver_study(as_json: bool, repeats: int = 5) -> int:
     """Single-thread mj_step cost on real trot states (the zoo's SRB trot run in the full body at lambda = 1) under
-    the solver options of `FullBodyConfig.physics`; the baseline is the model as built, in the same run."""
+    the solver options of `FullBodyConfig.physics`, the baseline being the model as built in the same run; and,
+    per variant, what the same policy does with it in closed loop (contact-point slip, survival over 2 s)."""
     import copy
 
     import mujoco
     import torch
 
     from mhit_core.fullbody.sim import PhysicsOptions
-    from mhit_core.training.checkpoints import bind_policy, load_actor
-    from mhit_core.training.methods import METHOD_SPECS
-    from mhit_core.training.runner import build_env
-    from mhit_core.training.vecenv import MotionVecEnv
 
     torch.set_num_threads(1)
-    actor, cfg, _ = load_actor(str(Path(__file__).resolve().parents[1] / "zoo" / "trot" / "policy.pt"))
-    cfg.method, cfg.env = "vanilla", {**cfg.env, "threads": 1}
-    env = build_env(cfg, METHOD_SPECS["vanilla"], num_envs=50, seed=3)
+    env, venv, policy = _trot_policy_env({}, 50)
     sim = env.backend
-    venv = MotionVecEnv(env)
-    venv, policy = bind_policy(actor, venv)
     obs = venv.reset()
     states = []
     with torch.no_grad():
@@ -343,27 +384,38 @@ def _solver_study(as_json: bool) -> int:
                 states += list(
                     zip(b.bind("qpos").copy(), b.bind("qvel").copy(), b.bind("ctrl").copy(), strict=True)
                 )
-    rows = []
-    for label, opts in SOLVER_VARIANTS:
+    models = []
+    for _label, opts in SOLVER_VARIANTS:
         m = copy.deepcopy(sim.model)
         if opts.get("disable_constraints"):
             m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
         else:
             PhysicsOptions(**opts).apply(m)
-        d = mujoco.MjData(m)
-        total, ncon, niter = 0.0, 0, 0
-        for qpos, qvel, ctrl in states:
-            d.qpos[:], d.qvel[:], d.ctrl[:] = qpos, qvel, ctrl
-            mujoco.mj_forward(m, d)
-            t0 = time.perf_counter()
-            for _ in range(10):
-                mujoco.mj_step(m, d)
-            total += time.perf_counter() - t0
-            ncon, niter = ncon + d.ncon, niter + int(d.solver_niter[0])
-        rows.append({
+        models.append((m, mujoco.MjData(m)))
+    best = [float("inf")] * len(models)
+    counts = [(0, 0)] * len(models)
+    for _repeat in range(repeats):  # interleaved, the fastest pass kept: other processes move single passes
+        for i, (m, d) in enumerate(models):
+            total, ncon, niter = 0.0, 0, 0
+            for qpos, qvel, ctrl in states:
+                d.qpos[:], d.qvel[:], d.ctrl[:] = qpos, qvel, ctrl
+                mujoco.mj_forward(m, d)
+                t0 = time.perf_counter()
+                for _ in range(10):
+                    mujoco.mj_step(m, d)
+                total += time.perf_counter() - t0
+                ncon, niter = ncon + d.ncon, niter + int(d.solver_niter[0])
+            best[i] = min(best[i], total)
+            counts[i] = (ncon, niter)
+    rows = []
+    for (label, opts), total, (ncon, niter) in zip(SOLVER_VARIANTS, best, counts, strict=True):
+        row = {
             "variant": label, "options": opts, "us_per_step": total / (10 * len(states)) * 1e6,
             "contacts": ncon / len(states), "newton_iterations": niter / len(states),
-        })  # fmt: skip
+        }  # fmt: skip
+        if not opts.get("disable_constraints"):
+            row.update(_contact_slip(opts))
+        rows.append(row)
     base = rows[0]["us_per_step"]
     for r in rows:
         r["ratio"] = r["us_per_step"] / base
@@ -371,9 +423,15 @@ def _solver_study(as_json: bool) -> int:
         print(json.dumps({"benchmark": "fullbody-solver-study", "states": len(states), "rows": rows}))
     else:
         for r in rows:
+            slip = (
+                f"  slip median {r['slip_median_m_s'] * 100:.2f} cm/s, p95 {r['slip_p95_m_s'] * 100:.1f} cm/s, "
+                f"survival {r['survival']:.2f}"
+                if "survival" in r
+                else ""
+            )
             print(
                 f"{r['variant']:52s} {r['us_per_step']:6.1f} us per mj_step (x{r['ratio']:.2f})  contacts "
-                f"{r['contacts']:.2f}  Newton iterations {r['newton_iterations']:.2f}"
+                f"{r['contacts']:.2f}  Newton iterations {r['newton_iterations']:.2f}{slip}"
             )
     return 0
 

@@ -172,8 +172,19 @@ def test_resumed_fullbody_run_keeps_its_recorded_physics_step(tmp_path, srb_chec
     cfg = json.loads(cfg_path.read_text())
     assert cfg["resolved"]["env"]["backend"]["timestep"]["nominal_dt"] == pytest.approx(0.004)
     cfg["resolved"]["env"]["backend"]["timestep"]["nominal_dt"] = 0.002  # as an older version recorded it
+    cfg["resolved"]["env"]["backend"]["physics"] = {
+        "cone": None,
+        "impratio": None,
+        "joint_frictionloss": None,
+    }
     cfg_path.write_text(json.dumps(cfg))
     _train("--resume", str(run), "--iterations", "4", "--threads", "1", "--no-progress", "--no-eval")
     dts = [json.loads(x)["metrics"]["dt"] for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert dts[:2] == pytest.approx([0.004, 0.004]) and dts[2:] == pytest.approx([0.002, 0.002])
-    assert json.loads(cfg_path.read_text())["env"]["timestep"]["nominal_dt"] == pytest.approx(0.002)
+    env = json.loads(cfg_path.read_text())["env"]
+    assert env["timestep"]["nominal_dt"] == pytest.approx(0.002)
+    assert env["physics"] == {
+        "cone": "elliptic",
+        "impratio": 100.0,
+        "joint_frictionloss": 0.2,
+    }  # go1.xml's then

@@ -66,11 +66,14 @@ def _route_mujoco_warnings() -> None:
 @dataclass
 class PhysicsOptions:
     """MuJoCo solver and joint options, applied over the MJCF's when the batch is built (docs/physics.md, "Solver
-    options"). The defaults are MuJoCo Menagerie's Go1 choices, also written in go1.xml; holding them here, as
-    values, makes a run's config.json say which ones it ran (a resume keeps them: training/runner.py)."""
+    options"); the defaults are also written in go1.xml. Holding them here, as values, makes a run's config.json
+    say which ones it ran (a resume keeps them: training/runner.py)."""
 
     cone: Literal["elliptic", "pyramidal"] = "elliptic"
-    impratio: float = 100.0  # friction-to-normal impedance ratio: near-hard friction, little slip under load
+    # friction-to-normal impedance ratio. Menagerie's quadrupeds use 100 against foot slip; 10 gives the same
+    # contact-point slip of the trot (median 1.44 vs 1.46 cm/s) for 26 % less solver time, 1 doubles the slip
+    # (`mhit bench fullbody --solver-study`). 100 until 2026-12-14 13:00 UTC.
+    impratio: float = 10.0
     joint_frictionloss: float = 0.2  # N m on each leg joint (a dry-friction constraint row per joint)
 
     def __post_init__(self) -> None:

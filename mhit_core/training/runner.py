@@ -226,6 +226,10 @@ def env_settings(env: Any) -> dict[str, Any]:
     return {}
 
 
+# go1.xml's solver options until 2026-12-14 13:00 UTC, what `physics: {..: null}` in a run's config.json meant
+LEGACY_MJCF_PHYSICS: dict[str, Any] = {"cone": "elliptic", "impratio": 100.0, "joint_frictionloss": 0.2}
+
+
 class Trainer:
     """One run: `Trainer(cfg, out).run()` -> exit code (0, 143 cancelled by SIGTERM, 130 by SIGINT)."""
 
@@ -317,8 +321,12 @@ class Trainer:
             return
         for key in self.PINNED_BACKEND_SECTIONS:
             if key not in self.cfg.env and isinstance(recorded.get(key), dict):
-                # None was "the MJCF's own" in configs written before PhysicsOptions held values: the default
-                self.cfg.env[key] = {k: v for k, v in recorded[key].items() if v is not None}
+                section = dict(recorded[key])
+                if (
+                    key == "physics"
+                ):  # None was "the MJCF's own" when PhysicsOptions held no values: 2026-12-14's
+                    section = {k: LEGACY_MJCF_PHYSICS[k] if v is None else v for k, v in section.items()}
+                self.cfg.env[key] = section
 
     def _uses_estimator(self) -> bool:
         """The method's estimator, unless `estimator.enabled` is off; a resumed run keeps the actor it was built
