@@ -72,7 +72,7 @@ class PhysicsOptions:
     cone: Literal["elliptic", "pyramidal"] = "elliptic"
     # friction-to-normal impedance ratio. Menagerie's quadrupeds use 100 against foot slip; 10 gives the same
     # contact-point slip of the trot (median 1.44 vs 1.46 cm/s) for 26 % less solver time, 1 doubles the slip
-    # (`mhit bench fullbody --solver-study`). 100 until 2026-12-14 13:00 UTC.
+    # (`mhit bench fullbody --solver-study`). 100 until 2026-12-14 12:50 UTC.
     impratio: float = 10.0
     joint_frictionloss: float = 0.2  # N m on each leg joint (a dry-friction constraint row per joint)
 

@@ -226,7 +226,7 @@ def env_settings(env: Any) -> dict[str, Any]:
     return {}
 
 
-# go1.xml's solver options until 2026-12-14 13:00 UTC, what `physics: {..: null}` in a run's config.json meant
+# go1.xml's solver options until 2026-12-14 12:50 UTC, what `physics: {..: null}` in a run's config.json meant
 LEGACY_MJCF_PHYSICS: dict[str, Any] = {"cone": "elliptic", "impratio": 100.0, "joint_frictionloss": 0.2}
 
 
