@@ -70,6 +70,10 @@ class MotionEnvConfig:
     # s of unplanned flight (no foot in contact while the plan has a foot in stance) after which an episode
     # terminates (the trainer sets the motion's `train_flight_grace_s`); None: never
     flight_grace_s: float | None = None
+    # s after the start by which a foot must have touched the wall, else a full episode terminates: it can no
+    # longer meet a `require_wall_contact` criterion (the trainer sets the motion's `train_wall_by_s`; restarts
+    # inside the motion are exempt); None: never
+    wall_by_s: float | None = None
     # SRB: the fused step compiled whole (docs/srb.md "Speed"); other backends: the task's per-step math compiled
     compile: bool = False
     # SRB: switch to the compiled fused step after this many steps (None: never, unless `compile`): short runs
@@ -89,6 +93,8 @@ class MotionEnvConfig:
             raise ValueError(f"mid_starts must be in [0, 1], got {self.mid_starts}")
         if self.flight_grace_s is not None and not self.flight_grace_s > 0:
             raise ValueError(f"flight_grace_s must be > 0 or None, got {self.flight_grace_s}")
+        if self.wall_by_s is not None and not self.wall_by_s > 0:
+            raise ValueError(f"wall_by_s must be > 0 or None, got {self.wall_by_s}")
         if self.settle_from_s is not None and not self.settle_from_s >= 0:
             raise ValueError(f"settle_from_s must be >= 0 or None, got {self.settle_from_s}")
         if self.episode_length_s is not None and not self.episode_length_s > 0:
@@ -163,6 +169,12 @@ class MotionEnv:
         settle = self.cfg.settle_from_s
         # the first step counter whose state must be settled (step k ends at (k + 1) control periods)
         self.settle_step = None if settle is None else max(0, int(round(settle / self.control_dt)) - 1)
+        wall_by = self.cfg.wall_by_s
+        has_wall = self.scene is not None and self.scene.kind in ("wall", "wall_platform")
+        # the first step counter by whose end a foot must have touched the wall (None: no wall deadline)
+        self.wall_by_step = (
+            None if wall_by is None or not has_wall else max(0, int(round(wall_by / self.control_dt)) - 1)
+        )
         self._command_fn = _maybe_compile(self._command, self.cfg.compile and not use_fused)
         self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not use_fused)
         self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not use_fused)
@@ -481,6 +493,9 @@ class MotionEnv:
             terminated = terminated | (inp.rot[:, 2, 2] < self.cfg.gait_fall_cos)
         if self.settle_step is not None:
             terminated = terminated | ((step >= self.settle_step) & ~self.motion.settled(s1))
+        if self.wall_by_step is not None:
+            touched = self.tracker.wall_contact | self._wall_touch(s1)
+            terminated = terminated | (self.full_episode & (step >= self.wall_by_step) & ~touched)
         time_outs = ((step + 1) >= self.max_episode_length) & ~terminated
         return reward, terms, track, terminated, time_outs
 

@@ -191,7 +191,7 @@ def test_fused_step_matches_the_generic_step_with_the_training_settings(name):
     m = get_motion(name)
     kw = dict(
         seed=7, mid_starts=0.5, settle_from_s=0.8, flight_grace_s=0.1,
-        episode_length_s=3.0,
+        episode_length_s=3.0, wall_by_s=0.6,
     )  # fmt: skip
     ref = make_env(name, num_envs=16, **kw)
     fused = MotionEnv(m, SRBSim(16, SRBConfig(scene=m.scene)), MotionEnvConfig(**kw), fused=True)

@@ -417,3 +417,32 @@ def test_wall_arrival_restarts_touch_down_within_the_flight_grace(name):
         landed |= contact | done
     assert bool(landed.all())
     assert not bool(flight_ended.any()), f"{int(flight_ended.sum())} restarts ended in flight before landing"
+
+
+def test_wall_deadline_ends_full_episodes_that_never_touched_the_wall():
+    """`wall_by_s` (the wall motions' `train_wall_by_s`: the end of the plan's wall phase): a full episode that has
+    not put a foot on the wall by then terminates there; one that touched it, and every restart inside the motion,
+    runs on; evaluation has no deadline."""
+    from mhit_core.env import make_env
+    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.methods import METHOD_SPECS
+    from mhit_core.training.runner import build_env
+
+    m = get_motion("wall_turn")
+    assert m.train_wall_by_s == pytest.approx(1.2) and get_motion(
+        "wall_backflip"
+    ).train_wall_by_s == pytest.approx(1.1)
+    env = make_env("wall_turn", num_envs=4, wall_by_s=1.2, settle_from_s=None, seed=2)
+    assert env.wall_by_step == 59
+    env.full_episode[3] = False  # as a restart inside the motion
+    env.tracker.wall_contact[2] = True  # as if a foot had touched the wall earlier in the episode
+    env.episode_length_buf[:] = 58
+    _, _, done, info = env.step(torch.zeros(4, 12))
+    assert not bool(info["terminated"].any())  # before the deadline
+    _, _, done, info = env.step(torch.zeros(4, 12))
+    assert info["terminated"].tolist() == [True, True, False, False]
+    cfg = TrainConfig(motion="wall_turn", method="srb", num_envs=4).validate()
+    assert build_env(cfg, METHOD_SPECS["srb"], training=True).cfg.wall_by_s == pytest.approx(1.2)
+    cfg.env.update(wall_by_s=0.5)
+    assert build_env(cfg, METHOD_SPECS["srb"]).wall_by_step is None
+    assert make_env("backflip", num_envs=2, wall_by_s=1.0).wall_by_step is None  # no wall in the scene

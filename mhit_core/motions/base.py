@@ -222,6 +222,9 @@ class Motion:
     # s of unplanned flight after which a training episode terminates: no foot in contact while the plan has a
     # foot in stance (a bounce, a jump far higher or longer than the plan's flight); None: never
     train_flight_grace_s: float | None = None
+    # s by which a training episode must have put a foot on the wall (motions whose success requires wall contact)
+    # or it terminates; None: never
+    train_wall_by_s: float | None = None
     # PPO's entropy coefficient when the run's `ppo.entropy_coef` is null (training/config.py)
     train_entropy_coef: float = 0.01
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
@@ -321,6 +324,8 @@ class Motion:
             out["settle_from_s"] = float(self.train_settle_s)
         if self.kind != "gait" and self.train_flight_grace_s is not None:
             out["flight_grace_s"] = float(self.train_flight_grace_s)
+        if self.train_wall_by_s is not None:
+            out["wall_by_s"] = float(self.train_wall_by_s)
         return out
 
     def settled(self, final: BodyState) -> torch.Tensor:

@@ -143,9 +143,17 @@ class WallMotion(Motion):
     # intervals are 0.15-0.4 s, and at 0.4 s a policy skipped the jump-up stance whole (docs/motions.md)
     train_flight_grace_s: float | None = 0.1
     train_entropy_coef: float = 0.0025  # PPO entropy coefficient unless the run sets one (Motion)
+    # s by which a training episode must have touched the wall (Motion); None: the end of the plan's wall phase.
+    # Table III's position reward (b = 0.1) is nearly flat: `wall_turn_s4` learned to turn in place, upright at
+    # the target, without ever going to the wall, which its success requires (docs/motions.md)
+    train_wall_by_s: float | None = None
     mid_start: WallArrival = field(default_factory=WallArrival)
     train_mid_starts: float = 0.3  # fraction of training resets that are WallArrival restarts (0: none)
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
+
+    def __post_init__(self) -> None:
+        if self.train_wall_by_s is None:
+            self.train_wall_by_s = next(kf.end for kf in self.keyframes() if kf.name == "wall")
 
     def contact_plan(self) -> ContactPlan:
         f, r = self.front_stance, self.rear_stance

@@ -103,7 +103,11 @@ def build_env(
     kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
     if not training:
         kwargs["mid_starts"] = 0.0
-        for key in ("settle_from_s", "flight_grace_s"):  # training terminations: evaluation judges at the end
+        for key in (
+            "settle_from_s",
+            "flight_grace_s",
+            "wall_by_s",
+        ):  # training terminations: judged at the end
             kwargs.pop(key, None)
     elif spec.backend == "srb":
         motion = get_motion(cfg.motion, **kwargs.get("motion", {}))
