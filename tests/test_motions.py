@@ -382,7 +382,7 @@ def test_wall_arrival_restarts_fall_into_the_landing_keyframe(name):
     from mhit_core.env import make_env
 
     m = get_motion(name)
-    env = make_env(name, num_envs=64, mid_starts=1.0, seed=4)
+    env = make_env(name, num_envs=64, mid_starts=1.0, seed=4, motion={"train_wall_start_share": 0.0})
     a, land, g = m.mid_start, m.keyframes()[-1], 9.81
     s = env.backend.state()
     z0, vz0 = s.pos[:, 2].double(), s.lin_vel[:, 2].double()
@@ -446,3 +446,32 @@ def test_wall_deadline_ends_full_episodes_that_never_touched_the_wall():
     cfg.env.update(wall_by_s=0.5)
     assert build_env(cfg, METHOD_SPECS["srb"]).wall_by_step is None
     assert make_env("backflip", num_envs=2, wall_by_s=1.0).wall_by_step is None  # no wall in the scene
+
+
+@pytest.mark.parametrize("name", ["wall_turn", "wall_jump", "wall_backflip"])
+def test_wall_start_restarts_put_the_feet_on_the_wall(name):
+    """The restarts into the wall phase (`WallMotion.wall_start`): started just before the wall keyframe, pitched
+    nose-up as the approach keyframe, moving toward the wall; with zero actions every one has a foot on the wall
+    within the flight grace, and the trunk never touches it."""
+    from mhit_core.env import make_env
+
+    m = get_motion(name)
+    n = 32
+    env = make_env(
+        name, num_envs=n, mid_starts=1.0, flight_grace_s=m.train_flight_grace_s, seed=6,
+        motion={"train_wall_start_share": 1.0},
+    )  # fmt: skip
+    wall_kf = next(kf for kf in m.keyframes() if kf.name == "wall")
+    t0 = env.episode_length_buf.double() * DT
+    assert bool(((t0 > wall_kf.start - 0.1 - DT) & (t0 < wall_kf.start + 0.05)).all())
+    s = env.backend.state()
+    assert bool((s.rot[:, 0, 2] < -0.8).all()) and bool(
+        (s.lin_vel[:, 0] > 0).all()
+    )  # nose-up, toward the wall
+    touched = torch.zeros(n, dtype=torch.bool)
+    for _ in range(int(round((m.train_flight_grace_s + 0.1) / DT))):
+        _, _, done, info = env.step(torch.zeros(n, 12))
+        s = env.backend.state()
+        touched |= env._wall_touch(s)
+        assert not bool((s.trunk_contact & ~touched).any())
+    assert bool(touched.all()), f"{int((~touched).sum())} of {n} wall starts never reached the wall"

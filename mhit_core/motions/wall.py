@@ -118,6 +118,25 @@ class WallArrival:
     # m, least distance from the base to the wall face along x over the whole arc: the SRB trunk box's half-length
     # (0.25 m) plus 5 cm. The wall jump lands 0.3 m from the wall; without it, restarts spawned inside the wall.
     wall_clearance: float = 0.3
+    # "landing": into the landing keyframe at its start; "wall": into the wall phase, at the wall keyframe's start
+    # with the pose of the keyframe before it (the approach's target: where and how the body meets the wall)
+    phase: str = "landing"
+
+    def __post_init__(self) -> None:
+        if self.phase not in ("landing", "wall"):
+            raise ValueError(f"mid_start.phase must be 'landing' or 'wall', got {self.phase!r}")
+
+
+def _wall_start() -> WallArrival:
+    """Restarts arriving at the wall (`WallMotion.wall_start`): 0.02-0.08 s before the approach keyframe's pose at
+    the wall phase's start, moving toward the wall at 0.3-1 m/s, level to +-1 m/s, the body pitched nose-up. The
+    SRB resets the feet at their nominal place in the base frame, 0.27 m "below" the base, i.e. toward the wall for
+    this pose, and a swing foot stays where it is until the policy moves it (the wall motions' world-frame swing
+    target before mid-motion), so the restart starts with the feet at the wall: base 0.25 m from its face."""
+    return WallArrival(
+        phase="wall", window=(0.0, 0.05), lead=(0.02, 0.08), vz=(-1.0, 1.0), vx=(0.3, 1.0), spread=0.1,
+        height_above=0.0, wall_clearance=0.25,
+    )  # fmt: skip
 
 
 @dataclass
@@ -149,6 +168,11 @@ class WallMotion(Motion):
     train_wall_by_s: float | None = None
     mid_start: WallArrival = field(default_factory=WallArrival)
     train_mid_starts: float = 0.3  # fraction of training resets that are WallArrival restarts (0: none)
+    # of those restarts, the share that flies into the wall phase (`wall_start`) instead of the landing: the wall
+    # turn never found the wall from the start (Table III's flat position reward), so part of its episodes begin
+    # there; they never count as successes (docs/motions.md "Learning the landing")
+    wall_start: WallArrival = field(default_factory=_wall_start)
+    train_wall_start_share: float = 0.5
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     def __post_init__(self) -> None:
@@ -180,17 +204,41 @@ class WallMotion(Motion):
     def mid_start_state(
         self, n: int, control_dt: float, device: torch.device | str, generator: torch.Generator
     ) -> tuple[torch.Tensor, BodyInit]:
-        m = self.mid_start if isinstance(self.mid_start, WallArrival) else WallArrival(**self.mid_start)
+        land = self._arrival(self.mid_start, n, control_dt, device, generator)
+        wall = self._arrival(self.wall_start, n, control_dt, device, generator)
+        pick = uniform((0.0, 1.0), (n,), generator, device) < self.train_wall_start_share
+        p1, p3 = pick[:, None], pick[:, None, None]
+        return torch.where(pick, wall[0], land[0]), BodyInit(
+            pos=torch.where(p1, wall[1].pos, land[1].pos), rot=torch.where(p3, wall[1].rot, land[1].rot),
+            lin_vel=torch.where(p1, wall[1].lin_vel, land[1].lin_vel),
+            ang_vel=torch.where(p1, wall[1].ang_vel, land[1].ang_vel),
+        )  # fmt: skip
+
+    def _arrival(
+        self,
+        a: WallArrival | dict,
+        n: int,
+        control_dt: float,
+        device: torch.device | str,
+        generator: torch.Generator,
+    ) -> tuple[torch.Tensor, BodyInit]:
+        """n ballistic arcs into the arrival's keyframe (`WallArrival`): (start step, base state)."""
+        m = a if isinstance(a, WallArrival) else WallArrival(**a)
 
         def u(lo_hi: tuple[float, float], shape: tuple[int, ...] = (n,)) -> torch.Tensor:
             return uniform(lo_hi, shape, generator, device)
 
-        land = self.keyframes()[-1]
+        kfs = self.keyframes()
+        if m.phase == "landing":
+            start, pose = kfs[-1].start, kfs[-1]
+        else:
+            j = next(i for i, kf in enumerate(kfs) if kf.name == "wall")
+            start, pose = kfs[j].start, kfs[j - 1]
         g = 9.81
         lead = u(m.lead)
-        t0 = land.start + u(m.window) - lead
+        t0 = start + u(m.window) - lead
         steps = (t0 / control_dt).round().long().clamp(1, int(round(self.duration / control_dt)) - 2)
-        target = torch.tensor(land.pos, dtype=torch.float32, device=device)
+        target = torch.tensor(pose.pos, dtype=torch.float32, device=device)
         v_td = u(m.vz)
         lin = torch.stack([u(m.vx), u(m.vy), v_td + g * lead], dim=-1)
         touch = target.expand(n, 3) + torch.cat(
@@ -201,12 +249,13 @@ class WallMotion(Motion):
             "wall_platform",
         ):  # the trunk clears the wall at the touch-down and before
             x_max = self.scene.wall_distance - m.wall_clearance
-            touch[:, 0] = touch[:, 0].clamp(max=x_max)
+            # into the wall: the body meets it where the wall is, whatever the approach keyframe's x says
+            touch[:, 0] = x_max if m.phase == "wall" else touch[:, 0].clamp(max=x_max)
             lin[:, 0] = torch.maximum(lin[:, 0], (touch[:, 0] - x_max) / lead)
         pos = touch.clone()
         pos[:, :2] = touch[:, :2] - lin[:, :2] * lead[:, None]
         pos[:, 2] = touch[:, 2] - v_td * lead - 0.5 * g * lead * lead
-        base_rot = torch.tensor(land.rot, dtype=torch.float32, device=device)
+        base_rot = torch.tensor(pose.rot, dtype=torch.float32, device=device)
         rot = so3_exp(u((-m.tilt, m.tilt), (n, 3))) @ base_rot
         ang = u((-m.spin, m.spin), (n, 3))
         return steps, BodyInit(pos=pos, rot=rot, lin_vel=lin, ang_vel=ang)
