@@ -93,8 +93,8 @@ BACKFLIP_REAR: tuple[Interval, ...] = ((0.0, 0.30), (0.45, 0.70), (0.90, 1.10), 
 
 @dataclass
 class WallArrival:
-    """Training restarts on a ballistic arc into the landing keyframe (the wall motions' form of the flips'
-    `MidStart` "arrival"; docs/motions.md "Learning the landing").
+    """Training restarts on a ballistic arc into the landing keyframe, or (`phase` "wall") into the wall phase (the
+    wall motions' form of the flips' `MidStart` "arrival"; docs/motions.md "Learning the landing").
 
     Why: the wall-turn runs learned the bound, the jump and the push off the wall, then fell from 1.5-1.7 m onto
     the landing at ~5 m/s and crashed in the last 0.1 s of every episode: the landing got a handful of samples per
@@ -176,6 +176,8 @@ class WallMotion(Motion):
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.train_wall_start_share <= 1.0:
+            raise ValueError(f"train_wall_start_share must be in [0, 1], got {self.train_wall_start_share}")
         if self.train_wall_by_s is None:
             self.train_wall_by_s = next(kf.end for kf in self.keyframes() if kf.name == "wall")
 
@@ -244,10 +246,8 @@ class WallMotion(Motion):
         touch = target.expand(n, 3) + torch.cat(
             [u((-m.spread, m.spread), (n, 2)), torch.full((n, 1), m.height_above, device=device)], dim=-1
         )
-        if self.scene.kind in (
-            "wall",
-            "wall_platform",
-        ):  # the trunk clears the wall at the touch-down and before
+        if self.scene.kind in ("wall", "wall_platform"):
+            # the trunk clears the wall at the touch-down and before
             x_max = self.scene.wall_distance - m.wall_clearance
             # into the wall: the body meets it where the wall is, whatever the approach keyframe's x says
             touch[:, 0] = x_max if m.phase == "wall" else touch[:, 0].clamp(max=x_max)
