@@ -83,6 +83,10 @@ def sim2real_seeds(env_overrides: dict[str, Any], seed: int) -> dict[str, Any]:
     return out
 
 
+# the env settings that end training episodes early (Motion.training_env); evaluation and the viewer drop them
+TRAINING_TERMINATIONS: tuple[str, ...] = ("settle_from_s", "flight_grace_s", "wall_by_s")
+
+
 def build_env(
     cfg: TrainConfig,
     spec: MethodSpec,
@@ -103,11 +107,7 @@ def build_env(
     kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
     if not training:
         kwargs["mid_starts"] = 0.0
-        for key in (
-            "settle_from_s",
-            "flight_grace_s",
-            "wall_by_s",
-        ):  # training terminations: judged at the end
+        for key in TRAINING_TERMINATIONS:  # evaluation judges the motion at its end
             kwargs.pop(key, None)
     elif spec.backend == "srb":
         motion = get_motion(cfg.motion, **kwargs.get("motion", {}))
