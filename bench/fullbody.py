@@ -30,6 +30,8 @@ import numpy as np
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from jobs.cli import add_overrides_argument
+
     parser.add_argument("--envs", type=int, nargs="+", default=[64, 256], help="batch sizes (default 64 256)")
     parser.add_argument("--threads", type=int, default=2, help="MuJoCo threads (default 2)")
     parser.add_argument(
@@ -60,14 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--from", dest="init_from", default=None, help="--iteration: SRB checkpoint (mhit, dt, it)"
     )
     parser.add_argument("--iterations", type=int, default=2, help="--iteration: timed iterations (default 2)")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="--iteration: a run-config override, as `mhit train --set` (repeatable)",
-    )
+    add_overrides_argument(parser, "--iteration: a run-config override, as `mhit train --set` (repeatable)")
     parser.add_argument(
         "--solver-study",
         action="store_true",

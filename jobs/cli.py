@@ -32,6 +32,14 @@ class UsageError(Exception):
     """Raised by a command for bad input; the CLI prints its message on one line and exits with 2."""
 
 
+def add_overrides_argument(parser: argparse.ArgumentParser, help: str) -> None:
+    """The repeatable `--set KEY=VALUE` run-config override (`training.config.apply_overrides`) of every command
+    that builds a TrainConfig; `args.overrides` holds the list."""
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help
+    )
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # noqa: D401 - argparse hook
         # One line, no usage block: the message names the offending argument.

@@ -170,10 +170,12 @@ class MotionEnv:
         # the first step counter whose state must be settled (step k ends at (k + 1) control periods)
         self.settle_step = None if settle is None else max(0, int(round(settle / self.control_dt)) - 1)
         wall_by = self.cfg.wall_by_s
-        has_wall = self.scene is not None and self.scene.kind in ("wall", "wall_platform")
+        self.has_wall = self.scene is not None and self.scene.kind in ("wall", "wall_platform")
         # the first step counter by whose end a foot must have touched the wall (None: no wall deadline)
         self.wall_by_step = (
-            None if wall_by is None or not has_wall else max(0, int(round(wall_by / self.control_dt)) - 1)
+            None
+            if wall_by is None or not self.has_wall
+            else max(0, int(round(wall_by / self.control_dt)) - 1)
         )
         self._command_fn = _maybe_compile(self._command, self.cfg.compile and not use_fused)
         self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not use_fused)
@@ -480,6 +482,8 @@ class MotionEnv:
         reward = torch.nan_to_num(total_reward(neg, pos), nan=0.0, posinf=0.0, neginf=0.0)
         terms = {**neg, **pos}
         track = self._track(inp, reward)
+        if self.has_wall:  # a foot on the wall this step: the tracker's flag and the wall deadline
+            track["wall_touch"] = self._wall_touch(s1)
         terminated = s1.nonfinite.to(torch.bool)
         if self.cfg.flight_grace_s is not None:
             airborne = ~s1.contact.to(torch.bool).any(-1)
@@ -494,7 +498,7 @@ class MotionEnv:
         if self.settle_step is not None:
             terminated = terminated | ((step >= self.settle_step) & ~self.motion.settled(s1))
         if self.wall_by_step is not None:
-            touched = self.tracker.wall_contact | self._wall_touch(s1)
+            touched = self.tracker.wall_contact | track["wall_touch"]
             terminated = terminated | (self.full_episode & (step >= self.wall_by_step) & ~touched)
         time_outs = ((step + 1) >= self.max_episode_length) & ~terminated
         return reward, terms, track, terminated, time_outs
@@ -529,8 +533,8 @@ class MotionEnv:
         if "flight" in track:
             tr.flight.copy_(track["flight"])
         tr.trunk_contact |= s.trunk_contact.to(torch.bool)
-        if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
-            tr.wall_contact |= self._wall_touch(s)
+        if "wall_touch" in track:
+            tr.wall_contact |= track["wall_touch"]
 
     # -- the fused SRB step (`compile`) -------------------------------------------------------------------
     #
@@ -828,8 +832,8 @@ class MotionEnv:
         tr.steps = tr.steps + 1.0
         tr.flight = track.get("flight", tr.flight)
         tr.trunk_contact = tr.trunk_contact | s.trunk_contact.to(torch.bool)
-        if self.scene is not None and self.scene.kind in ("wall", "wall_platform"):
-            tr.wall_contact = tr.wall_contact | self._wall_touch(s)
+        if "wall_touch" in track:
+            tr.wall_contact = tr.wall_contact | track["wall_touch"]
 
     def _wall_touch(self, s: BodyState) -> torch.Tensor:
         tol = go1.FOOT_RADIUS + 0.002 + self.cfg.wall_contact_tol

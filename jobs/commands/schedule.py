@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from jobs.cli import UsageError
+from jobs.cli import UsageError, add_overrides_argument
 from mhit_core.names import METHODS
 
 
@@ -21,14 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="iterations to plan (default: the continuation phase plus one, so lambda = 1 shows)",
     )
     parser.add_argument("--method", default="mhit", help="method whose lambda plan to print (default mhit)")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a schedule setting, e.g. schedule.continuation_iterations=600",
-    )
+    add_overrides_argument(parser, "override a schedule setting, e.g. schedule.continuation_iterations=600")
 
 
 def run(args: argparse.Namespace) -> int:

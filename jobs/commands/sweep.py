@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from jobs.cli import UsageError
+from jobs.cli import UsageError, add_overrides_argument
 
 FORMAT = "mhit-sweep/1"
 POLL_S = 0.5
@@ -48,14 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, help="PPO iterations of each method run")
     parser.add_argument("--srb-iterations", type=int, help="iterations of each SRB pretraining")
     parser.add_argument("--envs", type=int, help="parallel environments per run (default 100)")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override passed to every run (repeatable), e.g. rollout_s=2.0",
-    )
+    add_overrides_argument(parser, "config override passed to every run (repeatable), e.g. rollout_s=2.0")
     parser.add_argument("--threads", type=int, help="torch threads of each run (default: the trainer's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
 

@@ -20,7 +20,7 @@ import argparse
 import json
 from pathlib import Path
 
-from jobs.cli import UsageError
+from jobs.cli import UsageError, add_overrides_argument
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,13 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", metavar="FILE", help="a JSON TrainConfig to start from (flags override it)"
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. ppo.learning_rate=3e-4 or env.<setting>=<value> (repeatable)",
+    add_overrides_argument(
+        parser, "override a config field, e.g. ppo.learning_rate=3e-4 or env.<setting>=<value> (repeatable)"
     )
     parser.add_argument(
         "--threads", type=int, help="torch threads (default: $MHIT_TORCH_THREADS or all cores)"
