@@ -298,9 +298,10 @@ def _dt_study(as_json: bool, nominal_dts: tuple[float, ...] = (0.002, 0.004)) ->
 
 
 SOLVER_VARIANTS: tuple[tuple[str, dict], ...] = (
-    ("as built (elliptic, impratio 100, frictionloss 0.2)", {}),
+    ("defaults (elliptic, impratio 10, frictionloss 0.2, jacobian auto = dense)", {}),
+    ("sparse jacobian", {"jacobian": "sparse"}),
     ("joint frictionloss 0", {"joint_frictionloss": 0.0}),
-    ("impratio 10", {"impratio": 10.0}),
+    ("impratio 100 (Menagerie's)", {"impratio": 100.0}),
     ("impratio 1", {"impratio": 1.0}),
     ("pyramidal", {"cone": "pyramidal"}),
     ("pyramidal, frictionloss 0", {"cone": "pyramidal", "joint_frictionloss": 0.0}),
@@ -357,7 +358,7 @@ def _contact_slip(physics: dict, steps: int = 100, n: int = 64) -> dict:
 
 def _solver_study(as_json: bool, repeats: int = 5) -> int:
     """Single-thread mj_step cost on real trot states (the zoo's SRB trot run in the full body at lambda = 1) under
-    the solver options of `FullBodyConfig.physics`, the baseline being the model as built in the same run; and,
+    the solver options of `FullBodyConfig.physics`, the baseline being the defaults in the same run; and,
     per variant, what the same policy does with it in closed loop (contact-point slip, survival over 2 s)."""
     import copy
 

@@ -70,6 +70,22 @@ def test_privileged_switch_passes_true_values_bit_for_bit():
     assert torch.equal(pin[:, keep], obs["policy"][:, keep])
 
 
+def test_cached_policy_inputs_give_the_same_actions():
+    """EstimatorPPO.update computes the substituted policy inputs of the whole rollout once (POLICY_INPUT_KEY)
+    instead of once per minibatch and epoch: a minibatch's actions are bit for bit the recomputed ones."""
+    from mhit_core.training.estimator import POLICY_INPUT_KEY
+
+    actor, obs = _small_actor(privileged=False, n=512)
+    cached = obs.clone()
+    cached[POLICY_INPUT_KEY] = actor.policy_input(obs)
+    idx = torch.randperm(512, generator=torch.Generator().manual_seed(0))[:128]
+    with torch.no_grad():
+        assert torch.equal(actor(cached[idx]), actor(obs[idx]))
+        # and the cache is what the actor reads: a different one changes the actions
+        cached[POLICY_INPUT_KEY] = cached[POLICY_INPUT_KEY] + 1.0
+        assert not torch.equal(actor(cached[idx]), actor(obs[idx]))
+
+
 @pytest.mark.parametrize("privileged", [False, True])
 def test_export_matches_tensordict_call(privileged, tmp_path):
     actor, obs = _small_actor(privileged=privileged)

@@ -483,3 +483,24 @@ def test_physics_options_apply_and_are_validated():
         PhysicsOptions(cone="round")
     with pytest.raises(ValueError, match="physics.impratio"):
         PhysicsOptions(impratio=0.5)
+    with pytest.raises(ValueError, match="physics.jacobian"):
+        PhysicsOptions(jacobian="banded")
+
+
+def test_sparse_jacobian_is_the_same_physics():
+    """The Jacobian's storage is a cost choice only: a dropped, kicked robot follows the same trajectory."""
+    import mujoco
+
+    runs = []
+    for jac in ("dense", "sparse"):
+        sim = FullBodySim(FullBodyConfig(num_envs=1, threads=1, physics={"jacobian": jac}))
+        assert sim.model.opt.jacobian == getattr(mujoco.mjtJacobian, f"mjJAC_{jac.upper()}")
+        m, d = sim.model, mujoco.MjData(sim.model)
+        d.qpos[2] += 0.05
+        d.qvel[:6] = [0.3, -0.2, 0.0, 0.5, 1.0, -0.4]
+        rng = np.random.default_rng(0)
+        for _ in range(150):
+            d.ctrl[:] = rng.uniform(-5.0, 5.0, m.nu)
+            mujoco.mj_step(m, d)
+        runs.append(d.qpos.copy())
+    assert np.max(np.abs(runs[0] - runs[1])) < 1e-6

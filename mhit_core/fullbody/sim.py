@@ -75,6 +75,9 @@ class PhysicsOptions:
     # (`mhit bench fullbody --solver-study`). 100 until 2026-12-14 12:50 UTC.
     impratio: float = 10.0
     joint_frictionloss: float = 0.2  # N m on each leg joint (a dry-friction constraint row per joint)
+    # the constraint Jacobian's storage. MuJoCo's "auto" picks dense below 60 dofs (the Go1 has 18); the physics
+    # is the same either way, only the cost differs (`mhit bench fullbody --solver-study`)
+    jacobian: Literal["auto", "dense", "sparse"] = "auto"
 
     def __post_init__(self) -> None:
         if self.cone not in ("elliptic", "pyramidal"):
@@ -83,12 +86,19 @@ class PhysicsOptions:
             raise ValueError(f"physics.impratio must be >= 1, got {self.impratio}")
         if not self.joint_frictionloss >= 0.0:
             raise ValueError(f"physics.joint_frictionloss must be >= 0, got {self.joint_frictionloss}")
+        if self.jacobian not in ("auto", "dense", "sparse"):
+            raise ValueError(f"physics.jacobian must be 'auto', 'dense' or 'sparse', got {self.jacobian!r}")
 
     def apply(self, model: mujoco.MjModel) -> None:
         cones = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
         model.opt.cone = cones[self.cone]
         model.opt.impratio = self.impratio
         model.dof_frictionloss[6:] = self.joint_frictionloss
+        jacobians = {
+            "auto": mujoco.mjtJacobian.mjJAC_AUTO, "dense": mujoco.mjtJacobian.mjJAC_DENSE,
+            "sparse": mujoco.mjtJacobian.mjJAC_SPARSE,
+        }  # fmt: skip
+        model.opt.jacobian = jacobians[self.jacobian]
 
 
 @dataclass

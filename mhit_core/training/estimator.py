@@ -42,6 +42,9 @@ from mhit_core.training.config import NONPRIVILEGED_POLICY_DIM, PROPRIO_PER_STEP
 HISTORY_GROUP = "estimator"
 VEL_DIM, CONTACT_DIM = 3, 4
 OUT_DIM = VEL_DIM + CONTACT_DIM
+# key of the policy inputs (estimates substituted) that EstimatorPPO.update stores beside a rollout's observations
+# for its epochs: the estimator is fixed during PPO's update, so its outputs on the stored rows are too
+POLICY_INPUT_KEY = "_policy_input"
 # the policy indices the estimator may read: everything but the (privileged) velocity and contacts
 NONPRIVILEGED_INDEX: tuple[int, ...] = tuple(
     i
@@ -239,6 +242,9 @@ class EstimatorActor(MLPModel):
         policy = obs[c.policy_group]
         if c.privileged:
             return policy
+        cached = obs.get(POLICY_INPUT_KEY, None)
+        if cached is not None:
+            return cached
         with torch.no_grad():
             vel, prob = self.estimate(obs)
         lin, con = POLICY_SLICES["lin_vel_b"], POLICY_SLICES["contact"]
@@ -434,7 +440,14 @@ class EstimatorPPO(PPO):
         data = (actor.estimator_input(obs), *actor.targets(obs))  # the estimator's rows, gathered once
         with torch.no_grad():
             _, before = actor.estimator_loss_of(*data)
-        losses = super().update()
+            # PPO's epochs re-read every stored row 8 times; the estimator is fixed until after them, so its
+            # substituted policy inputs are computed once here (bit-identical to recomputing them per minibatch)
+            stored = self.storage.observations
+            stored[POLICY_INPUT_KEY] = actor.policy_input(obs).reshape(*stored.batch_size, -1)
+        try:
+            losses = super().update()
+        finally:
+            del stored[POLICY_INPUT_KEY]  # the next rollout writes observations without it
         train_loss = self._update_estimator(actor, data)
         losses["estimator"] = train_loss
         self.estimator_metrics = {
