@@ -298,8 +298,8 @@ def _dt_study(as_json: bool, nominal_dts: tuple[float, ...] = (0.002, 0.004)) ->
 
 
 SOLVER_VARIANTS: tuple[tuple[str, dict], ...] = (
-    ("defaults (elliptic, impratio 10, frictionloss 0.2, jacobian auto = dense)", {}),
-    ("sparse jacobian", {"jacobian": "sparse"}),
+    ("defaults (elliptic, impratio 10, frictionloss 0.2, sparse jacobian)", {}),
+    ("dense jacobian (MuJoCo's auto for 18 dofs)", {"jacobian": "dense"}),
     ("joint frictionloss 0", {"joint_frictionloss": 0.0}),
     ("impratio 100 (Menagerie's)", {"impratio": 100.0}),
     ("impratio 1", {"impratio": 1.0}),

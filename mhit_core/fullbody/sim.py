@@ -75,9 +75,10 @@ class PhysicsOptions:
     # (`mhit bench fullbody --solver-study`). 100 until 2026-12-14 12:50 UTC.
     impratio: float = 10.0
     joint_frictionloss: float = 0.2  # N m on each leg joint (a dry-friction constraint row per joint)
-    # the constraint Jacobian's storage. MuJoCo's "auto" picks dense below 60 dofs (the Go1 has 18); the physics
-    # is the same either way, only the cost differs (`mhit bench fullbody --solver-study`)
-    jacobian: Literal["auto", "dense", "sparse"] = "auto"
+    # the constraint Jacobian's storage: the same physics either way, only the cost differs. MuJoCo's "auto" picks
+    # dense below 60 dofs (the Go1 has 18), yet sparse is x0.85 per mj_step on trot states (the Go1's legs are 4
+    # independent 3-dof chains: each contact row touches 9 of the 18 dofs; `mhit bench fullbody --solver-study`)
+    jacobian: Literal["auto", "dense", "sparse"] = "sparse"
 
     def __post_init__(self) -> None:
         if self.cone not in ("elliptic", "pyramidal"):

@@ -4,7 +4,7 @@
      Scenes (floor, wall, platform) are added by mhit_core/robot/scenes.py; this file has no world geometry. -->
 <mujoco model="go1">
   <compiler angle="radian" autolimits="true" inertiafromgeom="false"/>
-  <option timestep="0.004" cone="elliptic" impratio="10"/>
+  <option timestep="0.004" cone="elliptic" impratio="10" jacobian="sparse"/>
   <default>
     <default class="go1">
       <geom contype="1" conaffinity="0" condim="3" friction="0.6 0.005 0.0001" group="3"/>
