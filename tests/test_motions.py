@@ -10,6 +10,7 @@ import torch
 from mhit_core.motions import MOTION_FACTORIES, MotionTracker, get_motion
 from mhit_core.motions.base import StepContext
 from mhit_core.names import MOTIONS
+from mhit_core.srb.dynamics import so3_exp
 from mhit_core.srb.sim import SRBSim
 from mhit_core.state import BodyState
 
@@ -393,8 +394,19 @@ def test_wall_arrival_restarts_fall_into_the_landing_keyframe(name):
     assert bool(((t_td > land.start + a.window[0] - DT) & (t_td < land.start + a.window[1] + DT)).all())
     xy = s.pos[:, :2].double() + s.lin_vel[:, :2].double() * lead[:, None]
     assert float((xy - torch.tensor(land.pos[:2], dtype=torch.float64)).abs().max()) <= a.spread + 1e-4
-    err = (s.rot.double() - torch.tensor(land.rot, dtype=torch.float64)).flatten(1).norm(dim=-1)
+    # at the touch-down: turned on about the motion's axis by its rate over the lead (the wall backflip's restarts
+    # come down still pitching; the turn and jump have no axis)
+    axis = torch.tensor(m.axis, dtype=torch.float64)
+    rate = s.ang_vel.double() @ axis
+    rot_td = so3_exp((rate * lead)[:, None] * axis) @ s.rot.double()
+    err = (rot_td - torch.tensor(land.rot, dtype=torch.float64)).flatten(1).norm(dim=-1)
     assert float(err.max()) < 0.6  # within the tilt of the target orientation
+    if name == "wall_backflip":
+        assert a.rate == (3.0, 10.0)
+        assert (
+            float(rate.min()) >= a.rate[0] - a.spin - 1e-4 and float(rate.max()) <= a.rate[1] + a.spin + 1e-4
+        )
+        assert float((rate * lead).max()) > 2.0  # some start well short of upright
     assert not bool(env.full_episode.any())
 
 
@@ -407,7 +419,11 @@ def test_wall_arrival_restarts_touch_down_within_the_flight_grace(name):
 
     m = get_motion(name)
     grace = m.train_flight_grace_s
-    env = make_env(name, num_envs=64, mid_starts=1.0, flight_grace_s=grace, seed=5)
+    # only the flight termination is under test: the wall backflip's restarts come down pitching at up to 10 rad/s,
+    # and with zero actions some land on the trunk, which is the policy's to avoid, not the restart's
+    env = make_env(
+        name, num_envs=64, mid_starts=1.0, flight_grace_s=grace, seed=5, terminate_on_trunk_contact=False
+    )
     landed = torch.zeros(64, dtype=torch.bool)
     flight_ended = torch.zeros(64, dtype=torch.bool)
     for _ in range(int(round((m.mid_start.lead[1] + 0.1) / DT))):

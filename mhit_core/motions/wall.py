@@ -114,6 +114,10 @@ class WallArrival:
     spread: float = 0.15  # m, half-width of the touch-down point about the target, per horizontal axis
     tilt: float = 0.2  # rad, half-width per axis of the orientation error (rotation vector)
     spin: float = 1.5  # rad/s, half-width per axis of the angular velocity
+    # rad/s about the motion's axis (`WallMotion.axis`) at the touch-down, on top of `spin`; the restart is rotated
+    # back about that axis by its turn over the lead (the flips' "arrival" form): the wall backflip comes down
+    # still pitching, as its own flights do, and must learn to catch that. No effect without a motion axis
+    rate: tuple[float, float] = (0.0, 0.0)
     height_above: float = 0.02  # m, base height at the touch-down above the landing target's
     # m, least distance from the base to the wall face along x over the whole arc: the SRB trunk box's half-length
     # (0.25 m) plus 5 cm. The wall jump lands 0.3 m from the wall; without it, restarts spawned inside the wall.
@@ -256,8 +260,11 @@ class WallMotion(Motion):
         pos[:, :2] = touch[:, :2] - lin[:, :2] * lead[:, None]
         pos[:, 2] = touch[:, 2] - v_td * lead - 0.5 * g * lead * lead
         base_rot = torch.tensor(pose.rot, dtype=torch.float32, device=device)
-        rot = so3_exp(u((-m.tilt, m.tilt), (n, 3))) @ base_rot
-        ang = u((-m.spin, m.spin), (n, 3))
+        axis = torch.tensor(self.axis, dtype=torch.float32, device=device)
+        ang = u((-m.spin, m.spin), (n, 3)) + u(m.rate)[:, None] * axis  # world
+        # back along the arc by the turn about the motion's axis (a principal axis: torque-free, it stays put)
+        back = (ang @ axis)[:, None] * axis * lead[:, None]
+        rot = so3_exp(-back) @ so3_exp(u((-m.tilt, m.tilt), (n, 3))) @ base_rot
         return steps, BodyInit(pos=pos, rot=rot, lin_vel=lin, ang_vel=ang)
 
     def nominal_swing(self, ctx: StepContext, shoulders_b: torch.Tensor, nominal_feet_b: torch.Tensor):
@@ -318,6 +325,8 @@ def wall_backflip(**overrides) -> WallMotion:
         front_stance=BACKFLIP_FRONT,
         rear_stance=BACKFLIP_REAR,
         axis=(0.0, -1.0, 0.0),
+        # landing restarts still pitching backwards at 3-10 rad/s, as the flips' arrivals (docs/motions.md)
+        mid_start=WallArrival(rate=(3.0, 10.0)),
         success_cfg=SuccessConfig(
             min_rotation=2 * math.pi - 0.5, upright_cos=0.9, final_height=0.3, height_tol=0.1,
             require_wall_contact=True,
