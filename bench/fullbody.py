@@ -16,7 +16,8 @@ on 2 cores) of a method (`--method`, default vanilla at lambda = 1; `mhit` with 
 and its finer step), split into collection (environment, policy inference, estimator inputs) and update, wall
 and CPU seconds; the baseline is raw MuJoCo stepping the same number of control periods x substeps for the same
 100 copies (`Batch.step(nstep=substeps)`, same threads, measured in the same run): `physics_share` = that floor /
-the iteration.
+the iteration. The iterations are those after the estimator's privileged warm-up (`estimator.warmup_iterations` 0
+unless `--set` says otherwise), where the estimator runs in the rollout and feeds PPO's epochs.
 """
 
 from __future__ import annotations
@@ -446,6 +447,10 @@ def _iteration(args: argparse.Namespace) -> int:
         motion=args.motion, method=args.method, iterations=args.iterations + 1, threads=args.threads,
         init_checkpoint=args.init_from, env={"threads": args.threads},
     )  # fmt: skip
+    # the iterations of a run after the estimator's privileged warm-up, i.e. nearly all of them: during the
+    # warm-up neither the rollout nor PPO's epochs run the estimator (`--set estimator.warmup_iterations=20`
+    # measures those)
+    cfg.estimator.warmup_iterations = 0
     try:
         cfg = apply_overrides(cfg, args.overrides).validate()
     except ConfigError as exc:
