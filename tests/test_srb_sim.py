@@ -202,3 +202,58 @@ def test_external_wrench_accelerates_the_body():
     sim.set_external_wrench(None)
     sim.step(_cmd(2, torch.zeros(2, 4, dtype=torch.bool), zero, sim.state().feet.clone()))
     assert abs(sim.state().lin_vel[0, 0].item() - 50.0 / sim.mass * 0.1) < 1e-4  # cleared: no more push
+
+
+def test_torque_bound_keeps_the_legs_within_their_motor_limits():
+    """`SRBConfig.torque_limited`: each stance force is scaled so that J(q)^T f, with q the inverse kinematics of
+    where the foot is (checked against the numpy IK and leg Jacobian of the full body's conversion), is within
+    the motor limits; a force already within them is untouched, a scaled one meets a limit exactly."""
+    import numpy as np
+
+    from mhit_core.control import leg_kinematics
+    from mhit_core.robot import go1
+    from mhit_core.srb.dynamics import so3_exp
+    from mhit_core.training.imitation import leg_ik
+
+    rng = np.random.default_rng(0)
+    n = 256
+    sim = SRBSim(n, SRBConfig(dtype="float64"))
+    rot = so3_exp(torch.tensor(rng.uniform(-0.5, 0.5, (n, 3))))
+    base = torch.tensor(rng.uniform(-1.0, 1.0, (n, 3)))
+    feet_b = torch.tensor(go1.NOMINAL_FEET)[None] + torch.tensor(rng.uniform(-0.08, 0.08, (n, 4, 3)))
+    feet_w = torch.einsum("nij,nkj->nki", rot, feet_b) + base[:, None]
+    f = torch.tensor(rng.uniform(-1.0, 1.0, (n, 4, 3))) * torch.tensor([80.0, 80.0, 250.0])
+    f[..., 2] = f[..., 2].abs()
+
+    def comp(x: torch.Tensor) -> list[torch.Tensor]:
+        return [x[..., i].T.contiguous() for i in range(3)]
+
+    r = [[rot[:, i, j] for j in range(3)] for i in range(3)]
+    out = torch.stack(sim._torque_bound(comp(f), comp(feet_w), [base[:, i] for i in range(3)], r), -1)
+    out = out.permute(1, 0, 2)  # (N, 4, 3)
+    q, residual = leg_ik(feet_b.numpy())
+    assert residual.max() < 1e-9
+    _, jac = leg_kinematics(q)
+
+    def load(force: torch.Tensor) -> np.ndarray:  # |tau_j| / limit_j per leg and joint
+        fb = torch.einsum("nji,nkj->nki", rot, force).numpy()
+        return np.abs(np.einsum("nkji,nkj->nki", jac, fb)) / go1.TORQUE_LIMITS_PER_LEG
+
+    before, after = load(f).max(-1), load(out).max(-1)
+    scaled = before > 1.0
+    assert 0.2 < scaled.mean() < 0.8  # both kinds are in the sample
+    assert after.max() <= 1.0 + 1e-9
+    assert np.abs(after[scaled] - 1.0).max() < 1e-9
+    assert torch.equal(out[torch.tensor(~scaled)], f[torch.tensor(~scaled)])
+    # the direction is kept (the force stays in its cone)
+    cos = torch.nn.functional.cosine_similarity(out, f, dim=-1)
+    assert float(cos.min()) > 1.0 - 1e-12
+    # and in a step: the body standing on four feet pushed with 250 N each gets what the motors allow
+    for limited in (True, False):
+        s = SRBSim(1, SRBConfig(torque_limited=limited))
+        s.reset(torch.tensor([0]), s.standing_init(1))
+        grf = torch.zeros(1, 4, 3)
+        grf[..., 2] = 250.0
+        s.step(LegCommand(stance=torch.ones(1, 4, dtype=torch.bool), grf=grf, foot_target=s.state().feet))
+        total = float(s.state().grf[0, :, 2].sum())
+        assert (total < 0.9 * 1000.0) if limited else (total == 1000.0)

@@ -57,6 +57,13 @@ class SRBConfig:
     substeps: int = 2  # physics steps per control period (10 ms each; second-order rotation, docs/srb.md)
     mu: float | None = None  # friction coefficient of the cone; None = the scene's friction
     f_max: float = 250.0  # N, bound on the norm of one foot's GRF (about 2 x body weight)
+    # also scale each stance GRF down until the leg's joint torques J(q)^T f, q the leg's inverse kinematics for
+    # where the foot is, stay within the Go1's motor limits (23.7 / 23.7 / 35.55 N m): the forces the full
+    # body's conversion (Sec. IV-B, tau = J^T f) can deliver. Without it an SRB backflip pushed 800 N for 0.1 s,
+    # which the full body, torque-limited already at lambda = 0.01, turned into a 2 m/s take-off instead of
+    # 3.7 (docs/srb.md "Torque-feasible forces"). Runs recorded before it existed resume and evaluate without
+    # it (`training.config.TrainConfig.from_dict`)
+    torque_limited: bool = True
     foot_radius: float = go1.FOOT_RADIUS  # m
     contact_margin: float = 0.002  # m, slack of the kinematic contact rule (see docs/srb.md)
     workspace_radius: float = 0.40  # m, leg workspace sphere about the shoulder (thigh + calf = 0.426 m)
@@ -232,6 +239,10 @@ class SRBSim:
             device=dev,
         )  # (4, 3) thigh joints in the home pose: the centre of each leg's workspace
         self._sh = [self.shoulders_b[:, i].reshape(4, 1).contiguous() for i in range(3)]
+        hips = torch.as_tensor(go1.HIP_OFFSETS, dtype=dt, device=dev)  # (4, 3) abduction joints, base frame
+        self._hip = [hips[:, i].reshape(4, 1).contiguous() for i in range(3)]
+        self._side_y = torch.as_tensor(go1.LEG_SIDE * go1.THIGH_OFFSET, dtype=dt, device=dev).reshape(4, 1)
+        self._inv_limits = [1.0 / float(x) for x in go1.TORQUE_LIMITS_PER_LEG]
         # Home stance centred under the composite CoM (a 2 mm shift of go1.NOMINAL_FEET), so that four equal
         # vertical forces m g / 4 balance the body exactly (tests/test_srb_sim.py).
         shift = torch.zeros(3, dtype=dt, device=dev)
@@ -573,6 +584,35 @@ class SRBSim:
         scale = fmax / norm.clamp_min(fmax)  # 1 inside the bound, fmax / |f| outside
         return [o * scale for o in out]
 
+    def _torque_bound(self, f: list, feet: list, base: list, r: list) -> list:
+        """Each foot's force scaled by one factor (direction kept, so it stays in the cone) so that the joint
+        torques J(q)^T f_b of its leg are within the motor limits, q the leg's inverse kinematics for the foot's
+        place relative to its hip (knee bent backwards, foot below the hip: `training.imitation.leg_ik`'s stance
+        root) and J as `control.leg_kinematics`. Component form, as `_cone`."""
+        l1, l2, d = go1.THIGH_LENGTH, go1.CALF_LENGTH, go1.THIGH_OFFSET
+        rel = [feet[i] - base[i] for i in range(3)]
+        px, py, pz = (r[0][i] * rel[0] + r[1][i] * rel[1] + r[2][i] * rel[2] - self._hip[i] for i in range(3))
+        fb = [r[0][i] * f[0] + r[1][i] * f[1] + r[2][i] * f[2] for i in range(3)]  # R^T f
+        y = self._side_y
+        zp = -torch.sqrt((py * py + pz * pz - d * d).clamp_min(1e-12))  # the leg plane's downward reach
+        a = torch.atan2(pz, py) - torch.atan2(zp, y)
+        reach = torch.sqrt(px * px + zp * zp).clamp(abs(l1 - l2) + 1e-6, l1 + l2 - 1e-6)
+        cos_c = ((reach * reach - (l1 * l1 + l2 * l2)) * (1.0 / (2.0 * l1 * l2))).clamp(-1.0, 1.0)
+        c = -torch.acos(cos_c)
+        t = torch.atan2(-px, -zp) - torch.atan2(l2 * torch.sin(c), l1 + l2 * cos_c)
+        st, ct, stc, ctc = torch.sin(t), torch.cos(t), torch.sin(t + c), torch.cos(t + c)
+        x, z = -l1 * st - l2 * stc, -l1 * ct - l2 * ctc
+        sa, ca = torch.sin(a), torch.cos(a)
+        tau = (
+            (-sa * y - ca * z) * fb[1] + (ca * y - sa * z) * fb[2],
+            z * fb[0] + sa * x * fb[1] - ca * x * fb[2],
+            -l2 * ctc * fb[0] - sa * l2 * stc * fb[1] + ca * l2 * stc * fb[2],
+        )
+        inv = self._inv_limits
+        need = torch.maximum(torch.maximum(tau[0].abs() * inv[0], tau[1].abs() * inv[1]), tau[2].abs() * inv[2])
+        scale = 1.0 / need.clamp_min(1.0)  # 1 within the limits
+        return [fi * scale for fi in f]
+
     def _touch_down(self, feet: list, pinned: torch.Tensor, stance: torch.Tensor):
         """Contact test; a stance foot touching a surface for the first time is placed on it (never inside it)
         and pinned. Masks are 0/1 floats. Returns (feet, pinned, contact, normal)."""
@@ -628,6 +668,8 @@ class SRBSim:
         for k in range(cfg.substeps):
             active = stance * contact
             f_proj = f_flat if f_flat is not None else self._cone(grf_cmd, n)
+            if cfg.torque_limited:
+                f_proj = self._torque_bound(f_proj, feet, base, r)
             grf = [f_proj[i] * active for i in range(3)]
             arm = [feet[i] - p[i] for i in range(3)]
             tq = c_cross(arm, grf)

@@ -356,8 +356,16 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Build from a dict; unknown keys are rejected by name (a typo must never be silently ignored)."""
-        return _from_dict(cls, data, prefix="")
+        """Build from a dict; unknown keys are rejected by name (a typo must never be silently ignored).
+
+        A run recorded before an SRB option existed keeps the behaviour it was trained with: when its resolved SRB
+        backend (`resolved.env.backend`) lacks `torque_limited` (2026-12-14 16:40 UTC), `env.torque_limited` is
+        set false, so resuming and evaluating it (the zoo's entries included) rebuild what produced it."""
+        cfg = _from_dict(cls, data, prefix="")
+        backend = ((cfg.resolved.get("env") or {}).get("backend") or {}) if cfg.resolved else {}
+        if isinstance(backend, dict) and "workspace_radius" in backend and "torque_limited" not in backend:
+            cfg.env.setdefault("torque_limited", False)
+        return cfg
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:
