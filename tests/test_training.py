@@ -103,6 +103,27 @@ def test_metrics_truncated_to_checkpoint(tmp_path):
 ZOO = sorted(p.parent.name for p in __import__("pathlib").Path(__file__).parents[1].glob("zoo/*/policy.pt"))
 
 
+def test_runs_recorded_before_the_torque_bound_keep_the_norm_bound():
+    """`SRBConfig.torque_limited` (on by default since 2026-12-14 16:40 UTC): a config whose resolved SRB backend
+    predates it loads with `env.torque_limited` false (the zoo's SRB entries were trained so), a new one and one
+    that recorded the option keep the default; full-body configs are untouched."""
+    import json
+    from pathlib import Path
+
+    from mhit_core.training.config import TrainConfig
+
+    root = Path(__file__).parents[1] / "zoo"
+    old = json.loads((root / "backflip" / "config.json").read_text())
+    assert "torque_limited" not in old["resolved"]["env"]["backend"]
+    assert TrainConfig.from_dict(old).env["torque_limited"] is False
+    recorded = json.loads(json.dumps(old))
+    recorded["resolved"]["env"]["backend"]["torque_limited"] = True
+    assert "torque_limited" not in TrainConfig.from_dict(recorded).env
+    assert "torque_limited" not in TrainConfig(motion="backflip").env
+    full = json.loads((root / "trot-mhit" / "config.json").read_text())
+    assert "torque_limited" not in TrainConfig.from_dict(full).env
+
+
 @pytest.mark.parametrize("entry", ZOO or [pytest.param(None, marks=pytest.mark.skip(reason="zoo is empty"))])
 def test_zoo_entry_reproduces_its_recorded_success_rate(entry):
     """`mhit eval` on a zoo policy gives the success rate recorded beside it (deterministic evaluation)."""
