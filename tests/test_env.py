@@ -217,9 +217,10 @@ def test_fused_env_built_under_inference_mode_steps_in_either_mode():
 def test_compiled_step_matches_the_eager_step_without_recompiles():
     """`compile=True` (torch.compile of the fused step, C++ kernels) against the eager generic step: 300 steps
     of 32 backflip environments, same seed and actions, episodes ending and restarting throughout, one
-    non-finite state; stepping both outside and inside torch.inference_mode. Tolerance: observations 1e-4,
-    rewards 1e-5 (float32 rounding of the compiled kernels; measured ~1e-5 and ~5e-7). No graph break, no
-    fallback to eager, no recompilation after the first step."""
+    non-finite state; stepping both outside and inside torch.inference_mode. Tolerance: observations 5e-4,
+    rewards 1e-5 (float32 rounding of the compiled kernels; measured ~1e-5 and ~5e-7, and 1.1e-4 and 1.5e-6
+    since the SRB's torque bound, whose atan2 / acos inductor vectorises with its own float32 routines). No
+    graph break, no fallback to eager, no recompilation after the first step."""
     import warnings
 
     from torch._dynamo.utils import counters
@@ -239,7 +240,7 @@ def test_compiled_step_matches_the_eager_step_without_recompiles():
     assert not [w for w in caught if "torch.compile failed" in str(w.message)]
     assert counters["stats"]["unique_graphs"] == graphs  # no recompilation in steady state
     assert d["resets"] >= 64
-    assert d["obs"] < 1e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
+    assert d["obs"] < 5e-4 and d["reward"] < 1e-5 and d["metrics"] < 1e-4, d
 
 
 @pytest.mark.slow  # compiles (the graphs of the test above: cached by inductor)

@@ -206,6 +206,10 @@ def test_wall_contact_uses_the_wall_normal():
         torch.arange(1),
         BodyInit(torch.tensor([[x, 0.0, 0.6]]), torch.eye(3)[None], torch.zeros(1, 3), torch.zeros(1, 3)),
     )
+    # the reset bends the legs to keep the feet out of the wall (`_reset_joints`); press them in: home joints
+    sim.batch.bind("qpos")[0, 7:] = go1.HOME_JOINTS
+    sim.batch.forward(np.arange(1), stage=sim._stage_vel)
+    sim.invalidate_state()
     s = sim.state()
     assert s.contact[0].tolist() == [True, True, False, False]  # both front feet share x
     found, normal = sim._contacts()
@@ -504,3 +508,26 @@ def test_sparse_jacobian_is_the_same_physics():
             mujoco.mj_step(m, d)
         runs.append(d.qpos.copy())
     assert np.max(np.abs(runs[0] - runs[1])) < 1e-6
+
+
+def test_reset_places_the_feet_where_the_srb_does():
+    """A standing reset drawn below the home height starts with the feet on the floor, as the SRB's reset puts
+    them (the home stance points pushed out of the surfaces), not inside it; at the home height and in the air
+    the legs are at the home pose exactly."""
+    from mhit_core.srb.sim import SRBSim
+
+    n = 3
+    pos = torch.tensor([[0.0, 0.0, go1.HOME_HEIGHT], [0.0, 0.0, go1.HOME_HEIGHT - 0.008], [0.0, 0.0, 0.8]])
+    init = BodyInit(pos=pos, rot=torch.eye(3).expand(n, 3, 3).clone(), lin_vel=torch.zeros(n, 3),
+                    ang_vel=torch.zeros(n, 3))  # fmt: skip
+    sim = FullBodySim(FullBodyConfig(num_envs=n, threads=1))
+    sim.reset(torch.arange(n), init)
+    srb = SRBSim(n)
+    srb.reset(torch.arange(n), init)
+    feet, ref = sim.state().feet.double(), srb.state().feet.double()
+    assert float((feet - ref)[..., 2].abs().max()) < 2e-4  # heights as the SRB's
+    assert float((feet - ref)[..., :2].abs().max()) < 3e-3  # the SRB centres its stance under the CoM (2 mm)
+    assert float(feet[1, :, 2].min()) > go1.FOOT_RADIUS - 1e-4  # not inside the floor
+    joints = sim.batch.bind("qpos")[:, 7:]
+    assert np.array_equal(joints[0], go1.HOME_JOINTS) and np.array_equal(joints[2], go1.HOME_JOINTS)
+    assert np.abs(joints[1] - go1.HOME_JOINTS).max() > 0.01  # the lowered body bends its legs

@@ -217,6 +217,11 @@ class FullBodySim:
         )
         _route_mujoco_warnings()
         self.model = build_model(cfg.scene)
+        from mhit_core.srb.sim import FACE_NORMALS, scene_boxes
+
+        boxes = torch.as_tensor(scene_boxes(cfg.scene), dtype=torch.float64)
+        # the scene's surfaces as the SRB sees them (reset foot placement, `_reset_joints`)
+        self._surfaces = (boxes[:, 0], boxes[:, 1], torch.tensor(FACE_NORMALS, dtype=torch.float64))
         cfg.physics.apply(self.model)
         self._full = homotopy.full_params(self.model)
         self.batch = mjbatch.Batch(self.model, n, nthread=self.threads, persistent=True)
@@ -373,6 +378,29 @@ class FullBodySim:
             "ang_vel": np.zeros((k, 3)),
         }
 
+    def _reset_joints(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """Leg joints (n, 12) that put the feet where the SRB's reset puts them: the home pose's stance points
+        pushed out of the scene's surfaces to the foot radius (`srb.sim.SRBSim._reset_values`). At the home
+        height that is the home pose itself; a base drawn lower (the initial-state noise, up to 1 cm) would
+        otherwise start with the feet up to 7 mm inside the floor, and MuJoCo's penetration recovery pops the
+        robot into the air for its first periods, where the SRB starts in contact. Rows with no foot pushed keep
+        `go1.HOME_JOINTS` exactly (mid-air restarts)."""
+        from mhit_core.srb.sim import surface_distance
+        from mhit_core.training.imitation import leg_ik
+
+        n = pos.shape[0]
+        joints = np.tile(go1.HOME_JOINTS, (n, 1))
+        feet = pos[:, None, :] + np.einsum("nij,kj->nki", rot, go1.NOMINAL_FEET)
+        d, normal = surface_distance(torch.from_numpy(feet), *self._surfaces)
+        push = (go1.FOOT_RADIUS - d.numpy()).clip(min=0.0)
+        rows = np.flatnonzero((push > 0.0).any(-1))
+        if rows.size:
+            moved = feet[rows] + normal.numpy()[rows] * push[rows, :, None]
+            feet_b = np.einsum("nji,nkj->nki", rot[rows], moved - pos[rows, None, :])
+            q, _ = leg_ik(feet_b)
+            joints[rows] = q.reshape(rows.size, 12)
+        return joints
+
     def reset(self, ids: torch.Tensor, init: BodyInit) -> None:
         """Put copies `ids` at the requested base pose and velocity with the legs at the home joint angles."""
         idx = ids.detach().cpu().numpy().reshape(-1)
@@ -403,7 +431,7 @@ class FullBodySim:
             self._qpos[idx, 7:] = joints
         else:
             self._qpos[idx, 0:3] = init["pos"]
-            self._qpos[idx, 7:] = go1.HOME_JOINTS
+            self._qpos[idx, 7:] = self._reset_joints(init["pos"], rot)
         self._qpos[idx, 3:7] = rot_to_quat(rot)
         self._qvel[idx, 0:3] = init["lin_vel"]
         self._qvel[idx, 3:6] = np.einsum("nji,nj->ni", rot, init["ang_vel"])  # free joint: body-frame omega

@@ -126,7 +126,7 @@ def scene_boxes(scene: SceneConfig) -> np.ndarray:
     return np.asarray(boxes, dtype=float)
 
 
-_FACE_NORMALS = (
+FACE_NORMALS = (
     (-1.0, 0.0, 0.0),
     (0.0, -1.0, 0.0),
     (0.0, 0.0, -1.0),
@@ -228,7 +228,7 @@ class SRBSim:
         self._boxes = [(b[0].tolist(), b[1].tolist()) for b in boxes[1:]]  # boxes besides the floor
         bt = torch.as_tensor(boxes, dtype=dt, device=dev)
         self.box_lo, self.box_hi = bt[:, 0].contiguous(), bt[:, 1].contiguous()
-        self.face_normals = torch.tensor(_FACE_NORMALS, dtype=dt, device=dev)
+        self.face_normals = torch.tensor(FACE_NORMALS, dtype=dt, device=dev)
         hx, hy, hz = self.cfg.trunk_half_extents
         corners = [[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
         self.trunk_corners_b = torch.tensor(corners, dtype=dt, device=dev)  # (8, 3)
@@ -609,7 +609,9 @@ class SRBSim:
             -l2 * ctc * fb[0] - sa * l2 * stc * fb[1] + ca * l2 * stc * fb[2],
         )
         inv = self._inv_limits
-        need = torch.maximum(torch.maximum(tau[0].abs() * inv[0], tau[1].abs() * inv[1]), tau[2].abs() * inv[2])
+        need = torch.maximum(
+            torch.maximum(tau[0].abs() * inv[0], tau[1].abs() * inv[1]), tau[2].abs() * inv[2]
+        )
         scale = 1.0 / need.clamp_min(1.0)  # 1 within the limits
         return [fi * scale for fi in f]
 
