@@ -113,9 +113,12 @@ def test_runs_recorded_before_the_torque_bound_keep_the_norm_bound():
     from mhit_core.training.config import TrainConfig
 
     root = Path(__file__).parents[1] / "zoo"
-    old = json.loads((root / "backflip" / "config.json").read_text())
+    old = json.loads((root / "backflip-normbound" / "config.json").read_text())
     assert "torque_limited" not in old["resolved"]["env"]["backend"]
     assert TrainConfig.from_dict(old).env["torque_limited"] is False
+    new = json.loads((root / "backflip" / "config.json").read_text())
+    assert new["resolved"]["env"]["backend"]["torque_limited"] is True
+    assert "torque_limited" not in TrainConfig.from_dict(new).env
     recorded = json.loads(json.dumps(old))
     recorded["resolved"]["env"]["backend"]["torque_limited"] = True
     assert "torque_limited" not in TrainConfig.from_dict(recorded).env
