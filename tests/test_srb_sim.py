@@ -212,8 +212,8 @@ def test_torque_bound_keeps_the_legs_within_their_motor_limits():
 
     from mhit_core.control import leg_kinematics
     from mhit_core.robot import go1
+    from mhit_core.robot.go1 import leg_ik
     from mhit_core.srb.dynamics import so3_exp
-    from mhit_core.training.imitation import leg_ik
 
     rng = np.random.default_rng(0)
     n = 256

@@ -386,7 +386,6 @@ class FullBodySim:
         robot into the air for its first periods, where the SRB starts in contact. Rows with no foot pushed keep
         `go1.HOME_JOINTS` exactly (mid-air restarts)."""
         from mhit_core.srb.sim import surface_distance
-        from mhit_core.training.imitation import leg_ik
 
         n = pos.shape[0]
         joints = np.tile(go1.HOME_JOINTS, (n, 1))
@@ -397,7 +396,7 @@ class FullBodySim:
         if rows.size:
             moved = feet[rows] + normal.numpy()[rows] * push[rows, :, None]
             feet_b = np.einsum("nji,nkj->nki", rot[rows], moved - pos[rows, None, :])
-            q, _ = leg_ik(feet_b)
+            q, _ = go1.leg_ik(feet_b)
             joints[rows] = q.reshape(rows.size, 12)
         return joints
 

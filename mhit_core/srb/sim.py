@@ -587,7 +587,7 @@ class SRBSim:
     def _torque_bound(self, f: list, feet: list, base: list, r: list) -> list:
         """Each foot's force scaled by one factor (direction kept, so it stays in the cone) so that the joint
         torques J(q)^T f_b of its leg are within the motor limits, q the leg's inverse kinematics for the foot's
-        place relative to its hip (knee bent backwards, foot below the hip: `training.imitation.leg_ik`'s stance
+        place relative to its hip (knee bent backwards, foot below the hip: `go1.leg_ik`'s stance
         root) and J as `control.leg_kinematics`. Component form, as `_cone`."""
         l1, l2, d = go1.THIGH_LENGTH, go1.CALF_LENGTH, go1.THIGH_OFFSET
         rel = [feet[i] - base[i] for i in range(3)]

@@ -447,7 +447,7 @@ class EstimatorPPO(PPO):
         try:
             losses = super().update()
         finally:
-            del stored[POLICY_INPUT_KEY]  # the next rollout writes observations without it
+            stored.pop(POLICY_INPUT_KEY, None)  # the next rollout writes observations without it
         train_loss = self._update_estimator(actor, data)
         losses["estimator"] = train_loss
         self.estimator_metrics = {

@@ -5,7 +5,7 @@ reference recorded from the SRB policy, with reference state initialisation (RSI
 Pieces, in the order a run uses them:
 1. `record_reference(policy, motion)`: roll the SRB policy (deterministic) over the motion in several envs, keep
    the best completed episode: base pose and velocities, feet, contacts at every control step.
-2. `leg_ik`: analytic 3-DoF inverse kinematics of each foot (the inverse of `go1.leg_fk`), vectorised, gives the
+2. `go1.leg_ik` (robot/go1.py): analytic 3-DoF inverse kinematics of each foot (the inverse of `go1.leg_fk`), vectorised, gives the
    joint references; joint velocities by central differences. Saved with the motion and timing to an npz.
 3. `ImitationReference.load(path)`, `reference_at(phase)` / `at_step(step)`: the reference frame of each env.
 4. `deepmimic_reward(state, qpos, qvel, ref) -> (total, terms)`: DeepMimic's four terms and weights, adapted to a
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mhit_core.robot import go1
+from mhit_core.robot.go1 import leg_ik, legs_fk
 from mhit_core.state import BodyInit, BodyState
 from mhit_core.training.config import DeepMimicConfig
 
@@ -35,54 +35,6 @@ FORMAT = "mhit-imitation-reference/1"
 
 
 # ------------------------------------------------------------------------------------------------ kinematics
-def leg_ik(feet_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Joint angles (..., 4, 3) for foot centres (..., 4, 3) in the trunk frame, and the residual (..., 4) in m.
-
-    The inverse of `go1.leg_fk`: the abduction angle a rotates the leg plane about x so that the thigh offset
-    (side * 0.08 m) stays sideways; in that plane the thigh/calf pair is a 2-link arm with the knee bent
-    backwards (calf < 0, the only sign the Go1's calf range allows). The abduction has two roots (the foot
-    below, z' < 0, or above, z' > 0, the hip in the leg plane); both are solved and the one that reaches the
-    point within the joint ranges wins (ties: the smaller |a|). Unreachable points are projected onto the
-    workspace (reach clamped to [|l1 - l2|, l1 + l2]) and the angles clipped to the joint ranges; the residual
-    says by how much the result misses.
-    """
-    p = np.asarray(feet_b, dtype=float)
-    rel = p - go1.HIP_OFFSETS
-    px, py, pz = rel[..., 0], rel[..., 1], rel[..., 2]
-    d = go1.THIGH_OFFSET
-    y = np.broadcast_to(go1.LEG_SIDE * d, px.shape)
-    l1, l2 = go1.THIGH_LENGTH, go1.CALF_LENGTH
-    lo, hi = go1.JOINT_RANGES_PER_LEG[:, 0], go1.JOINT_RANGES_PER_LEG[:, 1]
-    best_q, best_err, best_a = None, None, None
-    for sign in (-1.0, 1.0):
-        # abduction: (py, pz) = Rx(a) (y, z'), |(py, pz)|^2 = d^2 + z'^2
-        zp = sign * np.sqrt(np.maximum(py**2 + pz**2 - d**2, 0.0))
-        a = np.arctan2(pz, py) - np.arctan2(zp, y)
-        a = (a + np.pi) % (2.0 * np.pi) - np.pi
-        # planar 2-link: (-x, -z') = l1 (sin t, cos t) + l2 (sin(t + c), cos(t + c))
-        reach = np.clip(np.sqrt(px**2 + zp**2), abs(l1 - l2) + 1e-9, l1 + l2 - 1e-9)
-        cos_c = np.clip((reach**2 - l1**2 - l2**2) / (2.0 * l1 * l2), -1.0, 1.0)
-        c = -np.arccos(cos_c)
-        t = np.arctan2(-px, -zp) - np.arctan2(l2 * np.sin(c), l1 + l2 * np.cos(c))
-        t = (t - lo[1]) % (2.0 * np.pi) + lo[1]  # thigh range is 5.2 rad wide: wrap into [lo, lo + 2 pi)
-        q = np.clip(np.stack([a, t, c], axis=-1), lo, hi)
-        err = np.linalg.norm(legs_fk(q) - p, axis=-1)
-        if best_q is None:
-            best_q, best_err, best_a = q, err, np.abs(q[..., 0])
-            continue
-        better = (err < best_err - 1e-9) | ((np.abs(err - best_err) <= 1e-9) & (np.abs(q[..., 0]) < best_a))
-        best_q = np.where(better[..., None], q, best_q)
-        best_err = np.where(better, err, best_err)
-        best_a = np.where(better, np.abs(q[..., 0]), best_a)
-    return best_q, best_err
-
-
-def legs_fk(q: np.ndarray) -> np.ndarray:
-    """Foot centres (..., 4, 3) in the trunk frame for joint angles (..., 4, 3) (`go1.leg_fk` for all legs)."""
-    q = np.asarray(q, dtype=float)
-    return np.stack([go1.leg_fk(q[..., i, :], i) for i in range(4)], axis=-2)
-
-
 def _rot_to_quat(rot: np.ndarray) -> np.ndarray:
     """(T, 3, 3) -> (T, 4) (w, x, y, z), w >= 0 where possible, signs made continuous along T."""
     from mhit_core.fullbody.sim import rot_to_quat
