@@ -44,6 +44,7 @@ from mhit_core.fullbody import in_step, kernels
 from mhit_core.fullbody import sim2real as s2r
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig, build_model, environment_geom_names
+from mhit_core.srb.sim import FACE_NORMALS, scene_boxes, surface_distance
 from mhit_core.state import BodyInit, BodyState, LegCommand
 from mhit_core.timestep import TimestepConfig, substeps
 
@@ -217,8 +218,6 @@ class FullBodySim:
         )
         _route_mujoco_warnings()
         self.model = build_model(cfg.scene)
-        from mhit_core.srb.sim import FACE_NORMALS, scene_boxes
-
         boxes = torch.as_tensor(scene_boxes(cfg.scene), dtype=torch.float64)
         # the scene's surfaces as the SRB sees them (reset foot placement, `_reset_joints`)
         self._surfaces = (boxes[:, 0], boxes[:, 1], torch.tensor(FACE_NORMALS, dtype=torch.float64))
@@ -385,8 +384,6 @@ class FullBodySim:
         otherwise start with the feet up to 7 mm inside the floor, and MuJoCo's penetration recovery pops the
         robot into the air for its first periods, where the SRB starts in contact. Rows with no foot pushed keep
         `go1.HOME_JOINTS` exactly (mid-air restarts)."""
-        from mhit_core.srb.sim import surface_distance
-
         n = pos.shape[0]
         joints = np.tile(go1.HOME_JOINTS, (n, 1))
         feet = pos[:, None, :] + np.einsum("nij,kj->nki", rot, go1.NOMINAL_FEET)
