@@ -491,3 +491,23 @@ def test_wall_start_restarts_put_the_feet_on_the_wall(name):
         touched |= env._wall_touch(s)
         assert not bool((s.trunk_contact & ~touched).any())
     assert bool(touched.all()), f"{int((~touched).sum())} of {n} wall starts never reached the wall"
+
+
+def test_wall_backflip_scores_a_spin_about_the_wall_normal():
+    """The wall backflip's wall and flight keyframes target the whole orientation: a body that keeps its belly on
+    the wall (R_z = -x) but spins about the wall's normal loses r_o. With only the R_z column scored it did not, and
+    the trained flip rolled ~2 rad on the wall (docs/motions.md)."""
+    from mhit_core.rewards import r_o
+
+    m = get_motion("wall_backflip")
+    cfg = m.rewards.o
+    for name in ("wall", "air"):
+        kf = [k for k in m.keyframes() if k.name == name][-1]
+        assert kf.rot_mask == (True, True, True)
+        target = torch.tensor(kf.rot, dtype=torch.float64)[None]
+        mask = torch.tensor(kf.rot_mask)[None]
+        normal = target[0, :, 2]  # the body's z axis: the wall normal on the wall, down when upside down
+        spun = so3_exp(0.5 * normal[None]) @ target  # a spin about the body's own z axis keeps R_z
+        assert float((spun[0, :, 2] - target[0, :, 2]).abs().max()) < 1e-12
+        assert float(r_o(target, target, mask, cfg)) == pytest.approx(cfg.a)
+        assert float(r_o(spun, target, mask, cfg)) < cfg.a - 1e-3

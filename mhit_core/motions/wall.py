@@ -82,9 +82,9 @@ BACKFLIP_PHASES: tuple[PhaseSpec, ...] = (
     ("bound", 0.30, (0.4, 0.0, 0.3), IDENTITY, NONE),
     ("air", 0.40, (0.4, 0.0, 0.3), IDENTITY, NONE),
     ("jump_up", 0.70, (0.85, 0.0, 0.6), IDENTITY, NONE),
-    ("air", 0.85, (0.85, 0.0, 0.6), BODY_ON_WALL, Z_ONLY),
-    ("wall", 1.10, (0.7, 0.0, 0.7), BODY_ON_WALL, Z_ONLY),
-    ("air", 1.60, (0.45, 0.0, 0.75), UPSIDE_DOWN, Z_ONLY),
+    ("air", 0.85, (0.85, 0.0, 0.6), BODY_ON_WALL, FULL),
+    ("wall", 1.10, (0.7, 0.0, 0.7), BODY_ON_WALL, FULL),
+    ("air", 1.60, (0.45, 0.0, 0.75), UPSIDE_DOWN, FULL),
     ("landing", 2.00, (0.3, 0.0, 0.3), IDENTITY, FULL),
 )
 BACKFLIP_FRONT: tuple[Interval, ...] = ((0.0, 0.25), (0.40, 0.55), (0.85, 1.05), (1.60, 2.0))
