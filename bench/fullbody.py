@@ -317,8 +317,16 @@ def _trot_policy_env(physics: dict, num_envs: int, seed: int = 3):
     from mhit_core.training.runner import build_env
     from mhit_core.training.vecenv import MotionVecEnv
 
+    import dataclasses
+
+    from mhit_core.env import MotionEnvConfig
+    from mhit_core.fullbody.sim import FullBodyConfig
+
     actor, cfg, _ = load_actor(str(Path(__file__).resolve().parents[1] / "zoo" / "trot" / "policy.pt"))
-    cfg.method, cfg.env = "vanilla", {**cfg.env, "threads": 1, "physics": physics}
+    # the SRB run's env overrides may name SRB-only settings (its config loads with `torque_limited` pinned off)
+    known = {f.name for t in (MotionEnvConfig, FullBodyConfig) for f in dataclasses.fields(t)} | {"motion"}
+    env = {k: v for k, v in cfg.env.items() if k in known}
+    cfg.method, cfg.env = "vanilla", {**env, "threads": 1, "physics": physics}
     env = build_env(cfg, METHOD_SPECS["vanilla"], num_envs=num_envs, seed=seed)
     venv, policy = bind_policy(actor, MotionVecEnv(env))
     return env, venv, policy

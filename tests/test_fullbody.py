@@ -421,6 +421,23 @@ def test_bench_fullbody_json_contract():
     assert doc["env_steps_per_s"] > 0 and doc["raw_steps_per_s"] > 0 and doc["results"][0]["nonfinite"] == 0
 
 
+def test_solver_study_builds_its_trot_env_from_the_zoo_policy():
+    """The solver study runs the zoo's SRB trot in the full body; that config loads with an SRB-only setting
+    (`torque_limited` pinned off), which the full-body env must not be handed."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from bench.fullbody import _trot_policy_env
+
+    env, venv, policy = _trot_policy_env({"impratio": 1.0}, 2)
+    assert type(env.backend).__name__ == "FullBodySim" and env.backend.model.opt.impratio == 1.0
+    obs = venv.reset()
+    with torch.no_grad():
+        obs, *_ = venv.step(policy(obs))
+    assert torch.isfinite(obs["policy"]).all()
+
+
 def test_conversion_is_validated_and_falls_back_when_another_callback_is_installed():
     import ctypes
 
