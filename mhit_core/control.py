@@ -57,6 +57,13 @@ class ControlConfig:
       period; the leg then behaves like the SRB's rigid virtual leg and meets the ground as the body descends, instead
       of flailing with zero torque (at small lambda a zero-torque leg is a near-massless pendulum).
       "zero": no torque at all on that leg.
+    swing_damping: the velocity s of the swing PD's damping term (paper Eq. 4 sets s_hat = 0 without naming the frame).
+      "world" (default): the foot's world velocity, R^T v + omega_b x p_b + J_b qdot, so the damping also resists
+      the body's own motion: in a backflip's flight (~9 rad/s, falling at ~3.7 m/s) that is ~18 N per leg, and the
+      front feet of the transferred policy trail 0.3 m behind where the SRB puts them at touch-down (measured at
+      lambda = 1, docs/results.md "Backflip protocol, session 6"). "base": the foot's velocity relative to the
+      trunk, J_b qdot, which is what s_hat = 0 means for the flips' trunk-frame swing targets; the feet then stay
+      within ~7 cm of the SRB's. The SRB's massless feet reach their targets exactly either way.
     gravity_compensation: add the legs' own gravity and Coriolis torques (the leg rows of MuJoCo's qfrc_bias) to
       every leg's command. Eq. 3 alone (tau = J^T f) ignores the leg links' weight: at lambda = 1 the four legs are
       59 % of the mass, the ground then pushes back with f plus the legs' weight torques mapped through J^-T, and
@@ -72,10 +79,13 @@ class ControlConfig:
     grf_max: float = 250.0  # N, bound on each foot's GRF norm (about 2 body weights per foot)
     stance_no_contact: Literal["hold", "zero"] = "hold"
     gravity_compensation: bool = True
+    swing_damping: Literal["world", "base"] = "world"
 
     def __post_init__(self) -> None:
         if self.stance_no_contact not in ("hold", "zero"):
             raise ValueError(f"stance_no_contact must be 'hold' or 'zero', got {self.stance_no_contact!r}")
+        if self.swing_damping not in ("world", "base"):
+            raise ValueError(f"swing_damping must be 'world' or 'base', got {self.swing_damping!r}")
         for name in ("kp", "kd", "mu", "grf_max"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"control {name} must be >= 0, got {getattr(self, name)}")

@@ -251,10 +251,11 @@ def test_kernel_equals_numpy_reference_path():
 
     if not kernels.HAVE_NUMBA:
         pytest.skip("numba not installed")
-    a, b = _random_run("kernel"), _random_run("numpy")
-    np.testing.assert_allclose(a[0], b[0], atol=1e-9)
-    np.testing.assert_allclose(a[1], b[1], atol=1e-9)
-    torch.testing.assert_close(a[2], b[2])
+    for cfg in ({}, {"control": ControlConfig(swing_damping="base")}):
+        a, b = _random_run("kernel", **cfg), _random_run("numpy", **cfg)
+        np.testing.assert_allclose(a[0], b[0], atol=1e-9)
+        np.testing.assert_allclose(a[1], b[1], atol=1e-9)
+        torch.testing.assert_close(a[2], b[2])
 
 
 _S2R = {
@@ -270,8 +271,9 @@ _S2R = {
         {},
         {"lam": 1.0, "control": {"stance_no_contact": "zero", "gravity_compensation": False, "kp": 300.0}},
         {"lam": 0.01, "sim2real": _S2R},
+        {"lam": 1.0, "control": {"swing_damping": "base"}},
     ],
-    ids=["lam0.3", "zero_rule_no_gravcomp", "lam0.01_sim2real"],
+    ids=["lam0.3", "zero_rule_no_gravcomp", "lam0.01_sim2real", "base_damping"],
 )
 def test_in_step_conversion_equals_the_kernel(cfg):
     """The conversion inside MuJoCo's step (`fullbody.in_step`, one Batch.step(nstep) per period) and the
@@ -287,6 +289,39 @@ def test_in_step_conversion_equals_the_kernel(cfg):
     np.testing.assert_allclose(a[0], b[0], atol=1e-9, rtol=0)
     np.testing.assert_allclose(a[1], b[1], atol=1e-9, rtol=0)
     torch.testing.assert_close(a[2], b[2], atol=1e-9, rtol=0)
+
+
+def test_base_damping_keeps_swing_feet_on_trunk_fixed_targets_in_a_spinning_flight():
+    """`ControlConfig.swing_damping`: in a flip's flight (9 rad/s about -y, falling at 3.7 m/s, far above the floor)
+    with every foot's target fixed in the trunk frame, damping the foot's world velocity drags the feet behind the
+    rotation (the front feet of the transferred backflip trailed by 0.3 m); damping the trunk-relative velocity
+    does not. Both conversions are checked against each other elsewhere; this is the physics."""
+    from mhit_core.control import leg_kinematics, quat_to_rot
+
+    errors = {}
+    for mode in ("world", "base"):
+        sim = FullBodySim(
+            FullBodyConfig(num_envs=1, lam=1.0, threads=1, control=ControlConfig(swing_damping=mode))
+        )
+        init = _init(1, 2.0)
+        init.lin_vel[:] = torch.tensor([0.0, 0.0, -3.7])
+        init.ang_vel[:] = torch.tensor([0.0, -9.0, 0.0])
+        sim.reset(torch.arange(1), init)
+        target_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
+        err = []
+        for _ in range(8):  # 0.16 s
+            q = sim.batch.bind("qpos")
+            rot = quat_to_rot(q[:, 3:7])
+            target_w = q[:, None, 0:3] + np.einsum("nij,nlj->nli", rot, target_b)
+            sim.step(
+                LegCommand(torch.zeros(1, 4, dtype=torch.bool), torch.zeros(1, 4, 3), torch.tensor(target_w))
+            )
+            p_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
+            err.append(np.linalg.norm(p_b - target_b, axis=-1).mean())
+        errors[mode] = float(np.mean(err))
+    # measured: world 5.8 cm, base 2.7 cm mean over the 8 periods (what is left is the legs' inertia at Kp 500)
+    assert errors["base"] < 0.6 * errors["world"], errors
+    assert errors["base"] < 0.04, errors
 
 
 def _walk_into_wall(conversion: str) -> tuple[FullBodySim, list[np.ndarray], list[np.ndarray]]:

@@ -6,7 +6,8 @@ arithmetic per copy and leg in one pass (tests/test_fullbody.py checks the two a
 backend falls back to the numpy path (`HAVE_NUMBA`).
 
 Per copy: R from the base quaternion; per leg: foot position p_b and Jacobian J_b in the base frame (analytic, equal
-to MuJoCo's), the foot's world velocity in base axes s_b = R^T v + omega_b x p_b + J_b qdot, then
+to MuJoCo's), the swing PD's velocity in base axes s_b = J_b qdot (+ R^T v + omega_b x p_b: the foot's world
+velocity, `ControlConfig.swing_damping` "world"), then
   in contact and stance: F_b = -R^T f
   otherwise:             F_b = Kp (r_hat_b - p_b) - Kd s_b, r_hat_b = R^T (target - base) or the hold point,
 tau = J_b^T F_b (+ the leg rows of MuJoCo's bias forces if gravity compensation is on), clipped to the limits.
@@ -74,13 +75,25 @@ def _leg(a: float, t: float, c: float, py: float, h0: float, h1: float, h2: floa
 
 
 def _pd_force(
-    kp: float, kd: float, q0: float, q1: float, q2: float, lg, vb, w, qd0: float, qd1: float, qd2: float
+    kp: float,
+    kd: float,
+    q0: float,
+    q1: float,
+    q2: float,
+    lg,
+    vb,
+    w,
+    qd0: float,
+    qd1: float,
+    qd2: float,
+    world: float,
 ):
-    """Task-space PD toward r_hat_b = q: F_b = Kp (q - p_b) - Kd s_b, s_b = R^T v + omega_b x p_b + J_b qdot."""
+    """Task-space PD toward r_hat_b = q: F_b = Kp (q - p_b) - Kd s_b, s_b = world (R^T v + omega_b x p_b) + J_b qdot
+    (`world` 1: the foot's world velocity; 0: relative to the trunk; `ControlConfig.swing_damping`)."""
     p0, p1, p2, j10, j20, j01, j11, j21, j02, j12, j22 = lg
-    s0 = vb[0] + (w[1] * p2 - w[2] * p1) + 0.0 * qd0 + j01 * qd1 + j02 * qd2
-    s1 = vb[1] + (w[2] * p0 - w[0] * p2) + j10 * qd0 + j11 * qd1 + j12 * qd2
-    s2 = vb[2] + (w[0] * p1 - w[1] * p0) + j20 * qd0 + j21 * qd1 + j22 * qd2
+    s0 = world * (vb[0] + (w[1] * p2 - w[2] * p1)) + 0.0 * qd0 + j01 * qd1 + j02 * qd2
+    s1 = world * (vb[1] + (w[2] * p0 - w[0] * p2)) + j10 * qd0 + j11 * qd1 + j12 * qd2
+    s2 = world * (vb[2] + (w[0] * p1 - w[1] * p0)) + j20 * qd0 + j21 * qd1 + j22 * qd2
     return kp * (q0 - p0) - kd * s0, kp * (q1 - p1) - kd * s1, kp * (q2 - p2) - kd * s2
 
 
@@ -128,6 +141,7 @@ def _substep_torques(
     kp: float,
     kd: float,
     gravity_comp: bool,
+    world_damping: float,  # 1: swing damping on the world velocity, 0: on the trunk-relative one
     hip: np.ndarray,
     side_y: np.ndarray,
     limits: np.ndarray,
@@ -176,8 +190,9 @@ def _substep_torques(
                         target[e, leg, 2] - qpos[e, 2],
                     )  # fmt: skip
                 f0, f1, f2 = _pd_force(
-                    kp, kd, q[0], q[1], q[2], lg, vb, w, qvel[e, j0 - 1], qvel[e, j0], qvel[e, j0 + 1]
-                )
+                    kp, kd, q[0], q[1], q[2], lg, vb, w, qvel[e, j0 - 1], qvel[e, j0], qvel[e, j0 + 1],
+                    world_damping,
+                )  # fmt: skip
             for j in range(3):
                 tau = _joint_torque(j, lg, f0, f1, f2)
                 if gravity_comp and not zero_leg:
@@ -233,6 +248,7 @@ def _in_step_torques(
     kp, kd, mu, f_max = ud[1], ud[2], ud[3], ud[4]
     zero_rule, gravity_comp = ud[5] > 0.5, ud[6] > 0.5
     ts_on, strength_on = ud[7] > 0.5, ud[8] > 0.5
+    world_damping = 1.0 - ud[9]  # 0 in the slot (older callers): the world velocity
     for leg in range(4):
         touch = ud[10 + leg] > 0.5 and sens[4 * leg] > 0.5
         ud[102 + leg] = 1.0 if touch else 0.0
@@ -268,7 +284,9 @@ def _in_step_torques(
             else:
                 h = 54 + 3 * leg
                 q = _rt(r, ud[h] - qpos[0], ud[h + 1] - qpos[1], ud[h + 2] - qpos[2])
-            f0, f1, f2 = _pd_force(kp, kd, q[0], q[1], q[2], lg, vb, w, qvel[j0 - 1], qvel[j0], qvel[j0 + 1])
+            f0, f1, f2 = _pd_force(
+                kp, kd, q[0], q[1], q[2], lg, vb, w, qvel[j0 - 1], qvel[j0], qvel[j0 + 1], world_damping
+            )
         for j in range(3):
             dof = j0 - 1 + j
             tau = _joint_torque(j, lg, f0, f1, f2)
@@ -310,11 +328,13 @@ def substep_torques(
     kd: float,
     gravity_comp: bool,
     tau_out: np.ndarray,
+    world_damping: bool = True,
 ) -> int:
     """Contacts of this substep into `in_contact`; then, unless a stance foot's surface normal changed (returns
     how many did, flagged in `moved`, torques not written), the clipped joint torques into `tau_out` (N, 12).
     Requires numba (`HAVE_NUMBA`)."""
     return _kernel(
         qpos, qvel, bias, sens, stance, used_normal, bool(zero_rule), in_contact, moved, use_hold, grf, target,
-        hold_b, float(kp), float(kd), bool(gravity_comp), _HIP, _SIDE_Y, _LIMITS, _L1, _L2, tau_out,
+        hold_b, float(kp), float(kd), bool(gravity_comp), float(world_damping), _HIP, _SIDE_Y, _LIMITS, _L1, _L2,
+        tau_out,
     )  # fmt: skip

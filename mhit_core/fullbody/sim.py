@@ -528,7 +528,7 @@ class FullBodySim:
             float(c.gravity_compensation),
             float(self._ts_on),
             float(self._strength_on),
-            0.0,
+            float(c.swing_damping == "base"),
         )
         v(u, "stance")[:] = stance
         v(u, "use_hold")[:] = use_hold
@@ -584,12 +584,10 @@ class FullBodySim:
             rel[:, 8] = qvel[:, 0:3]
             rel_b = rel @ rot  # row vectors: x^T R = (R^T x)^T
             p_b, jac_b = leg_kinematics(qpos[:, 7:].reshape(n, 4, 3))
-            # the foot's world velocity in base axes: R^T v + omega_b x p_b + J_b qdot
-            vel_b = (
-                rel_b[:, 8:9]
-                + cross(qvel[:, None, 3:6], p_b)
-                + np.einsum("nlij,nlj->nli", jac_b, qvel[:, 6:].reshape(n, 4, 3))
-            )
+            # the swing PD's velocity in base axes: J_b qdot, plus R^T v + omega_b x p_b for "world" damping
+            vel_b = np.einsum("nlij,nlj->nli", jac_b, qvel[:, 6:].reshape(n, 4, 3))
+            if c.swing_damping == "world":
+                vel_b = vel_b + rel_b[:, 8:9] + cross(qvel[:, None, 3:6], p_b)
             in_contact = stance & found
             tgt_b = np.where(use_hold[..., None], hold_b, rel_b[:, :4])
             tau = leg_torques(jac_b, in_contact, rel_b[:, 4:8], tgt_b, p_b, vel_b, c.kp, c.kd)
@@ -616,6 +614,7 @@ class FullBodySim:
         """The same substep loop with the conversion in `kernels.substep_torques` (one compiled pass)."""
         c = self.cfg.control
         zero_rule = c.stance_no_contact == "zero"
+        world_damping = c.swing_damping == "world"
         tau, in_contact, moved = self._tau, self._in_contact, self._moved
         args = (
             self._qpos,
@@ -629,7 +628,7 @@ class FullBodySim:
             moved,
         )
         for _ in range(self.substeps):
-            rest = (use_hold, grf, target, hold_b, c.kp, c.kd, c.gravity_compensation, tau)
+            rest = (use_hold, grf, target, hold_b, c.kp, c.kd, c.gravity_compensation, tau, world_damping)
             if kernels.substep_torques(*args, *rest):  # a stance foot met another surface: its cone changes
                 _, normal = self._contacts()
                 grf[moved] = self._project(grf_cmd[moved], normal[moved])
