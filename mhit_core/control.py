@@ -57,6 +57,9 @@ class ControlConfig:
       period; the leg then behaves like the SRB's rigid virtual leg and meets the ground as the body descends, instead
       of flailing with zero torque (at small lambda a zero-torque leg is a near-massless pendulum).
       "zero": no torque at all on that leg.
+      "latch": as "hold", but the point is taken once, when the foot becomes free (the previous period's swing target
+      if it was swinging, else where it is), and kept until it touches something or swings: "hold" re-takes it every
+      period, so a leg the PD cannot hold still (trailing in a flip's rotation) keeps whatever it drifted.
     swing_damping: the velocity s of the swing PD's damping term (paper Eq. 4 sets s_hat = 0 without naming the frame).
       "world" (default): the foot's world velocity, R^T v + omega_b x p_b + J_b qdot, so the damping also resists
       the body's own motion: in a backflip's flight (~9 rad/s, falling at ~3.7 m/s) that is ~18 N per leg, and the
@@ -77,13 +80,15 @@ class ControlConfig:
         0.6  # friction coefficient of the GRF cone (below the scene's 0.8 so commanded forces do not slip)
     )
     grf_max: float = 250.0  # N, bound on each foot's GRF norm (about 2 body weights per foot)
-    stance_no_contact: Literal["hold", "zero"] = "hold"
+    stance_no_contact: Literal["hold", "zero", "latch"] = "hold"
     gravity_compensation: bool = True
     swing_damping: Literal["world", "base"] = "world"
 
     def __post_init__(self) -> None:
-        if self.stance_no_contact not in ("hold", "zero"):
-            raise ValueError(f"stance_no_contact must be 'hold' or 'zero', got {self.stance_no_contact!r}")
+        if self.stance_no_contact not in ("hold", "zero", "latch"):
+            raise ValueError(
+                f"stance_no_contact must be 'hold', 'zero' or 'latch', got {self.stance_no_contact!r}"
+            )
         if self.swing_damping not in ("world", "base"):
             raise ValueError(f"swing_damping must be 'world' or 'base', got {self.swing_damping!r}")
         for name in ("kp", "kd", "mu", "grf_max"):

@@ -324,6 +324,37 @@ def test_base_damping_keeps_swing_feet_on_trunk_fixed_targets_in_a_spinning_flig
     assert errors["base"] < 0.04, errors
 
 
+def test_latch_holds_a_free_stance_foot_where_its_swing_was_going():
+    """`stance_no_contact = "latch"`: a foot planned in stance but touching nothing holds the point it latched when it
+    became free (its last swing target), so in a spinning flight its drift does not accumulate; "hold" re-takes
+    the point every period and keeps the drift."""
+    from mhit_core.control import leg_kinematics, quat_to_rot
+
+    drift = {}
+    for rule in ("hold", "latch"):
+        sim = FullBodySim(
+            FullBodyConfig(num_envs=1, lam=1.0, threads=1, control=ControlConfig(stance_no_contact=rule))
+        )
+        init = _init(1, 2.0)
+        init.lin_vel[:] = torch.tensor([0.0, 0.0, -3.7])
+        init.ang_vel[:] = torch.tensor([0.0, -9.0, 0.0])
+        sim.reset(torch.arange(1), init)
+        goal_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
+        err = []
+        for k in range(8):
+            q = sim.batch.bind("qpos")
+            target_w = q[:, None, 0:3] + np.einsum("nij,nlj->nli", quat_to_rot(q[:, 3:7]), goal_b)
+            stance = torch.full(
+                (1, 4), k > 0
+            )  # one swing period toward goal_b, then planned stance in the air
+            sim.step(LegCommand(stance, torch.zeros(1, 4, 3), torch.tensor(target_w)))
+            p_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
+            err.append(np.linalg.norm(p_b - goal_b, axis=-1).mean())
+        drift[rule] = err
+    assert drift["latch"][-1] < 0.7 * drift["hold"][-1], drift
+    assert max(drift["latch"]) < 0.1, drift
+
+
 def _walk_into_wall(conversion: str) -> tuple[FullBodySim, list[np.ndarray], list[np.ndarray]]:
     """Zero gravity, the robot pitched so its feet point at a wall 5 mm ahead, drifting toward it at 0.4-0.5 m/s,
     all feet in stance pushing on the wall: they start touching nothing (so their GRFs are projected onto the

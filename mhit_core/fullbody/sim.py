@@ -239,6 +239,11 @@ class FullBodySim:
         self._nonfinite = np.zeros(n, dtype=bool)
         self._in_contact = np.zeros((n, 4), dtype=bool)
         self._moved = np.zeros((n, 4), dtype=bool)
+        # stance_no_contact "latch": the base-frame point each free stance foot holds, whether it holds one, and the
+        # previous period's swing targets in the base frame (what a foot entering planned stance latches)
+        self._latch_b = np.zeros((n, 4, 3))
+        self._latched = np.zeros((n, 4), dtype=bool)
+        self._swing_b = np.full((n, 4, 3), np.nan)
         self._user = self.batch.bind("userdata")
         self.set_conversion(cfg.conversion)
         self.nonfinite_total = 0
@@ -408,6 +413,8 @@ class FullBodySim:
         }
         for k, v in fields.items():
             self._init[k][idx] = v
+        self._latched[idx] = False
+        self._swing_b[idx] = np.nan
         if self._dr_on:  # a new episode: new friction, trunk inertia, motor strength, initial joints
             r = self.cfg.sim2real.randomize
             self._rand.draw(idx)
@@ -471,8 +478,12 @@ class FullBodySim:
         t_start = self._time.copy()
         _, normal = self._contacts()
         grf = self._project(grf_cmd, normal)
-        # stance-not-in-contact (and bad-target) feet hold their base-frame position of the period's start
+        # stance-not-in-contact (and bad-target) feet hold a base-frame point: their position of the period's start
+        # ("hold"), or, held from the period they entered planned stance in the air on, where their swing was
+        # going ("latch", `_latch_hold`)
         hold_b, _ = leg_kinematics(self._qpos[:, 7:].reshape(n, 4, 3))
+        if self.cfg.control.stance_no_contact == "latch":
+            hold_b = self._latch_hold(stance, hold_b, target)
         with np.errstate(invalid="ignore", over="ignore"):  # a corrupted copy is caught by the guard below
             self._substeps(stance, grf_cmd, grf, normal, np.nan_to_num(target), stance | bad_target, hold_b)
         self._guard(t_start)
@@ -549,6 +560,22 @@ class FullBodySim:
         self._in_contact[:] = v(u, "in_contact") > 0.5
         grf = v(u, "grf").reshape(n, 4, 3)
         self._grf_applied[:] = np.where(self._in_contact[..., None], grf, 0.0)
+
+    def _latch_hold(self, stance: np.ndarray, here_b: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The "latch" rule: a stance foot not in contact holds, until it touches something or swings again, the
+        base-frame point it latched when it became free: the previous period's swing target if it was swinging
+        (what the SRB's massless foot reached, paper-notes item 4), else where it is. "hold" re-takes the point
+        every period, so a foot the PD cannot hold still (a leg trailing in a flip) keeps what it drifted."""
+        found, _ = self._contacts()
+        free = stance & ~found
+        new = free & ~self._latched
+        src = np.where(np.isfinite(self._swing_b), self._swing_b, here_b)
+        self._latch_b[new] = src[new]
+        self._latched = free
+        rot = quat_to_rot(self._qpos[:, 3:7])
+        swing_b = np.einsum("nji,nlj->nli", rot, target - self._qpos[:, None, 0:3])  # R^T (target - base)
+        self._swing_b = np.where(~stance[..., None] & np.isfinite(swing_b), swing_b, np.nan)
+        return np.where(free[..., None], self._latch_b, here_b)
 
     def _substeps(
         self,
