@@ -127,6 +127,30 @@ def test_runs_recorded_before_the_torque_bound_keep_the_norm_bound():
     assert "torque_limited" not in TrainConfig.from_dict(full).env
 
 
+def test_full_body_runs_recorded_before_swing_damping_keep_their_control():
+    """`ControlConfig.swing_damping` (2026-12-14 18:35 UTC): a full-body run whose resolved control section lacks it
+    loads with that section as recorded plus the world-velocity damping it ran with; an explicit setting wins; a
+    run that recorded the option and an SRB run are untouched."""
+    from pathlib import Path
+
+    from mhit_core.training.config import TrainConfig
+
+    old = json.loads((Path(__file__).parents[1] / "zoo" / "trot-mhit" / "config.json").read_text())
+    recorded = old["resolved"]["env"]["backend"]["control"]
+    assert "swing_damping" not in recorded
+    control = TrainConfig.from_dict(old).env["control"]
+    assert control == {**recorded, "swing_damping": "world"}
+    explicit = json.loads(json.dumps(old))
+    explicit["env"]["control"] = {"stance_no_contact": "latch"}
+    assert TrainConfig.from_dict(explicit).env["control"]["stance_no_contact"] == "latch"
+    new = json.loads(json.dumps(old))
+    new["resolved"]["env"]["backend"]["control"]["swing_damping"] = "base"
+    new["env"].pop("control")
+    assert "control" not in TrainConfig.from_dict(new).env
+    srb = json.loads((Path(__file__).parents[1] / "zoo" / "backflip" / "config.json").read_text())
+    assert "control" not in TrainConfig.from_dict(srb).env
+
+
 @pytest.mark.parametrize("entry", ZOO or [pytest.param(None, marks=pytest.mark.skip(reason="zoo is empty"))])
 def test_zoo_entry_reproduces_its_recorded_success_rate(entry):
     """`mhit eval` on a zoo policy gives the success rate recorded beside it (deterministic evaluation)."""
