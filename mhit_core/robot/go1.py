@@ -62,16 +62,18 @@ def leg_fk(q: np.ndarray, leg: int) -> np.ndarray:
 
     Used by tests and by the SRB side to place feet; MuJoCo's kinematics must agree with it.
     """
-    q = np.asarray(q, dtype=float)
+    return _fk(np.asarray(q, dtype=float), LEG_SIDE[leg] * THIGH_OFFSET, HIP_OFFSETS[leg])
+
+
+def _fk(q: np.ndarray, y: np.ndarray | float, hip: np.ndarray) -> np.ndarray:
     a, t, c = q[..., 0], q[..., 1], q[..., 2]
     # In the thigh frame (after the abduction rotation about x): planar 2-link in x-z.
     x = -THIGH_LENGTH * np.sin(t) - CALF_LENGTH * np.sin(t + c)
     z = -THIGH_LENGTH * np.cos(t) - CALF_LENGTH * np.cos(t + c)
-    y = LEG_SIDE[leg] * THIGH_OFFSET
     # rotate (x, y, z) about the x axis by the abduction angle a
     yr = np.cos(a) * y - np.sin(a) * z
     zr = np.sin(a) * y + np.cos(a) * z
-    return HIP_OFFSETS[leg] + np.stack([x, yr, zr], axis=-1)
+    return hip + np.stack([x, yr, zr], axis=-1)
 
 
 def leg_ik(feet_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -118,5 +120,4 @@ def leg_ik(feet_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def legs_fk(q: np.ndarray) -> np.ndarray:
     """Foot centres (..., 4, 3) in the trunk frame for joint angles (..., 4, 3) (`leg_fk` for all legs)."""
-    q = np.asarray(q, dtype=float)
-    return np.stack([leg_fk(q[..., i, :], i) for i in range(4)], axis=-2)
+    return _fk(np.asarray(q, dtype=float), LEG_SIDE * THIGH_OFFSET, HIP_OFFSETS)  # the four legs at once
