@@ -53,20 +53,22 @@ class ControlConfig:
     """Sec. IV-B gains and the choices the paper leaves open (JSON-serialisable; see docs/physics.md).
 
     stance_no_contact: what a foot the plan says is in stance gets while it touches nothing.
-      "hold" (default): the swing PD holds the foot where it was, relative to the base, at the start of the control
-      period; the leg then behaves like the SRB's rigid virtual leg and meets the ground as the body descends, instead
-      of flailing with zero torque (at small lambda a zero-torque leg is a near-massless pendulum).
+      "latch" (default since 2026-12-14 19:10 UTC): the swing PD holds the foot, relative to the base, at the point it
+      latched when it became free (the previous period's swing target if it was swinging, where the SRB's massless
+      foot is; else where it is) until it touches something or swings: the leg behaves like the SRB's rigid virtual
+      leg and meets the ground as the body descends, instead of flailing with zero torque (at small lambda a
+      zero-torque leg is a near-massless pendulum).
+      "hold" (the default before): the same PD toward the foot's position at the start of each control period; a leg
+      the PD cannot hold still (trailing in a flip's rotation) keeps whatever it drifted, period after period.
       "zero": no torque at all on that leg.
-      "latch": as "hold", but the point is taken once, when the foot becomes free (the previous period's swing target
-      if it was swinging, else where it is), and kept until it touches something or swings: "hold" re-takes it every
-      period, so a leg the PD cannot hold still (trailing in a flip's rotation) keeps whatever it drifted.
     swing_damping: the velocity s of the swing PD's damping term (paper Eq. 4 sets s_hat = 0 without naming the frame).
-      "world" (default): the foot's world velocity, R^T v + omega_b x p_b + J_b qdot, so the damping also resists
-      the body's own motion: in a backflip's flight (~9 rad/s, falling at ~3.7 m/s) that is ~18 N per leg, and the
-      front feet of the transferred policy trail 0.3 m behind where the SRB puts them at touch-down (measured at
-      lambda = 1, docs/results.md "Backflip protocol, session 6"). "base": the foot's velocity relative to the
-      trunk, J_b qdot, which is what s_hat = 0 means for the flips' trunk-frame swing targets; the feet then stay
-      within ~7 cm of the SRB's. The SRB's massless feet reach their targets exactly either way.
+      "base" (default since 2026-12-14 19:10 UTC): the foot's velocity relative to the trunk, J_b qdot, which is what
+      s_hat = 0 means for trunk-frame swing targets. "world" (the default before): the foot's world velocity,
+      R^T v + omega_b x p_b + J_b qdot, so the damping also resists the body's own motion: in a backflip's flight
+      (~9 rad/s, falling at ~3.7 m/s) ~18 N per leg, and the transferred policy's front feet trailed 0.3 m behind
+      where the SRB puts them at touch-down. With both new defaults the MHIT backflip survives its landings
+      (docs/results.md "Backflip protocol, session 6"); runs recorded before keep "hold" and "world"
+      (`TrainConfig.from_dict`).
     gravity_compensation: add the legs' own gravity and Coriolis torques (the leg rows of MuJoCo's qfrc_bias) to
       every leg's command. Eq. 3 alone (tau = J^T f) ignores the leg links' weight: at lambda = 1 the four legs are
       59 % of the mass, the ground then pushes back with f plus the legs' weight torques mapped through J^-T, and
@@ -80,9 +82,9 @@ class ControlConfig:
         0.6  # friction coefficient of the GRF cone (below the scene's 0.8 so commanded forces do not slip)
     )
     grf_max: float = 250.0  # N, bound on each foot's GRF norm (about 2 body weights per foot)
-    stance_no_contact: Literal["hold", "zero", "latch"] = "hold"
+    stance_no_contact: Literal["hold", "zero", "latch"] = "latch"
     gravity_compensation: bool = True
-    swing_damping: Literal["world", "base"] = "world"
+    swing_damping: Literal["world", "base"] = "base"
 
     def __post_init__(self) -> None:
         if self.stance_no_contact not in ("hold", "zero", "latch"):

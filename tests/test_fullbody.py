@@ -251,7 +251,7 @@ def test_kernel_equals_numpy_reference_path():
 
     if not kernels.HAVE_NUMBA:
         pytest.skip("numba not installed")
-    for cfg in ({}, {"control": ControlConfig(swing_damping="base")}):
+    for cfg in ({}, {"control": ControlConfig(swing_damping="world", stance_no_contact="hold")}):
         a, b = _random_run("kernel", **cfg), _random_run("numpy", **cfg)
         np.testing.assert_allclose(a[0], b[0], atol=1e-9)
         np.testing.assert_allclose(a[1], b[1], atol=1e-9)
@@ -271,9 +271,9 @@ _S2R = {
         {},
         {"lam": 1.0, "control": {"stance_no_contact": "zero", "gravity_compensation": False, "kp": 300.0}},
         {"lam": 0.01, "sim2real": _S2R},
-        {"lam": 1.0, "control": {"swing_damping": "base"}},
+        {"lam": 1.0, "control": {"swing_damping": "world", "stance_no_contact": "hold"}},
     ],
-    ids=["lam0.3", "zero_rule_no_gravcomp", "lam0.01_sim2real", "base_damping"],
+    ids=["lam0.3", "zero_rule_no_gravcomp", "lam0.01_sim2real", "world_damping_hold"],
 )
 def test_in_step_conversion_equals_the_kernel(cfg):
     """The conversion inside MuJoCo's step (`fullbody.in_step`, one Batch.step(nstep) per period) and the
@@ -333,7 +333,12 @@ def test_latch_holds_a_free_stance_foot_where_its_swing_was_going():
     drift = {}
     for rule in ("hold", "latch"):
         sim = FullBodySim(
-            FullBodyConfig(num_envs=1, lam=1.0, threads=1, control=ControlConfig(stance_no_contact=rule))
+            FullBodyConfig(
+                num_envs=1,
+                lam=1.0,
+                threads=1,
+                control=ControlConfig(stance_no_contact=rule, swing_damping="world"),
+            )
         )
         init = _init(1, 2.0)
         init.lin_vel[:] = torch.tensor([0.0, 0.0, -3.7])

@@ -362,7 +362,8 @@ class TrainConfig:
         backend (`resolved.env.backend`) lacks `torque_limited` (2026-12-14 16:40 UTC), `env.torque_limited` is
         set false, so resuming and evaluating it (the zoo's entries included) rebuild what produced it. The same
         for the full body's control: a resolved `control` section without `swing_damping` (2026-12-14 18:35 UTC) is
-        kept as recorded, with the world-velocity damping every run before it used (`ControlConfig`)."""
+        kept as recorded (its `stance_no_contact` "hold" included), with the world-velocity damping every run
+        before it used (`ControlConfig`; both defaults changed at 19:10 UTC)."""
         cfg = _from_dict(cls, data, prefix="")
         backend = ((cfg.resolved.get("env") or {}).get("backend") or {}) if cfg.resolved else {}
         if isinstance(backend, dict) and "workspace_radius" in backend and "torque_limited" not in backend:
