@@ -312,10 +312,7 @@ SOLVER_VARIANTS: tuple[tuple[str, dict], ...] = (
 
 def _trot_policy_env(physics: dict, num_envs: int, seed: int = 3):
     """The zoo's SRB trot policy bound to a full-body trot env at lambda = 1 with the given solver options."""
-    import dataclasses
-
-    from mhit_core.env import MotionEnvConfig
-    from mhit_core.fullbody.sim import FullBodyConfig
+    from mhit_core.env import backend_overrides
     from mhit_core.training.checkpoints import bind_policy, load_actor
     from mhit_core.training.methods import METHOD_SPECS
     from mhit_core.training.runner import build_env
@@ -323,9 +320,8 @@ def _trot_policy_env(physics: dict, num_envs: int, seed: int = 3):
 
     actor, cfg, _ = load_actor(str(Path(__file__).resolve().parents[1] / "zoo" / "trot" / "policy.pt"))
     # the SRB run's env overrides may name SRB-only settings (its config loads with `torque_limited` pinned off)
-    known = {f.name for t in (MotionEnvConfig, FullBodyConfig) for f in dataclasses.fields(t)} | {"motion"}
-    env = {k: v for k, v in cfg.env.items() if k in known}
-    cfg.method, cfg.env = "vanilla", {**env, "threads": 1, "physics": physics}
+    cfg.method = "vanilla"
+    cfg.env = {**backend_overrides(cfg.env, "fullbody"), "threads": 1, "physics": physics}
     env = build_env(cfg, METHOD_SPECS["vanilla"], num_envs=num_envs, seed=seed)
     venv, policy = bind_policy(actor, MotionVecEnv(env))
     return env, venv, policy

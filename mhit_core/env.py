@@ -916,6 +916,23 @@ def _split_overrides(overrides: dict[str, Any], *targets: type) -> list[dict[str
     return out
 
 
+def backend_overrides(overrides: dict[str, Any], backend: str) -> dict[str, Any]:
+    """The part of a run's env overrides that `make_env` takes for `backend`: a run's overrides can name settings of
+    the backend it trained on only (an SRB run's `substeps`, its pinned `torque_limited`), which a viewer or a
+    benchmark that runs the same policy on the other backend must leave out."""
+    if backend == "srb":
+        from mhit_core.srb.sim import SRBConfig as BackendConfig
+    elif backend == "fullbody":
+        from mhit_core.fullbody.sim import FullBodyConfig as BackendConfig
+    else:
+        raise ValueError(f"unknown backend {backend!r}; choose 'srb' or 'fullbody'")
+    known = {f.name for t in (MotionEnvConfig, BackendConfig) for f in dataclasses.fields(t)} | {
+        "motion",
+        "seed",
+    }
+    return {k: v for k, v in overrides.items() if k in known}
+
+
 def make_env(
     motion_name: str,
     backend: str = "srb",
@@ -955,4 +972,4 @@ def make_env(
     return MotionEnv(m, sim, MotionEnvConfig(**env_kw))
 
 
-__all__ = ["InitNoise", "MotionEnv", "MotionEnvConfig", "make_env"]
+__all__ = ["InitNoise", "MotionEnv", "MotionEnvConfig", "backend_overrides", "make_env"]

@@ -256,3 +256,17 @@ def test_compile_after_switches_to_the_compiled_step_mid_run():
     assert d["resets"] >= 16 and d["obs"] < 1e-4 and d["reward"] < 1e-5, d
     with pytest.raises(ValueError, match="compile_after"):
         MotionEnvConfig(compile_after=-1)
+
+
+def test_backend_overrides_keep_what_the_other_backend_takes():
+    """A run's env overrides carried to the other backend (viewer lanes, the solver study): settings that backend
+    lacks are left out, shared ones kept; `make_env` then accepts the rest."""
+    from mhit_core.env import backend_overrides
+
+    srb_run = {"torque_limited": False, "substeps": 2, "episode_length_s": 3.0, "seed": 4}
+    kept = backend_overrides(srb_run, "fullbody")
+    assert kept == {"episode_length_s": 3.0, "seed": 4}
+    make_env("backflip", backend="fullbody", num_envs=1, **{**kept, "threads": 1})
+    assert backend_overrides({"threads": 1, "mu": 0.7}, "srb") == {"mu": 0.7}
+    with pytest.raises(ValueError, match="backend"):
+        backend_overrides({}, "gpu")

@@ -291,6 +291,20 @@ def test_in_step_conversion_equals_the_kernel(cfg):
     torch.testing.assert_close(a[2], b[2], atol=1e-9, rtol=0)
 
 
+def _spinning_flight(control: ControlConfig) -> tuple[FullBodySim, np.ndarray]:
+    """One robot at lambda = 1, 2 m up, falling at 3.7 m/s and pitching at 9 rad/s (a backflip's flight), and its
+    feet's base-frame home positions (the targets the two tests below hold the feet to)."""
+    from mhit_core.control import leg_kinematics
+
+    sim = FullBodySim(FullBodyConfig(num_envs=1, lam=1.0, threads=1, control=control))
+    init = _init(1, 2.0)
+    init.lin_vel[:] = torch.tensor([0.0, 0.0, -3.7])
+    init.ang_vel[:] = torch.tensor([0.0, -9.0, 0.0])
+    sim.reset(torch.arange(1), init)
+    feet_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
+    return sim, feet_b
+
+
 def test_base_damping_keeps_swing_feet_on_trunk_fixed_targets_in_a_spinning_flight():
     """`ControlConfig.swing_damping`: in a flip's flight (9 rad/s about -y, falling at 3.7 m/s, far above the floor)
     with every foot's target fixed in the trunk frame, damping the foot's world velocity drags the feet behind the
@@ -300,14 +314,7 @@ def test_base_damping_keeps_swing_feet_on_trunk_fixed_targets_in_a_spinning_flig
 
     errors = {}
     for mode in ("world", "base"):
-        sim = FullBodySim(
-            FullBodyConfig(num_envs=1, lam=1.0, threads=1, control=ControlConfig(swing_damping=mode))
-        )
-        init = _init(1, 2.0)
-        init.lin_vel[:] = torch.tensor([0.0, 0.0, -3.7])
-        init.ang_vel[:] = torch.tensor([0.0, -9.0, 0.0])
-        sim.reset(torch.arange(1), init)
-        target_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
+        sim, target_b = _spinning_flight(ControlConfig(swing_damping=mode))
         err = []
         for _ in range(8):  # 0.16 s
             q = sim.batch.bind("qpos")
@@ -332,26 +339,13 @@ def test_latch_holds_a_free_stance_foot_where_its_swing_was_going():
 
     drift = {}
     for rule in ("hold", "latch"):
-        sim = FullBodySim(
-            FullBodyConfig(
-                num_envs=1,
-                lam=1.0,
-                threads=1,
-                control=ControlConfig(stance_no_contact=rule, swing_damping="world"),
-            )
-        )
-        init = _init(1, 2.0)
-        init.lin_vel[:] = torch.tensor([0.0, 0.0, -3.7])
-        init.ang_vel[:] = torch.tensor([0.0, -9.0, 0.0])
-        sim.reset(torch.arange(1), init)
-        goal_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
+        sim, goal_b = _spinning_flight(ControlConfig(stance_no_contact=rule, swing_damping="world"))
         err = []
         for k in range(8):
             q = sim.batch.bind("qpos")
             target_w = q[:, None, 0:3] + np.einsum("nij,nlj->nli", quat_to_rot(q[:, 3:7]), goal_b)
-            stance = torch.full(
-                (1, 4), k > 0
-            )  # one swing period toward goal_b, then planned stance in the air
+            # one swing period toward goal_b, then planned stance in the air
+            stance = torch.full((1, 4), k > 0)
             sim.step(LegCommand(stance, torch.zeros(1, 4, 3), torch.tensor(target_w)))
             p_b, _ = leg_kinematics(sim.batch.bind("qpos")[:, 7:].reshape(1, 4, 3).copy())
             err.append(np.linalg.norm(p_b - goal_b, axis=-1).mean())

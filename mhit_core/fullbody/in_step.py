@@ -39,10 +39,8 @@ from mhit_core.robot.scenes import USERDATA_SIZE
 MAGIC = 7.130151e22  # userdata[0] of a copy whose conversion runs in the step
 SLOT = {
     "magic": (0, 1),
-    "params": (
-        1,
-        9,
-    ),  # kp, kd, mu, grf_max, zero_rule, gravity_comp, torque_speed_on, strength_on, base_damping
+    # kp, kd, mu, grf_max, zero_rule, gravity_comp, torque_speed_on, strength_on, base_damping
+    "params": (1, 9),
     "stance": (10, 4),
     "use_hold": (14, 4),
     "grf_cmd": (18, 12),  # the commanded world GRF before the cone (re-projected if the surface changes)

@@ -328,7 +328,7 @@ def substep_torques(
     kd: float,
     gravity_comp: bool,
     tau_out: np.ndarray,
-    world_damping: bool = True,
+    world_damping: bool,
 ) -> int:
     """Contacts of this substep into `in_contact`; then, unless a stance foot's surface normal changed (returns
     how many did, flagged in `moved`, torques not written), the clipped joint torques into `tau_out` (N, 12).

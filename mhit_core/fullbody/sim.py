@@ -476,14 +476,14 @@ class FullBodySim:
             stance, grf_cmd, target = self._delay_command(stance, grf_cmd, target)
         bad_target = ~np.isfinite(target).all(-1)  # a non-finite swing target falls back to holding the foot
         t_start = self._time.copy()
-        _, normal = self._contacts()
+        found, normal = self._contacts()
         grf = self._project(grf_cmd, normal)
         # stance-not-in-contact (and bad-target) feet hold a base-frame point: their position of the period's start
         # ("hold"), or, held from the period they entered planned stance in the air on, where their swing was
         # going ("latch", `_latch_hold`)
         hold_b, _ = leg_kinematics(self._qpos[:, 7:].reshape(n, 4, 3))
         if self.cfg.control.stance_no_contact == "latch":
-            hold_b = self._latch_hold(stance, hold_b, target)
+            hold_b = self._latch_hold(stance & ~found, stance, hold_b, target)
         with np.errstate(invalid="ignore", over="ignore"):  # a corrupted copy is caught by the guard below
             self._substeps(stance, grf_cmd, grf, normal, np.nan_to_num(target), stance | bad_target, hold_b)
         self._guard(t_start)
@@ -561,13 +561,13 @@ class FullBodySim:
         grf = v(u, "grf").reshape(n, 4, 3)
         self._grf_applied[:] = np.where(self._in_contact[..., None], grf, 0.0)
 
-    def _latch_hold(self, stance: np.ndarray, here_b: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def _latch_hold(
+        self, free: np.ndarray, stance: np.ndarray, here_b: np.ndarray, target: np.ndarray
+    ) -> np.ndarray:
         """The "latch" rule: a stance foot not in contact holds, until it touches something or swings again, the
         base-frame point it latched when it became free: the previous period's swing target if it was swinging
         (what the SRB's massless foot reached, paper-notes item 4), else where it is. "hold" re-takes the point
         every period, so a foot the PD cannot hold still (a leg trailing in a flip) keeps what it drifted."""
-        found, _ = self._contacts()
-        free = stance & ~found
         new = free & ~self._latched
         src = np.where(np.isfinite(self._swing_b), self._swing_b, here_b)
         self._latch_b[new] = src[new]

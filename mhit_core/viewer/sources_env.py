@@ -46,28 +46,12 @@ def load_actor(path: str | Path) -> tuple[Policy, dict]:
 
 
 def _make_env(motion: str, backend: str, num_envs: int, env_overrides: dict | None = None) -> Any:
-    from mhit_core.env import make_env
+    from mhit_core.env import backend_overrides, make_env
 
-    kw = dict(env_overrides or {})
+    kw = backend_overrides(dict(env_overrides or {}), backend)  # e.g. an SRB run's substeps on the full body
     if backend == "fullbody":
         kw.setdefault("threads", 1)  # one robot per lane: MuJoCo's batch threads would only contend
-    try:
-        return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **kw)
-    except TypeError:
-        # A run's env overrides can name settings of the backend it trained on only (e.g. SRB substeps);
-        # keep those the other backend also has.
-        keep = {k: v for k, v in kw.items() if _accepts(motion, backend, k, v)}
-        return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **keep)
-
-
-def _accepts(motion: str, backend: str, key: str, value: Any) -> bool:
-    from mhit_core.env import make_env
-
-    try:
-        make_env(motion, backend=backend, num_envs=1, device="cpu", **{key: value})
-    except TypeError:
-        return False
-    return True
+    return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **kw)
 
 
 def _set_lambda(env: Any, lam: float) -> None:
