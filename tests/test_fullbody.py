@@ -548,6 +548,35 @@ def test_state_is_computed_once_per_physics_state():
     assert float(sim.state().pos[2, 0]) == pytest.approx(1.25)
 
 
+def test_state_kernel_equals_the_numpy_reference():
+    """`state_kernel.kinematic_state` (one compiled pass) and `_kinematic_state_np` (array ops) agree on spinning,
+    tumbling copies with feet in and out of contact, and the state the env reads is the kernel's."""
+    from mhit_core.fullbody import state_kernel
+    from mhit_core.srb.dynamics import so3_exp
+
+    if not state_kernel.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    n = 8
+    sim = FullBodySim(FullBodyConfig(num_envs=n, threads=1))
+    g = torch.Generator().manual_seed(3)
+    rot = so3_exp(2.0 * (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5)).float()
+    z = torch.rand(n, generator=g) * 0.2 + 0.2  # some copies start below the home height: feet in contact
+    sim.reset(
+        torch.arange(n), BodyInit(torch.stack([z * 0, z * 0, z], 1), rot, torch.zeros(n, 3), 4 * rot[:, 0])
+    )
+    for _ in range(10):
+        sim.step_torque(np.random.default_rng(1).uniform(-10, 10, 12))
+        ref = sim._kinematic_state_np()
+        got = state_kernel.kinematic_state(sim._qpos, sim._qvel, sim._sens)
+        for a, b in zip(got, ref, strict=True):
+            assert a.shape == b.shape and a.dtype == b.dtype
+            np.testing.assert_allclose(a, b, atol=1e-12)
+        s = sim._compute_state()
+        np.testing.assert_allclose(s.feet.numpy(), ref[2], atol=1e-6)
+    assert ref[3].any() and not ref[3].all()  # both kinds of foot were compared
+    assert np.abs(ref[1]).max() > 1.0  # and a real spin
+
+
 def test_physics_options_apply_and_are_validated():
     from mhit_core.fullbody.sim import PhysicsOptions
 
@@ -613,3 +642,24 @@ def test_reset_places_the_feet_where_the_srb_does():
     joints = sim.batch.bind("qpos")[:, 7:]
     assert np.array_equal(joints[0], go1.HOME_JOINTS) and np.array_equal(joints[2], go1.HOME_JOINTS)
     assert np.abs(joints[1] - go1.HOME_JOINTS).max() > 0.01  # the lowered body bends its legs
+
+
+def test_reset_kernel_equals_the_array_reference():
+    """`reset_kernel.reset_joints` (one compiled pass) and `_reset_joints_np` (array ops) give the same joints on
+    flat ground and by the wall (feet pushed out of the floor, out of the wall's inside, and not at all)."""
+    from mhit_core.fullbody import reset_kernel
+    from mhit_core.srb.dynamics import so3_exp
+
+    if not reset_kernel.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    g = torch.Generator().manual_seed(4)
+    n = 400
+    rot = so3_exp(0.6 * (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5)).numpy()
+    pos = torch.rand(n, 3, generator=g, dtype=torch.float64).numpy() * [1.2, 0.2, 0.1]
+    pos[:, 2] += go1.HOME_HEIGHT - 0.07  # below, at and above the home height
+    for scene in ("flat", "wall"):
+        sim = FullBodySim(FullBodyConfig(num_envs=1, threads=1, scene=SceneConfig(kind=scene)))
+        got, ref = sim._reset_joints(pos, rot), sim._reset_joints_np(pos, rot)
+        np.testing.assert_allclose(got, ref, atol=1e-12)
+        home = (ref == go1.HOME_JOINTS).all(1)
+        assert home.any() and (~home).sum() > n // 2  # rows left at home and rows bent were both compared

@@ -40,7 +40,7 @@ from mhit_core.control import (
     project_friction_cone,
     quat_to_rot,
 )
-from mhit_core.fullbody import in_step, kernels
+from mhit_core.fullbody import in_step, kernels, reset_kernel, state_kernel
 from mhit_core.fullbody import sim2real as s2r
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig, build_model, environment_geom_names
@@ -389,6 +389,13 @@ class FullBodySim:
         otherwise start with the feet up to 7 mm inside the floor, and MuJoCo's penetration recovery pops the
         robot into the air for its first periods, where the SRB starts in contact. Rows with no foot pushed keep
         `go1.HOME_JOINTS` exactly (mid-air restarts)."""
+        if reset_kernel.HAVE_NUMBA:
+            lo, hi, _ = self._surfaces
+            return reset_kernel.reset_joints(pos, rot, lo.numpy(), hi.numpy(), go1.FOOT_RADIUS)
+        return self._reset_joints_np(pos, rot)
+
+    def _reset_joints_np(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """`_reset_joints` in array ops: the reference of `reset_kernel.reset_joints` (and its fallback)."""
         n = pos.shape[0]
         joints = np.tile(go1.HOME_JOINTS, (n, 1))
         feet = pos[:, None, :] + np.einsum("nij,kj->nki", rot, go1.NOMINAL_FEET)
@@ -468,7 +475,6 @@ class FullBodySim:
 
     def step(self, cmd: LegCommand) -> None:
         """One control period of `substeps` physics steps with the Sec. IV-B conversion at every substep."""
-        n = self.num_envs
         stance = cmd.stance.detach().cpu().numpy().astype(bool)
         grf_cmd = np.nan_to_num(cmd.grf.detach().cpu().double().numpy(), nan=0.0, posinf=0.0, neginf=0.0)
         target = cmd.foot_target.detach().cpu().double().numpy()
@@ -481,9 +487,9 @@ class FullBodySim:
         # stance-not-in-contact (and bad-target) feet hold a base-frame point: their position of the period's start
         # ("hold"), or, held from the period they entered planned stance in the air on, where their swing was
         # going ("latch", `_latch_hold`)
-        hold_b, _ = leg_kinematics(self._qpos[:, 7:].reshape(n, 4, 3))
+        rot, _, _, _, hold_b = self._kinematic_state()
         if self.cfg.control.stance_no_contact == "latch":
-            hold_b = self._latch_hold(stance & ~found, stance, hold_b, target)
+            hold_b = self._latch_hold(stance & ~found, stance, hold_b, target, rot)
         with np.errstate(invalid="ignore", over="ignore"):  # a corrupted copy is caught by the guard below
             self._substeps(stance, grf_cmd, grf, normal, np.nan_to_num(target), stance | bad_target, hold_b)
         self._guard(t_start)
@@ -562,7 +568,7 @@ class FullBodySim:
         self._grf_applied[:] = np.where(self._in_contact[..., None], grf, 0.0)
 
     def _latch_hold(
-        self, free: np.ndarray, stance: np.ndarray, here_b: np.ndarray, target: np.ndarray
+        self, free: np.ndarray, stance: np.ndarray, here_b: np.ndarray, target: np.ndarray, rot: np.ndarray
     ) -> np.ndarray:
         """The "latch" rule: a stance foot not in contact holds, until it touches something or swings again, the
         base-frame point it latched when it became free: the previous period's swing target if it was swinging
@@ -572,7 +578,6 @@ class FullBodySim:
         src = np.where(np.isfinite(self._swing_b), self._swing_b, here_b)
         self._latch_b[new] = src[new]
         self._latched = free
-        rot = quat_to_rot(self._qpos[:, 3:7])
         swing_b = np.einsum("nji,nlj->nli", rot, target - self._qpos[:, None, 0:3])  # R^T (target - base)
         self._swing_b = np.where(~stance[..., None] & np.isfinite(swing_b), swing_b, np.nan)
         return np.where(free[..., None], self._latch_b, here_b)
@@ -700,20 +705,34 @@ class FullBodySim:
     # ------------------------------------------------------------------------------------------------ state
     def _state_np(self) -> dict[str, np.ndarray]:
         """The kinematic part of the state in numpy (what a robot's sensors could measure, and the truth)."""
-        n = self.num_envs
         qpos, qvel = self._qpos, self._qvel
-        rot = quat_to_rot(qpos[:, 3:7])
-        p_b, _ = leg_kinematics(qpos[:, 7:].reshape(n, 4, 3))
-        found, _ = self._contacts()
+        rot, ang_vel, feet, found, _ = self._kinematic_state()
         return {
             "pos": qpos[:, 0:3].copy(),
             "rot": rot,
             "lin_vel": qvel[:, 0:3].copy(),
-            "ang_vel": np.einsum("nij,nj->ni", rot, qvel[:, 3:6]),
-            "feet": qpos[:, None, 0:3] + np.einsum("nij,nlj->nli", rot, p_b),
+            "ang_vel": ang_vel,
+            "feet": feet,
             "contact": found,
             "proprio": np.concatenate([qpos[:, 7:], qvel[:, 6:], self._tau], axis=1),
         }
+
+    def _kinematic_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rotation (N, 3, 3), world angular velocity (N, 3), feet in the world (N, 4, 3), contacts (N, 4) and feet
+        in the base frame (N, 4, 3) of the current physics state."""
+        if state_kernel.HAVE_NUMBA:
+            return state_kernel.kinematic_state(self._qpos, self._qvel, self._sens)
+        return self._kinematic_state_np()
+
+    def _kinematic_state_np(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`_kinematic_state` one array op per term: the reference of `state_kernel.kinematic_state` (and its
+        fallback without numba)."""
+        qpos, qvel = self._qpos, self._qvel
+        rot = quat_to_rot(qpos[:, 3:7])
+        p_b, _ = leg_kinematics(qpos[:, 7:].reshape(self.num_envs, 4, 3))
+        found, _ = self._contacts()
+        ang_vel = np.einsum("nij,nj->ni", rot, qvel[:, 3:6])
+        return rot, ang_vel, qpos[:, None, 0:3] + np.einsum("nij,nlj->nli", rot, p_b), found, p_b
 
     def _t(self, a: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         return torch.as_tensor(np.ascontiguousarray(a)).to(device=self.device, dtype=dtype)

@@ -239,12 +239,12 @@ class EstimatorActor(MLPModel):
     def policy_input(self, obs: TensorDict) -> torch.Tensor:
         """The 30-number policy group the actor's MLP sees (before its normaliser)."""
         c = self.estimator_cfg
+        cached = obs.get(POLICY_INPUT_KEY, None)  # PPO's epochs: computed once per update (EstimatorPPO)
+        if cached is not None:
+            return cached
         policy = obs[c.policy_group]
         if c.privileged:
             return policy
-        cached = obs.get(POLICY_INPUT_KEY, None)
-        if cached is not None:
-            return cached
         with torch.no_grad():
             vel, prob = self.estimate(obs)
         lin, con = POLICY_SLICES["lin_vel_b"], POLICY_SLICES["contact"]
@@ -286,12 +286,20 @@ class EstimatorActor(MLPModel):
         return self.obs_normalizer(self.policy_input(obs))
 
     def update_normalization(self, obs: TensorDict) -> None:
-        """The policy normaliser follows what the policy sees (estimated values); the estimator's its input."""
+        """The policy normaliser follows what the policy sees (estimated values); the estimator's its input.
+        Observations without the history group are EstimatorPPO's view for PPO's epochs: it updates the
+        estimator's normaliser itself (`update_estimator_normalization`), from the rows it gathered."""
         with torch.no_grad():
             if self.obs_normalization:
                 self.obs_normalizer.update(self.policy_input(obs))  # type: ignore[operator]
-            if self.estimator_cfg.obs_normalization:
-                self.estimator_normalizer.update(self.estimator_input(obs))  # type: ignore[operator]
+            if self.estimator_cfg.history_group in obs.keys():  # noqa: SIM118 - TensorDict keys
+                self.update_estimator_normalization(self.estimator_input(obs))
+
+    def update_estimator_normalization(self, x: torch.Tensor) -> None:
+        """Update the estimator's input normaliser with input rows x (N, input dim)."""
+        if self.estimator_cfg.obs_normalization:
+            with torch.no_grad():
+                self.estimator_normalizer.update(x)  # type: ignore[operator]
 
     def load_state_dict(self, state_dict: dict[str, Any], strict: bool = True, assign: bool = False) -> Any:
         """Also accepts a plain MLPModel actor (an SRB checkpoint): the policy loads, the estimator stays fresh."""
@@ -443,11 +451,18 @@ class EstimatorPPO(PPO):
             # PPO's epochs re-read every stored row 8 times; the estimator is fixed until after them, so its
             # substituted policy inputs are computed once here (bit-identical to recomputing them per minibatch)
             stored = self.storage.observations
-            stored[POLICY_INPUT_KEY] = actor.policy_input(obs).reshape(*stored.batch_size, -1)
+            policy_in = actor.policy_input(obs).reshape(*stored.batch_size, -1)
+        # PPO's minibatches gather every stored group row by row; its epochs read only the policy inputs and the
+        # critic's groups, so they see a view of those (the estimator's history, 180 numbers a row, is the
+        # largest group and is read by the estimator's own epochs below from `data`)
+        keep = [g for g in self.critic.obs_groups if g in stored.keys()]  # noqa: SIM118 - TensorDict keys
+        self.storage.observations = stored.select(*keep)
+        self.storage.observations[POLICY_INPUT_KEY] = policy_in
         try:
-            losses = super().update()
+            losses = super().update()  # ends with the normalisers' update over the view: the policy's
         finally:
-            stored.pop(POLICY_INPUT_KEY, None)  # the next rollout writes observations without it
+            self.storage.observations = stored  # the next rollout writes every group again
+        actor.update_estimator_normalization(data[0])  # and the estimator's, at the same point as before
         train_loss = self._update_estimator(actor, data)
         losses["estimator"] = train_loss
         self.estimator_metrics = {
