@@ -499,6 +499,10 @@ def _iteration(args: argparse.Namespace) -> int:
         "collect_s": sum(r["perf/collect_s"] for r in rows) / len(rows),
         "env_s": sum(r["perf/env_s"] for r in rows) / len(rows),
         "learn_s": sum(r["perf/learn_s"] for r in rows) / len(rows),
+        # where the collect goes: the physics substeps (MuJoCo with the conversion) of the rollout; the rest of
+        # env_s is the task's Python (commands, rewards, resets, observations); of learn_s, the estimator's epochs
+        "physics_s": sum(r.get("perf/physics_s", 0.0) for r in rows) / len(rows),
+        "estimator_update_s": sum(r.get("perf/estimator_update_s", 0.0) for r in rows) / len(rows),
         "raw_physics_s": floor_wall,
         "raw_physics_cpu_s": floor_cpu,
         "physics_share": floor_wall / (sum(wall) / len(wall)),
@@ -510,7 +514,8 @@ def _iteration(args: argparse.Namespace) -> int:
         print(
             f"{args.method} {args.motion} lambda={lam:.3g} ({out['substeps']} substeps), {n} envs x {periods} periods, "
             f"{args.threads} threads: iteration {out['iteration_s']:.2f} s (CPU {out['iteration_cpu_s']:.2f} s) = "
-            f"collect {out['collect_s']:.2f} s (env {out['env_s']:.2f} s) + update {out['learn_s']:.2f} s; raw "
+            f"collect {out['collect_s']:.2f} s (env {out['env_s']:.2f} s, of it physics {out['physics_s']:.2f} s) + "
+            f"update {out['learn_s']:.2f} s (estimator {out['estimator_update_s']:.2f} s); raw "
             f"physics of the same steps {floor_wall:.2f} s (CPU {floor_cpu:.2f} s), physics share "
             f"{out['physics_share']:.2f}; bar <= 3 s"
         )

@@ -218,6 +218,10 @@ def test_privileged_ablation_switch_in_a_run(tmp_path):
     assert all(
         x["metrics"]["estimator/privileged"] == 1.0 and "estimator/vel_rmse" in x["metrics"] for x in lines
     )
+    for x in lines:  # where the iteration's time went: the physics within the env, the estimator within learn
+        m = x["metrics"]
+        assert 0.0 < m["perf/physics_s"] < m["perf/env_s"] < m["perf/collect_s"]
+        assert 0.0 < m["perf/estimator_update_s"] < m["perf/learn_s"]
     actor, cfg, _ = load_actor(run)
     assert isinstance(actor, EstimatorActor) and actor.estimator_cfg.privileged
     env, policy = bind_policy(actor, build_env(cfg, get_method("dt"), num_envs=3))

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -247,6 +248,9 @@ class FullBodySim:
         self._user = self.batch.bind("userdata")
         self.set_conversion(cfg.conversion)
         self.nonfinite_total = 0
+        # wall seconds spent in the control periods' physics substeps (MuJoCo's steps with the Sec. IV-B conversion)
+        # since construction: the trainer reports each iteration's share (`perf/physics_s`)
+        self.physics_s = 0.0
         self._state: BodyState | None = None  # state() of the current physics state (invalidate_state)
         self.lam = cfg.lam
         self.substeps = cfg.timestep.nominal_substeps
@@ -490,8 +494,10 @@ class FullBodySim:
         rot, _, _, _, hold_b = self._kinematic_state()
         if self.cfg.control.stance_no_contact == "latch":
             hold_b = self._latch_hold(stance & ~found, stance, hold_b, target, rot)
+        t0 = time.perf_counter()
         with np.errstate(invalid="ignore", over="ignore"):  # a corrupted copy is caught by the guard below
             self._substeps(stance, grf_cmd, grf, normal, np.nan_to_num(target), stance | bad_target, hold_b)
+        self.physics_s += time.perf_counter() - t0
         self._guard(t_start)
         self._record_sensed()
 

@@ -24,6 +24,7 @@ See docs/estimator.md for every choice and the runner's wiring (`estimator_train
 from __future__ import annotations
 
 import copy
+import time
 from itertools import chain
 from typing import Any
 
@@ -463,7 +464,9 @@ class EstimatorPPO(PPO):
         finally:
             self.storage.observations = stored  # the next rollout writes every group again
         actor.update_estimator_normalization(data[0])  # and the estimator's, at the same point as before
+        t0 = time.perf_counter()
         train_loss = self._update_estimator(actor, data)
+        update_s = time.perf_counter() - t0
         losses["estimator"] = train_loss
         self.estimator_metrics = {
             "estimator/loss": float(before["loss"]),
@@ -472,6 +475,7 @@ class EstimatorPPO(PPO):
             "estimator/vel_rmse": float(before["vel_rmse"]),
             "estimator/contact_accuracy": float(before["contact_accuracy"]),
             "estimator/train_loss": train_loss,
+            "perf/estimator_update_s": update_s,  # its epochs' share of the iteration's learn_s
         }
         return losses
 

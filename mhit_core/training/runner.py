@@ -484,6 +484,7 @@ class Trainer:
         self.set_lambda_for(it)
         self.set_privileged_for(it)
         t0 = time.perf_counter()
+        physics0 = self._physics_s()
         obs = venv.get_observations()
         torch.set_num_threads(self.rollout_threads)
         with torch.inference_mode():
@@ -496,7 +497,16 @@ class Trainer:
         torch.set_num_threads(self.update_threads)
         losses = alg.update()
         t2 = time.perf_counter()
-        return self._metrics(losses, t1 - t0, t2 - t1)
+        m = self._metrics(losses, t1 - t0, t2 - t1)
+        physics1 = self._physics_s()
+        if physics1 is not None and physics0 is not None:
+            m["perf/physics_s"] = physics1 - physics0
+        return m
+
+    def _physics_s(self) -> float | None:
+        """The backend's cumulative physics wall time (full body), None for a backend that does not keep one."""
+        value = getattr(getattr(self.env, "backend", None), "physics_s", None)
+        return float(value) if value is not None else None
 
     def _metrics(self, losses: dict[str, float], collect_s: float, learn_s: float) -> dict[str, float]:
         st = self.venv.pop_stats()
