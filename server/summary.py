@@ -102,7 +102,8 @@ def summarize(
             series[run_id][0].append(it)
             series[run_id][1].append(v)
     evals = {run.id: _read_eval(s, run.id) for _, run in rows}
-    cfg = ComparisonConfig(return_key=key or ComparisonConfig.return_key)
+    # the dashboard's comparison is live: every run counts, each row carries its state
+    cfg = ComparisonConfig(return_key=key or ComparisonConfig.return_key, include_unfinished=True)
     out = compare(
         [
             RunSeries(

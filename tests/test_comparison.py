@@ -107,6 +107,30 @@ def test_compare_picks_best_seed_and_normalizes_over_compared_methods():
     assert m["converged_iteration"]["mean"] == 0.0
 
 
+def test_unfinished_runs_stay_out_of_the_aggregates_unless_asked():
+    """A run still running (or stopped to resume) is listed with its current figures and drawn on its own, but
+    does not move the means, the normalization or the best seed; `include_unfinished` counts it (a live view)."""
+    runs = [
+        RunSeries("mhit", 0, range(20), [10.0] * 20, eval={"success_rate": 0.9}, state="succeeded"),
+        RunSeries("mhit", 1, range(8), [30.0] * 8, eval={"success_rate": 1.0}, state="running"),
+        RunSeries("dt", 0, range(20), [5.0] * 20, state="cancelled"),
+    ]
+    out = cmp.compare(runs, methods=["mhit", "dt"], cfg=ComparisonConfig(final_window_min=10))
+    m, d = out["methods"]["mhit"], out["methods"]["dt"]
+    assert out["best_method_mean_final_return"] == 10.0  # seed 1's 30 is not a final figure yet
+    assert m["final_return"]["n"] == 1 and m["final_return"]["mean"] == 10.0 and m["best_seed"] == 0
+    assert [r["in_aggregates"] for r in m["runs"]] == [True, False]
+    assert m["runs"][1]["final_return"] == 30.0 and m["runs"][1]["normalized_return"] == 3.0
+    assert m["curve"]["count"] == [1] * 20 and max(m["curve"]["max"]) == 10.0
+    assert [(p["seed"], p["state"], len(p["iterations"])) for p in m["partial_curves"]] == [(1, "running", 8)]
+    assert d["final_return"]["n"] == 0 and d["best_seed"] is None and d["curve"]["iterations"] == []
+    live = cmp.compare(
+        runs, methods=["mhit", "dt"], cfg=ComparisonConfig(final_window_min=10, include_unfinished=True)
+    )
+    assert live["best_method_mean_final_return"] == 20.0 and live["methods"]["mhit"]["best_seed"] == 1
+    assert live["methods"]["dt"]["final_return"]["n"] == 1 and not live["methods"]["mhit"]["partial_curves"]
+
+
 def test_load_run_reads_metrics_jsonl(tmp_path):
     run = tmp_path / "mhit" / "seed_3"
     run.mkdir(parents=True)
@@ -189,3 +213,39 @@ def test_report_from_hand_built_runs_with_disturbances(tmp_path):
         assert Path(f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert any(f.endswith("disturbance.png") for f in s["figures"])
     assert json.loads((tmp_path / "report" / "summary.json").read_text())["methods"]["dt"]["best_seed"] == 1
+    assert s["unfinished"] == [] and s["errors"] == []
+
+
+def test_report_of_a_sweep_in_progress(tmp_path):
+    """A sweep mid-way: the running and pending runs are unfinished, not errors; a failed one is an error."""
+    from mhit_core.evaluation.report import write_report
+
+    plan = {
+        "format": "mhit-sweep/1",
+        "motion": "backflip",
+        "methods": ["mhit", "dt", "it"],
+        "seeds": [0],
+        "runs": [],
+    }
+    for method, state, n in (("mhit", "succeeded", 30), ("dt", "running", 12)):
+        run = tmp_path / method / "seed_0"
+        run.mkdir(parents=True)
+        (run / "config.json").write_text(json.dumps({"method": method, "seed": 0, "motion": "backflip"}))
+        (run / "status.json").write_text(json.dumps({"state": state, "iteration": n - 1}))
+        (run / "metrics.jsonl").write_text(
+            "".join(json.dumps({"iteration": i, "metrics": {"return": float(i)}}) + "\n" for i in range(n))
+        )
+    plan["runs"] = [
+        {"method": "mhit", "seed": 0, "path": "mhit/seed_0", "state": "succeeded", "message": "done"},
+        {"method": "dt", "seed": 0, "path": "dt/seed_0", "state": "running", "message": "resume"},
+        {"method": "it", "seed": 0, "path": "it/seed_0", "state": "failed", "message": "exit 1"},
+    ]
+    (tmp_path / "sweep.json").write_text(json.dumps(plan))
+    s = write_report(tmp_path)
+    assert s["errors"] == [{"method": "it", "seed": 0, "message": "exit 1"}]
+    assert s["unfinished"] == [
+        {"method": "dt", "seed": 0, "state": "running", "iterations_done": 12},
+        {"method": "it", "seed": 0, "state": "failed", "iterations_done": 0},
+    ]
+    assert s["methods"]["mhit"]["final_return"]["n"] == 1 and s["methods"]["dt"]["final_return"]["n"] == 0
+    assert s["methods"]["dt"]["partial_curves"][0]["iterations"][-1] == 11

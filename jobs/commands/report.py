@@ -48,6 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--return-key", default=DEFAULT.return_key, help="metrics.jsonl key of the return")
     parser.add_argument(
+        "--include-unfinished",
+        action="store_true",
+        help="count runs that have not finished (running, stopped to resume, failed) in the means and bands",
+    )
+    parser.add_argument(
         "--tracking",
         action="store_true",
         help="trot: add the velocity-tracking RMSE (1.0 m/s, 0.3 rad/s) of each best seed on the full body",
@@ -68,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         final_window_min=args.final_window_min,
         smoothing=args.smoothing,
         converged_mode=args.converged_mode,
+        include_unfinished=args.include_unfinished,
     )
     try:
         cfg.validate()
@@ -103,8 +109,10 @@ def run(args: argparse.Namespace) -> int:
             def f(x: float | None, fmt: str) -> str:
                 return "-" if x is None else format(x, fmt)
 
+            counted = sum(r["in_aggregates"] for r in s["runs"])
+            runs = f"{len(s['runs'])}" + (f" ({counted} finished)" if counted != len(s["runs"]) else "")
             print(
-                f"{m:8s} runs {len(s['runs'])}  converged it {f(ci['mean'], '.1f')} "
+                f"{m:8s} runs {runs}  converged it {f(ci['mean'], '.1f')} "
                 f"[{f(ci['min'], '.0f')}, {f(ci['max'], '.0f')}]  normalized return {f(nr['mean'], '.3f')} "
                 f"(max-min {f(nr['max_min'], '.3f')})  best seed {s['best_seed']}"
             )
@@ -115,5 +123,10 @@ def run(args: argparse.Namespace) -> int:
             )
         for e in summary["errors"]:
             print(f"{e['method']:8s} seed {e['seed']}: {e['message']}")
+        for u in summary["unfinished"]:
+            where = "in" if cfg.include_unfinished else "not in"
+            print(
+                f"{u['method']:8s} seed {u['seed']}: {u['state']} at iteration {u['iterations_done']} ({where} the means)"
+            )
         print("wrote " + ", ".join(summary["figures"]))
     return 0

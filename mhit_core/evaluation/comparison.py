@@ -56,6 +56,10 @@ class ComparisonConfig:
     smoothing: int = 1  # trailing moving average (iterations) before the 99 % test; 1 = raw returns
     converged_mode: str = "first"  # "first": first crossing (paper); "stays": first index never to fall back
     best_seed_by: str = "success_rate"  # eval.json key that picks the best seed (ties: final mean return)
+    # the aggregates (final return, converged iteration, normalization, best seed, mean curve) take finished runs
+    # only (state "succeeded", or no recorded state); an unfinished one (running, stopped to resume, failed) is
+    # listed with its current figures and drawn on its own. True: every run counts (a live view).
+    include_unfinished: bool = False
 
     def validate(self) -> ComparisonConfig:
         if not 0.0 < self.final_window_fraction <= 1.0:
@@ -183,6 +187,20 @@ def normalized_returns(
     return out, best
 
 
+def finished(r: RunSeries) -> bool:
+    """Whether a run's figures are final: it succeeded, or it records no state (a bare run directory)."""
+    return r.state in (None, "succeeded")
+
+
+def _series_points(r: RunSeries, max_points: int | None) -> dict[str, list]:
+    """One run's (iterations, values), evenly downsampled to `max_points` (first and last kept)."""
+    its, vals = _clean(r.iterations, r.returns)
+    if max_points is not None and its.size > max_points:
+        idx = np.unique(np.round(np.linspace(0, its.size - 1, max(max_points, 2))).astype(np.int64))
+        its, vals = its[idx], vals[idx]
+    return {"iterations": its.tolist(), "values": vals.tolist()}
+
+
 def stats(xs: Iterable[float | None]) -> dict[str, float | None]:
     """mean, min, max and max-min of the values that are not None (all None when there are none)."""
     vals = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
@@ -278,15 +296,20 @@ def compare(
             by_method[r.method].append(r)
     for rs in by_method.values():
         rs.sort(key=lambda r: r.seed)
+    counted = {m: [cfg.include_unfinished or finished(r) for r in rs] for m, rs in by_method.items()}
     finals = {
         m: [final_mean(_clean(r.iterations, r.returns)[1], cfg) for r in rs] for m, rs in by_method.items()
     }
-    norm, best = normalized_returns(finals)
+    norm, best = normalized_returns(
+        {m: [f if c else None for f, c in zip(finals[m], counted[m], strict=True)] for m in finals}
+    )
     out_methods: dict[str, Any] = {}
     for m, rs in by_method.items():
         rows = []
-        for r, fin, nr in zip(rs, finals[m], norm[m], strict=True):
+        for r, fin, nr, c in zip(rs, finals[m], norm[m], counted[m], strict=True):
             its, vals = _clean(r.iterations, r.returns)
+            if not c:  # its current figure against the same normalization, outside the aggregates
+                nr = fin / best if (fin is not None and best is not None and best > 0.0) else None
             rows.append(
                 {
                     "seed": r.seed,
@@ -302,18 +325,26 @@ def compare(
                     else None,
                     "normalized_return": nr,
                     "success_rate": (r.eval or {}).get("success_rate"),
+                    "in_aggregates": c,
                     **({"error": r.extra["error"]} if r.extra.get("error") else {}),
                 }
             )
-        b = best_seed(rs, finals[m], cfg)
+        agg = [k for k, c in enumerate(counted[m]) if c]
+        b = best_seed([rs[k] for k in agg], [finals[m][k] for k in agg], cfg)
+        b = agg[b] if b is not None else None
         out_methods[m] = {
             "runs": rows,
-            "final_return": stats(finals[m]),
-            "converged_iteration": stats(row["converged_iteration"] for row in rows),
-            "normalized_return": stats(norm[m]),
+            "final_return": stats(finals[m][k] for k in agg),
+            "converged_iteration": stats(rows[k]["converged_iteration"] for k in agg),
+            "normalized_return": stats(norm[m][k] for k in agg),
             "best_seed": rs[b].seed if b is not None else None,
             "best_seed_metrics": motion_metrics(rs[b].eval) if b is not None else {},
-            "curve": learning_curve([(r.iterations, r.returns) for r in rs], max_points=max_points),
+            "curve": learning_curve([(rs[k].iterations, rs[k].returns) for k in agg], max_points=max_points),
+            "partial_curves": [
+                {"seed": r.seed, "state": r.state, **_series_points(r, max_points)}
+                for r, c in zip(rs, counted[m], strict=True)
+                if not c and len(r.iterations)
+            ],
             "continuation_iterations": next(
                 (r.continuation_iterations for r in rs if r.continuation_iterations), None
             ),

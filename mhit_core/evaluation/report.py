@@ -7,11 +7,13 @@ directory of run directories laid out the same way, computes the comparison with
 - `converged_iteration.png`: per method the mean converged iteration, min-max whiskers, one dot per seed;
 - `normalized_return.png`: per method the mean normalized return with its max-min over seeds as a box;
 - `learning_curves.png`: per method the mean return over seeds with the min-max band; for MHIT the
-  continuation phase (lambda < 1, the first `schedule.continuation_iterations` iterations) is dashed;
+  continuation phase (lambda < 1, the first `schedule.continuation_iterations` iterations) is dashed; a run not
+  finished yet (running, stopped to resume) is a thin dotted line of its own, outside the mean and the band;
 - `disturbance.png` (when runs' eval.json hold `disturbances`): per method the success rate per
   (force norm, torque norm) cell, mean over the seeds that have the grid;
 - `summary.json`: per method its runs, converged iterations, normalized returns, max-min, best-seed motion
-  metrics, the learning curve, the disturbance grid, and the sweep's errors.
+  metrics, the learning curve, the disturbance grid, the sweep's errors, and the unfinished runs. The aggregates
+  take finished runs only unless `ComparisonConfig.include_unfinished` (`mhit report --include-unfinished`).
 
 matplotlib is used without pyplot (Figure objects on the Agg canvas): no display, no global state.
 """
@@ -28,6 +30,7 @@ import numpy as np
 
 from mhit_core.evaluation.comparison import DEFAULT, ComparisonConfig, RunSeries, compare, load_run
 
+FAILED = ("failed", "skipped")  # sweep.json states that are errors (running, pending, cancelled: unfinished)
 COLORS = {"mhit": "#d62728", "dt": "#1f77b4", "it": "#2ca02c", "vanilla": "#7f7f7f", "srb": "#ff7f0e"}
 LABELS = {"mhit": "MHIT", "dt": "DT", "it": "IT", "vanilla": "Vanilla", "srb": "SRB"}
 FIGURES = ("converged_iteration.png", "normalized_return.png", "learning_curves.png")
@@ -63,7 +66,7 @@ def load_sweep(
         for p in plan.get("runs", []):
             if p.get("path") in seen:
                 for r in runs:
-                    if r.path == str(root / p["path"]) and p.get("state") not in ("succeeded", None):
+                    if r.path == str(root / p["path"]) and p.get("state") in FAILED:
                         r.extra["error"] = p.get("message") or p.get("state")
                 continue
             runs.append(
@@ -75,7 +78,7 @@ def load_sweep(
                     motion=plan.get("motion"),
                     state=p.get("state"),
                     path=str(root / p["path"]),
-                    extra={"error": p.get("message") or p.get("state")},
+                    extra={"error": p.get("message") or p.get("state")} if p.get("state") in FAILED else {},
                 )
             )
     if not runs:
@@ -141,6 +144,12 @@ def build_summary(root: str | Path, cfg: ComparisonConfig = DEFAULT, max_points:
         for r in runs
         if r.extra.get("error") and r.method in methods
     ]
+    summary["unfinished"] = [  # outside the aggregates (ComparisonConfig.include_unfinished)
+        {"method": m, "seed": r["seed"], "state": r["state"], "iterations_done": r["iterations_done"]}
+        for m, s in summary["methods"].items()
+        for r in s["runs"]
+        if not r["in_aggregates"]
+    ]
     if plan:
         summary["sweep"] = {
             k: plan.get(k) for k in ("methods", "seeds", "iterations", "srb_iterations", "envs", "overrides")
@@ -172,10 +181,15 @@ def _bars(summary: dict[str, Any], key: str, path: Path, ylabel: str, box: bool)
     x = np.arange(len(methods))
     for i, m in enumerate(methods):
         st = summary["methods"][m][key]
-        vals = [r[key] for r in summary["methods"][m]["runs"] if r[key] is not None]
+        runs = summary["methods"][m]["runs"]
+        vals = [r[key] for r in runs if r[key] is not None and r["in_aggregates"]]
         c = _color(m)
         if st["mean"] is None:
-            why = "failed" if any(r.get("error") for r in summary["methods"][m]["runs"]) else "no data"
+            why = "no data"
+            if any(r.get("error") for r in runs):
+                why = "failed"
+            elif any(not r["in_aggregates"] and r["iterations_done"] for r in runs):
+                why = "not finished"
             ax.text(
                 i,
                 0.02,
@@ -217,7 +231,8 @@ def _bars(summary: dict[str, Any], key: str, path: Path, ylabel: str, box: bool)
     ax.set_ylabel(ylabel)
     if key == "normalized_return":
         ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
-    ax.set_title(f"{summary.get('motion') or ''}: {ylabel} (bars: mean over seeds; dots: seeds)", fontsize=10)
+    over = "seeds" if summary["config"].get("include_unfinished") else "finished seeds"
+    ax.set_title(f"{summary.get('motion') or ''}: {ylabel} (bars: mean over {over}; dots: seeds)", fontsize=10)
     ax.grid(axis="y", alpha=0.3)
     fig.savefig(path)
 
@@ -248,6 +263,13 @@ def _curves(summary: dict[str, Any], path: Path) -> None:
                 ax.axvline(cont, color=col, lw=0.8, ls=":")
         else:
             ax.plot(its, mean, color=col, lw=1.8, label=f"{_label(m)} (n={n})")
+    for m, s in summary["methods"].items():  # runs outside the aggregates: thin, dotted, one per seed
+        for pc in s.get("partial_curves", []):
+            its = np.asarray(pc["iterations"], dtype=float)
+            ax.plot(
+                its, pc["values"], color=_color(m), lw=0.9, ls=":",
+                label=f"{_label(m)} seed {pc['seed']} ({pc['state'] or 'unfinished'}, to {int(its[-1])})",
+            )  # fmt: skip
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean episode return")
     ax.set_title(
