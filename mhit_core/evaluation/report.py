@@ -232,7 +232,9 @@ def _bars(summary: dict[str, Any], key: str, path: Path, ylabel: str, box: bool)
     if key == "normalized_return":
         ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
     over = "seeds" if summary["config"].get("include_unfinished") else "finished seeds"
-    ax.set_title(f"{summary.get('motion') or ''}: {ylabel} (bars: mean over {over}; dots: seeds)", fontsize=10)
+    ax.set_title(
+        f"{summary.get('motion') or ''}: {ylabel} (bars: mean over {over}; dots: seeds)", fontsize=10
+    )
     ax.grid(axis="y", alpha=0.3)
     fig.savefig(path)
 
