@@ -212,6 +212,7 @@ def test_report_trot_tracking_on_the_full_body(sweep, tmp_path):
         (["--methods", "mhit,nope"], "nope"),
         (["--seeds", "0"], "--seeds"),
         (["--seeds", "a,b"], "--seeds"),
+        (["--seeds", "3-1"], "--seeds"),
         (["--set", "ppo.bogus=1"], "ppo.bogus"),
         (["--set", "seed=3"], "seed"),
         (["--iterations", "-1"], "--iterations"),

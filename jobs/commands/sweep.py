@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seeds",
         default="5",
-        help="number of seeds (0..N-1) or a comma-separated list, e.g. 0,3 (default 5)",
+        help="number of seeds (0..N-1), a list (0,3) or a range (2-4; 1-1 is seed 1 alone) (default 5)",
     )
     parser.add_argument("--out", required=True, help="sweep directory (created; re-use it to resume)")
     parser.add_argument("--iterations", type=int, help="PPO iterations of each method run")
@@ -66,16 +66,24 @@ def _parse_list(text: str, what: str) -> list[str]:
 
 
 def _seeds(text: str) -> list[int]:
+    """A count N (seeds 0..N-1), a comma-separated list, or an inclusive range A-B."""
     try:
+        if "-" in text.strip()[1:] and "," not in text:
+            a, b = (int(x) for x in text.split("-", 1))
+            if a < 0 or b < a:
+                raise UsageError(f"--seeds: a range A-B needs 0 <= A <= B, got {text!r}")
+            return list(range(a, b + 1))
         if "," not in text:
             n = int(text)
             if n <= 0:
-                raise UsageError(f"--seeds must be a positive number of seeds, got {n}")
+                raise UsageError(
+                    f"--seeds {n}: a count of seeds must be positive (one seed S alone: --seeds S-S)"
+                )
             return list(range(n))
         seeds = [int(x) for x in _parse_list(text, "seeds")]
     except ValueError:
         raise UsageError(
-            f"--seeds: expected a count or a comma-separated list of integers, got {text!r}"
+            f"--seeds: expected a count, a comma-separated list or a range A-B of integers, got {text!r}"
         ) from None
     if any(s < 0 for s in seeds):
         raise UsageError(f"--seeds: seeds must be >= 0, got {text!r}")
