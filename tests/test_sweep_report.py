@@ -152,6 +152,23 @@ def test_rerun_skips_finished_and_extends(sweep):
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "envs" in p.stderr
 
 
+def test_parallel_sweep_overlaps_runs_and_keeps_the_srb_dependency(tmp_path):
+    """`--parallel 2`: the two seeds' SRB pretrainings train at once; each DT run starts after its own seed's."""
+    out = tmp_path / "par"
+    p = mhit("sweep", "--motion", "trot", "--methods", "srb,dt", "--seeds", "2", "--out", str(out),
+             "--iterations", "2", "--parallel", "2", *TINY)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    runs = {r["path"]: r for r in json.loads((out / "sweep.json").read_text())["runs"]}
+    assert all(r["state"] == "succeeded" for r in runs.values())
+    a, b = runs["srb/seed_0"], runs["srb/seed_1"]
+    assert a["started"] < b["ended"] and b["started"] < a["ended"]  # they overlapped
+    for s in (0, 1):
+        assert runs[f"dt/seed_{s}"]["started"] >= runs[f"srb/seed_{s}"]["ended"]
+        cmd = (out / "logs" / f"dt_seed_{s}.log").read_text().splitlines()[0]
+        share = max(1, (os.cpu_count() or 1) // 2)  # the cores shared out between the two
+        assert f"--threads {share} " in cmd and f"srb/seed_{s}/checkpoints/latest.pt" in cmd
+
+
 def test_sigterm_then_resume(tmp_path):
     out = tmp_path / "sw"
     cmd = [sys.executable, "-m", "jobs.cli", "sweep", "--motion", "trot", "--methods", "srb", "--seeds", "1",
@@ -216,6 +233,7 @@ def test_report_trot_tracking_on_the_full_body(sweep, tmp_path):
         (["--set", "ppo.bogus=1"], "ppo.bogus"),
         (["--set", "seed=3"], "seed"),
         (["--iterations", "-1"], "--iterations"),
+        (["--parallel", "0"], "--parallel"),
     ],
 )
 def test_sweep_bad_input_is_one_line_exit_2(tmp_path, args, word):

@@ -5,10 +5,12 @@ Examples:
       --srb-iterations 500
   mhit sweep --motion trot --methods srb,dt --seeds 2 --out /tmp/sw --iterations 3 --envs 8 \\
       --set rollout_s=0.5 --set eval_episodes=8
+  mhit sweep --motion backflip --methods mhit,dt,it --seeds 2 --out sweeps/bf --iterations 1200 --parallel 2
 
 One SRB pretraining per seed (DIR/srb/seed_S) is shared by every method that starts from it (mhit, dt, it);
-then each method x seed trains in DIR/<method>/seed_S, one run after another (runs share the cores), each as
-its own `mhit train` process, so SIGTERM and resume behave as for a single run. Re-running the same command
+then each method x seed trains in DIR/<method>/seed_S, one run after another (runs share the cores) or, with
+--parallel P, up to P at once (each with cores / P threads unless --threads; a run waits for its seed's SRB
+pretraining), each as its own `mhit train` process, so SIGTERM and resume behave as for a single run. Re-running the same command
 skips finished runs, resumes interrupted ones from their checkpoint and extends runs to a larger
 --iterations. DIR/sweep.json records the plan and every run's state; a method the trainer cannot run yet is
 recorded with the trainer's one-line message and the other runs go on. Logs: DIR/logs/<method>_seed_S.log.
@@ -49,7 +51,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--srb-iterations", type=int, help="iterations of each SRB pretraining")
     parser.add_argument("--envs", type=int, help="parallel environments per run (default 100)")
     add_overrides_argument(parser, "config override passed to every run (repeatable), e.g. rollout_s=2.0")
-    parser.add_argument("--threads", type=int, help="torch threads of each run (default: the trainer's)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads of each run (default: the trainer's; with --parallel P, cores / P)",
+    )
+    parser.add_argument(
+        "--parallel",
+        type=int,
+        default=1,
+        help="runs trained at once (default 1: one after another); a method waits for its seed's SRB pretraining",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
 
 
@@ -102,7 +114,7 @@ def build_plan(args: argparse.Namespace) -> dict[str, Any]:
         if m not in METHODS:
             raise UsageError(f"--methods: unknown method {m!r} (choose from {', '.join(METHODS)})")
     seeds = _seeds(str(args.seeds))
-    for flag in ("iterations", "srb_iterations", "envs", "threads"):
+    for flag in ("iterations", "srb_iterations", "envs", "threads", "parallel"):
         v = getattr(args, flag)
         if v is not None and v <= 0:
             raise UsageError(f"--{flag.replace('_', '-')} must be a positive integer, got {v}")
@@ -190,23 +202,30 @@ def _read_json(path: Path) -> Any:
 
 
 class _Sweep:
-    def __init__(self, root: Path, plan: dict[str, Any], threads: int | None, progress: bool) -> None:
+    def __init__(
+        self, root: Path, plan: dict[str, Any], threads: int | None, progress: bool, parallel: int = 1
+    ) -> None:
         self.root = root
         self.plan = plan
         self.threads = threads
         self.progress = progress
-        self.child: subprocess.Popen | None = None
+        self.parallel = parallel
+        self.children: dict[
+            str, tuple[subprocess.Popen, Any, float]
+        ] = {}  # run path -> (process, log, start)
         self.stop_signal: int | None = None
+        self.failures = 0
 
     def save(self) -> None:
         self.plan["updated"] = time.time()
         _write_json(self.root / "sweep.json", self.plan)
 
     def _on_signal(self, signum: int, _frame: Any) -> None:
-        # Forward to the running trainer: it finishes its iteration, checkpoints and exits; then we stop.
+        # Forward to the running trainers: each finishes its iteration, checkpoints and exits; then we stop.
         self.stop_signal = signum
-        if self.child is not None and self.child.poll() is None:
-            self.child.send_signal(signum)
+        for child, _, _ in self.children.values():
+            if child.poll() is None:
+                child.send_signal(signum)
 
     def command(self, r: dict[str, Any]) -> tuple[list[str] | None, str]:
         """The `mhit train` command of a run and what it does (start/resume), or None when it is finished."""
@@ -236,53 +255,37 @@ class _Sweep:
         return cmd, "start"
 
     def run(self) -> int:
+        """Train the plan's runs in order, up to `parallel` at once; a run that starts from its seed's SRB
+        pretraining waits for it (and is skipped if it did not succeed)."""
         runs = self.plan["runs"]
-        total = sum(_planned_iterations(r) for r in runs)
         bar = None
         if self.progress:
             from tqdm import tqdm
 
+            total = sum(_planned_iterations(r) for r in runs)
             bar = tqdm(
                 total=total, file=sys.stderr, unit="it", dynamic_ncols=True, desc="sweep", mininterval=0.5
             )
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-        failures = 0
+        todo = list(runs)
+        self.failures = 0
         try:
-            for k, r in enumerate(runs):
-                if self.stop_signal is not None:
+            while todo or self.children:
+                if self.stop_signal is None:
+                    self._start_ready(todo, bar)
+                self._reap(bar)
+                if not self.children and (self.stop_signal is not None or not todo):
                     break
-                tag = f"[{k + 1}/{len(runs)}] {r['method']} seed {r['seed']}"
-                if r["from"]:
-                    src = next(x for x in runs if x["path"] == r["from"])
-                    if src["state"] != "succeeded":
-                        r.update(state="skipped", message=f"its SRB pretraining {r['from']} did not succeed")
-                        self.save()
-                        failures += 1
-                        self._advance(bar, r, tag)
-                        continue
-                cmd, what = self.command(r)
-                if cmd is None:
-                    r.update(state="succeeded", message=r.get("message") or "done")
-                    self.save()
-                    self._advance(bar, r, tag)
-                    continue
-                code = self._train(r, cmd, what, bar, tag)
-                if code == 0:
-                    r.update(state="succeeded", message="done")
-                elif code in (130, 143) or self.stop_signal is not None:
-                    r.update(state="cancelled", message=f"stopped by signal (exit code {code})")
-                else:
-                    failures += 1
-                    status = _read_json(self.root / r["path"] / "status.json") or {}
-                    r.update(
-                        state="failed", message=self._error_line(r) or status.get("message") or f"exit {code}"
-                    )
-                r["returncode"] = code
-                self.save()
-                self._advance(bar, r, tag)
+                if self.children:
+                    time.sleep(POLL_S)
+                    self._show(bar)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+            for child, fh, _ in self.children.values():  # an exception above: leave no trainer orphaned
+                child.terminate()
+                child.wait()
+                fh.close()
             if bar is not None:
                 bar.close()
         self.save()
@@ -290,9 +293,72 @@ class _Sweep:
             return 130 if self.stop_signal == signal.SIGINT else 143
         done = sum(r["state"] == "succeeded" for r in runs)
         sys.stderr.write(
-            f"mhit sweep: {done}/{len(runs)} runs succeeded, {failures} failed; see {self.root}/sweep.json\n"
+            f"mhit sweep: {done}/{len(runs)} runs succeeded, {self.failures} failed; see {self.root}/sweep.json\n"
         )
-        return 0 if failures == 0 else 1
+        return 0 if self.failures == 0 else 1
+
+    def _start_ready(self, todo: list[dict[str, Any]], bar: Any) -> None:
+        """Start (or settle without training) every run of `todo`, in order, that may go now."""
+        runs = self.plan["runs"]
+        for r in list(todo):
+            if len(self.children) >= self.parallel:
+                return
+            tag = self._tag(r)
+            if r["from"]:
+                src = next(x for x in runs if x["path"] == r["from"])
+                if any(x is src for x in todo) or src["path"] in self.children:
+                    continue  # its SRB pretraining has not finished yet
+                if src["state"] != "succeeded":
+                    todo.remove(r)
+                    r.update(state="skipped", message=f"its SRB pretraining {r['from']} did not succeed")
+                    self.failures += 1
+                    self.save()
+                    self._advance(bar, r, tag)
+                    continue
+            todo.remove(r)
+            cmd, what = self.command(r)
+            if cmd is None:
+                r.update(state="succeeded", message=r.get("message") or "done")
+                self.save()
+                self._advance(bar, r, tag)
+                continue
+            log = self._log(r)
+            log.parent.mkdir(parents=True, exist_ok=True)
+            fh = log.open("a")
+            fh.write(f"$ {' '.join(cmd)}\n")
+            fh.flush()
+            r.update(state="running", message=what, started=time.time())
+            self.save()
+            child = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=_repo_root())
+            self.children[r["path"]] = (child, fh, time.monotonic())
+
+    def _reap(self, bar: Any) -> None:
+        """Record every trainer that has exited."""
+        for path, (child, fh, t0) in list(self.children.items()):
+            code = child.poll()
+            if code is None:
+                continue
+            del self.children[path]
+            fh.close()
+            r = next(x for x in self.plan["runs"] if x["path"] == path)
+            r["wall_s"] = float(r.get("wall_s") or 0.0) + time.monotonic() - t0
+            r["ended"] = time.time()
+            if code == 0:
+                r.update(state="succeeded", message="done")
+            elif code in (130, 143) or self.stop_signal is not None:
+                r.update(state="cancelled", message=f"stopped by signal (exit code {code})")
+            else:
+                self.failures += 1
+                status = _read_json(self.root / r["path"] / "status.json") or {}
+                r.update(
+                    state="failed", message=self._error_line(r) or status.get("message") or f"exit {code}"
+                )
+            r["returncode"] = code
+            self.save()
+            self._advance(bar, r, self._tag(r))
+
+    def _tag(self, r: dict[str, Any]) -> str:
+        return f"[{self.plan['runs'].index(r) + 1}/{len(self.plan['runs'])}] {r['method']} seed {r['seed']}"
 
     def _log(self, r: dict[str, Any]) -> Path:
         return self.root / "logs" / f"{r['method']}_seed_{r['seed']}.log"
@@ -306,52 +372,31 @@ class _Sweep:
         errs = [ln for ln in lines if ln.startswith("mhit train: error:")]
         return errs[-1].removeprefix("mhit train: error: ").strip() if errs else ""
 
-    def _train(self, r: dict[str, Any], cmd: list[str], what: str, bar: Any, tag: str) -> int:
-        log = self._log(r)
-        log.parent.mkdir(parents=True, exist_ok=True)
-        r.update(state="running", message=what)
-        self.save()
-        t0 = time.monotonic()
-        status_path = self.root / r["path"] / "status.json"
-        with log.open("a") as fh:
-            fh.write(f"$ {' '.join(cmd)}\n")
-            fh.flush()
-            self.child = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, cwd=_repo_root())
-            try:
-                while self.child.poll() is None:
-                    time.sleep(POLL_S)
-                    self._show(bar, r, tag, _read_json(status_path) or {})
-            finally:
-                code = self.child.wait()
-                self.child = None
-        r["wall_s"] = float(r.get("wall_s") or 0.0) + time.monotonic() - t0
-        return code
-
-    def _show(self, bar: Any, r: dict[str, Any], tag: str, status: dict[str, Any]) -> None:
+    def _show(self, bar: Any) -> None:
+        """The progress bar: iterations done over the whole plan; the description names the running runs."""
         if bar is None:
             return
-        it = int(status.get("iteration", 0) or 0)
-        n = status.get("iterations") or r["iterations"] or "?"
-        msg = " evaluating" if status.get("message") == "evaluating" else ""
-        bar.set_description_str(f"{tag} it {it}/{n}{msg}", refresh=False)
-        done = self._done_before(r) + min(it, _planned_iterations(r))
+        done, parts = 0, []
+        for r in self.plan["runs"]:
+            planned = _planned_iterations(r)
+            if r["path"] in self.children:
+                status = _read_json(self.root / r["path"] / "status.json") or {}
+                it = int(status.get("iteration", 0) or 0)
+                done += min(it, planned)
+                msg = " evaluating" if status.get("message") == "evaluating" else ""
+                parts.append(
+                    f"{self._tag(r)} it {it}/{status.get('iterations') or r['iterations'] or '?'}{msg}"
+                )
+            elif r["state"] in ("succeeded", "failed", "skipped"):
+                done += planned
+        bar.set_description_str("; ".join(parts) or "sweep", refresh=False)
         bar.update(max(0, done - bar.n))
-
-    def _done_before(self, r: dict[str, Any]) -> int:
-        total = 0
-        for x in self.plan["runs"]:
-            if x is r:
-                break
-            total += _planned_iterations(x)
-        return total
 
     def _advance(self, bar: Any, r: dict[str, Any], tag: str) -> None:
         if bar is None:
             return
-        done = self._done_before(r) + _planned_iterations(r)
-        bar.set_description_str(f"{tag} {r['state']}", refresh=False)
-        bar.update(max(0, done - bar.n))
-        if r["state"] not in ("succeeded", "pending"):
+        self._show(bar)
+        if r["state"] not in ("succeeded", "pending", "running"):
             bar.write(f"{tag}: {r['state']}: {r['message']}", file=sys.stderr)
 
 
@@ -385,7 +430,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         plan.setdefault("created", None)
         plan["created"] = plan["created"] or time.time()
-        sweep = _Sweep(root.resolve(), plan, args.threads, progress=not args.no_progress)
+        threads = args.threads
+        if threads is None and args.parallel > 1:  # the cores shared out: no run oversubscribes them
+            threads = max(1, (os.cpu_count() or 1) // args.parallel)
+        sweep = _Sweep(root.resolve(), plan, threads, progress=not args.no_progress, parallel=args.parallel)
         sweep.save()
         return sweep.run()
     finally:
