@@ -214,6 +214,7 @@ class _Sweep:
             str, tuple[subprocess.Popen, Any, float]
         ] = {}  # run path -> (process, log, start)
         self.stop_signal: int | None = None
+        self._signalled: set[str] = set()
         self.failures = 0
 
     def save(self) -> None:
@@ -223,9 +224,14 @@ class _Sweep:
     def _on_signal(self, signum: int, _frame: Any) -> None:
         # Forward to the running trainers: each finishes its iteration, checkpoints and exits; then we stop.
         self.stop_signal = signum
-        for child, _, _ in self.children.values():
-            if child.poll() is None:
-                child.send_signal(signum)
+        self._forward()
+
+    def _forward(self) -> None:
+        """Send the stop signal to every trainer that has not had it (one started as the signal arrived too)."""
+        for path, (child, _, _) in self.children.items():
+            if path not in self._signalled and child.poll() is None:
+                child.send_signal(self.stop_signal)
+                self._signalled.add(path)
 
     def command(self, r: dict[str, Any]) -> tuple[list[str] | None, str]:
         """The `mhit train` command of a run and what it does (start/resume), or None when it is finished."""
@@ -273,6 +279,8 @@ class _Sweep:
             while todo or self.children:
                 if self.stop_signal is None:
                     self._start_ready(todo, bar)
+                else:
+                    self._forward()
                 self._reap(bar)
                 if not self.children and (self.stop_signal is not None or not todo):
                     break
