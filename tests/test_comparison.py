@@ -187,9 +187,24 @@ def test_report_from_hand_built_runs_with_disturbances(tmp_path):
             }
             (run / "config.json").write_text(json.dumps(conf))
             rets = [level * min(1.0, i / 20) + seed for i in range(40)]
+            # the periodic evaluation every 10 iterations: MHIT's seeds reach 1.0 and 0.5, DT's stay at 0
+            evals = {
+                i: (min(1.0, i / 20) * (1.0 - 0.5 * seed) if method == "mhit" else 0.0)
+                for i in range(9, 40, 10)
+            }
             (run / "metrics.jsonl").write_text(
                 "".join(
-                    json.dumps({"iteration": i, "metrics": {"return": r}}) + "\n" for i, r in enumerate(rets)
+                    json.dumps(
+                        {
+                            "iteration": i,
+                            "metrics": {
+                                "return": r,
+                                **({"eval/success_rate": evals[i]} if i in evals else {}),
+                            },
+                        }
+                    )
+                    + "\n"
+                    for i, r in enumerate(rets)
                 )
             )
             dist = {"force_norms": [0.0, 50.0], "torque_norms": [0.0, 10.0], "success": grids[seed]}
@@ -214,6 +229,11 @@ def test_report_from_hand_built_runs_with_disturbances(tmp_path):
     assert any(f.endswith("disturbance.png") for f in s["figures"])
     assert json.loads((tmp_path / "report" / "summary.json").read_text())["methods"]["dt"]["best_seed"] == 1
     assert s["unfinished"] == [] and s["errors"] == []
+    sc = s["methods"]["mhit"]["success_curve"]
+    assert sc["iterations"] == [9, 19, 29, 39] and sc["max"][-1] == 1.0 and sc["min"][-1] == 0.5
+    assert sc["mean"] == pytest.approx([0.3375, 0.7125, 0.75, 0.75])
+    assert s["methods"]["dt"]["success_curve"]["max"] == [0.0] * 4
+    assert any(f.endswith("success_curves.png") for f in s["figures"])
 
 
 def test_report_of_a_sweep_in_progress(tmp_path):

@@ -79,6 +79,7 @@ class ComparisonConfig:
 
 
 DEFAULT = ComparisonConfig()
+SUCCESS_KEY = "eval/success_rate"  # metrics.jsonl key of the periodic evaluation's success rate
 
 
 @dataclass
@@ -96,6 +97,10 @@ class RunSeries:
     path: str | None = None
     run_id: Any = None  # the caller's own key (the service's run id), passed through to the summary rows
     extra: dict[str, Any] = field(default_factory=dict)
+    # the periodic evaluation's success rate (metrics.jsonl `eval/success_rate`, every `eval_every` iterations);
+    # for MHIT at the schedule's end lambda (1) whatever the run's own (docs/training.md)
+    success_iterations: Sequence[int] = ()
+    success: Sequence[float] = ()
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -345,6 +350,20 @@ def compare(
                 for r, c in zip(rs, counted[m], strict=True)
                 if not c and len(r.iterations)
             ],
+            # the evaluation's success rate over iterations: mean / min / max over the same runs as `curve`
+            "success_curve": learning_curve(
+                [(rs[k].success_iterations, rs[k].success) for k in agg], max_points=max_points
+            ),
+            "partial_success_curves": [
+                {
+                    "seed": r.seed,
+                    "state": r.state,
+                    "iterations": list(r.success_iterations),
+                    "values": list(r.success),
+                }
+                for r, c in zip(rs, counted[m], strict=True)
+                if not c and len(r.success_iterations)
+            ],
             "continuation_iterations": next(
                 (r.continuation_iterations for r in rs if r.continuation_iterations), None
             ),
@@ -403,6 +422,7 @@ def load_run(path: str | Path, cfg: ComparisonConfig = DEFAULT) -> RunSeries:
     status = _read_json(root / "status.json") or {}
     ev = _read_json(root / "eval.json")
     its, vals = read_metrics(root / "metrics.jsonl", cfg.return_key)
+    s_its, s_vals = read_metrics(root / "metrics.jsonl", SUCCESS_KEY)
     method = str(conf.get("method", root.parent.name))
     cont = None
     if method == "mhit":
@@ -417,4 +437,6 @@ def load_run(path: str | Path, cfg: ComparisonConfig = DEFAULT) -> RunSeries:
         state=status.get("state"),
         continuation_iterations=cont,
         path=str(root),
+        success_iterations=s_its,
+        success=s_vals,
     )

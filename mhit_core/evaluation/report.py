@@ -9,6 +9,8 @@ directory of run directories laid out the same way, computes the comparison with
 - `learning_curves.png`: per method the mean return over seeds with the min-max band; for MHIT the
   continuation phase (lambda < 1, the first `schedule.continuation_iterations` iterations) is dashed; a run not
   finished yet (running, stopped to resume) is a thin dotted line of its own, outside the mean and the band;
+- `success_curves.png` (when runs' metrics hold `eval/success_rate`): per method the periodic evaluation's
+  success rate over iterations (mean over finished seeds, min-max band; unfinished runs dotted);
 - `disturbance.png` (when runs' eval.json hold `disturbances`): per method the success rate per
   (force norm, torque norm) cell, mean over the seeds that have the grid;
 - `summary.json`: per method its runs, converged iterations, normalized returns, max-min, best-seed motion
@@ -283,6 +285,46 @@ def _curves(summary: dict[str, Any], path: Path) -> None:
     fig.savefig(path)
 
 
+def _success_curves(summary: dict[str, Any], path: Path) -> None:
+    """The periodic evaluation's success rate over iterations (the full body at lambda = 1 for every method),
+    mean over finished seeds with the min-max band; unfinished runs dotted, one per seed."""
+    fig = _figure(7.2, 3.6)
+    ax = fig.add_subplot()
+    for m, s in summary["methods"].items():
+        c, col = s["success_curve"], _color(m)
+        if c["iterations"]:
+            its = np.asarray(c["iterations"], dtype=float)
+            ax.fill_between(its, c["min"], c["max"], color=col, alpha=0.18, lw=0)
+            ax.plot(
+                its,
+                c["mean"],
+                color=col,
+                lw=1.8,
+                marker="o",
+                ms=2.5,
+                label=f"{_label(m)} (n={max(c['count'])})",
+            )
+        for pc in s["partial_success_curves"]:
+            ax.plot(
+                pc["iterations"], pc["values"], color=col, lw=0.9, ls=":", marker=".", ms=3,
+                label=f"{_label(m)} seed {pc['seed']} ({pc['state'] or 'unfinished'})",
+            )  # fmt: skip
+        cont = s.get("continuation_iterations")
+        if cont and (c["iterations"] or s["partial_success_curves"]):
+            ax.axvline(cont, color=col, lw=0.8, ls=":")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("evaluation success rate")
+    ax.set_title(
+        f"{summary.get('motion') or ''}: success of the deterministic policy (periodic evaluation)",
+        fontsize=10,
+    )
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="best")
+    fig.savefig(path)
+
+
 def _heatmaps(summary: dict[str, Any], path: Path) -> None:
     grids = summary["disturbances"]
     k = len(grids)
@@ -370,6 +412,11 @@ def write_report(
     _bars(summary, "normalized_return", out_dir / FIGURES[1], "normalized return", box=True)
     _curves(summary, out_dir / FIGURES[2])
     figures = [str(out_dir / f) for f in FIGURES]
+    if any(
+        m["success_curve"]["iterations"] or m["partial_success_curves"] for m in summary["methods"].values()
+    ):
+        _success_curves(summary, out_dir / "success_curves.png")
+        figures.append(str(out_dir / "success_curves.png"))
     if summary["disturbances"]:
         _heatmaps(summary, out_dir / "disturbance.png")
         figures.append(str(out_dir / "disturbance.png"))
