@@ -169,6 +169,23 @@ def test_parallel_sweep_overlaps_runs_and_keeps_the_srb_dependency(tmp_path):
         assert f"--threads {share} " in cmd and f"srb/seed_{s}/checkpoints/latest.pt" in cmd
 
 
+def test_interrupted_runs_resume_before_new_ones_start(tmp_path):
+    """After a stop, the runs that were in flight (a checkpoint to resume from) go first, then the plan's order."""
+    from argparse import Namespace
+
+    from jobs.commands.sweep import _Sweep, build_plan
+
+    args = Namespace(motion="backflip", methods="mhit,dt,it", seeds="2", iterations=10, srb_iterations=5,
+                     envs=None, overrides=[], threads=None, parallel=2)  # fmt: skip
+    plan = build_plan(args)
+    for path in ("mhit/seed_1", "dt/seed_0"):
+        (tmp_path / path / "checkpoints").mkdir(parents=True)
+        (tmp_path / path / "checkpoints" / "latest.pt").write_bytes(b"")
+    order = [r["path"] for r in _Sweep(tmp_path, plan, None, progress=False, parallel=2).order(plan["runs"])]
+    assert order == ["dt/seed_0", "mhit/seed_1", "srb/seed_0", "mhit/seed_0", "it/seed_0", "srb/seed_1",
+                     "dt/seed_1", "it/seed_1"]  # fmt: skip
+
+
 def test_sigterm_then_resume(tmp_path):
     out = tmp_path / "sw"
     cmd = [sys.executable, "-m", "jobs.cli", "sweep", "--motion", "trot", "--methods", "srb", "--seeds", "1",

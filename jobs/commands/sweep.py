@@ -305,10 +305,15 @@ class _Sweep:
         )
         return 0 if self.failures == 0 else 1
 
+    def order(self, todo: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The order runs start in: the interrupted ones first (a checkpoint to resume from: what was in flight
+        when the sweep stopped goes on before anything new starts), then the plan's order."""
+        return sorted(todo, key=lambda r: not (self.root / r["path"] / "checkpoints" / "latest.pt").is_file())
+
     def _start_ready(self, todo: list[dict[str, Any]], bar: Any) -> None:
-        """Start (or settle without training) every run of `todo`, in order, that may go now."""
+        """Start (or settle without training) every run of `todo`, in `order`, that may go now."""
         runs = self.plan["runs"]
-        for r in list(todo):
+        for r in self.order(todo):
             if len(self.children) >= self.parallel:
                 return
             tag = self._tag(r)
