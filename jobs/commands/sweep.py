@@ -278,7 +278,13 @@ class _Sweep:
         try:
             while todo or self.children:
                 if self.stop_signal is None:
+                    before = len(todo)
                     self._start_ready(todo, bar)
+                    if not self.children and len(todo) == before:  # nothing can start: never spin on it
+                        for r in todo:
+                            r.update(state="skipped", message=f"waits for {r['from']}, which is not planned")
+                            self.failures += 1
+                        todo.clear()
                 else:
                     self._forward()
                 self._reap(bar)
