@@ -186,9 +186,7 @@ def normalized_returns(
     best = max(means) if means else None
     out: dict[str, list[float | None]] = {}
     for method, xs in finals.items():
-        out[method] = [
-            (x / best) if (x is not None and best is not None and best > 0.0) else None for x in xs
-        ]
+        out[method] = [_ratio(x, best) for x in xs]
     return out, best
 
 
@@ -197,13 +195,25 @@ def finished(r: RunSeries) -> bool:
     return r.state in (None, "succeeded")
 
 
-def _series_points(r: RunSeries, max_points: int | None) -> dict[str, list]:
-    """One run's (iterations, values), evenly downsampled to `max_points` (first and last kept)."""
-    its, vals = _clean(r.iterations, r.returns)
-    if max_points is not None and its.size > max_points:
-        idx = np.unique(np.round(np.linspace(0, its.size - 1, max(max_points, 2))).astype(np.int64))
-        its, vals = its[idx], vals[idx]
-    return {"iterations": its.tolist(), "values": vals.tolist()}
+def _even_indices(n: int, max_points: int | None) -> np.ndarray:
+    """Indices of n points evenly thinned to `max_points` (first and last kept; all when it is None or >= n)."""
+    if max_points is None or n <= max_points:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, max(max_points, 2))).astype(np.int64))
+
+
+def _series_points(
+    iterations: Sequence[int], values: Sequence[float], max_points: int | None
+) -> dict[str, list]:
+    """One run's series, cleaned as for the mean curves and evenly thinned to `max_points`."""
+    its, vals = _clean(iterations, values)
+    idx = _even_indices(its.size, max_points)
+    return {"iterations": its[idx].tolist(), "values": vals[idx].tolist()}
+
+
+def _ratio(x: float | None, best: float | None) -> float | None:
+    """x / best, the normalized return; None without a value or when the best mean is not positive."""
+    return x / best if (x is not None and best is not None and best > 0.0) else None
 
 
 def stats(xs: Iterable[float | None]) -> dict[str, float | None]:
@@ -230,9 +240,7 @@ def learning_curve(
     if not cleaned:
         return {"iterations": [], "mean": [], "min": [], "max": [], "count": []}
     grid = np.unique(np.concatenate([i for i, _ in cleaned]))
-    if max_points is not None and grid.size > max_points:
-        idx = np.unique(np.round(np.linspace(0, grid.size - 1, max(max_points, 2))).astype(np.int64))
-        grid = grid[idx]
+    grid = grid[_even_indices(grid.size, max_points)]
     table = np.full((len(cleaned), grid.size), np.nan)
     for k, (its, vals) in enumerate(cleaned):
         inside = (grid >= its[0]) & (grid <= its[-1])
@@ -314,7 +322,7 @@ def compare(
         for r, fin, nr, c in zip(rs, finals[m], norm[m], counted[m], strict=True):
             its, vals = _clean(r.iterations, r.returns)
             if not c:  # its current figure against the same normalization, outside the aggregates
-                nr = fin / best if (fin is not None and best is not None and best > 0.0) else None
+                nr = _ratio(fin, best)
             rows.append(
                 {
                     "seed": r.seed,
@@ -346,7 +354,7 @@ def compare(
             "best_seed_metrics": motion_metrics(rs[b].eval) if b is not None else {},
             "curve": learning_curve([(rs[k].iterations, rs[k].returns) for k in agg], max_points=max_points),
             "partial_curves": [
-                {"seed": r.seed, "state": r.state, **_series_points(r, max_points)}
+                {"seed": r.seed, "state": r.state, **_series_points(r.iterations, r.returns, max_points)}
                 for r, c in zip(rs, counted[m], strict=True)
                 if not c and len(r.iterations)
             ],
@@ -358,8 +366,7 @@ def compare(
                 {
                     "seed": r.seed,
                     "state": r.state,
-                    "iterations": list(r.success_iterations),
-                    "values": list(r.success),
+                    **_series_points(r.success_iterations, r.success, max_points),
                 }
                 for r, c in zip(rs, counted[m], strict=True)
                 if not c and len(r.success_iterations)
@@ -387,25 +394,28 @@ def read_metrics(path: str | Path, key: str = "return") -> tuple[list[int], list
     A torn last line (a run killed mid-write) is ignored; a later line for an iteration already seen replaces
     it (the trainer never writes one, but a hand-edited file must not count twice).
     """
-    seen: dict[int, float] = {}
+    return read_metrics_keys(path, (key,))[key]
+
+
+def read_metrics_keys(path: str | Path, keys: Sequence[str]) -> dict[str, tuple[list[int], list[float]]]:
+    """`read_metrics` for several keys in one pass over the file."""
+    seen: dict[str, dict[int, float]] = {k: {} for k in keys}
     p = Path(path)
-    if not p.is_file():
-        return [], []
-    with p.open() as fh:
-        for line in fh:
-            try:
-                row = json.loads(line)
-            except ValueError:
-                continue
-            v = (row.get("metrics") or {}).get(key)
-            if (
-                isinstance(v, int | float)
-                and math.isfinite(float(v))
-                and isinstance(row.get("iteration"), int)
-            ):
-                seen[row["iteration"]] = float(v)
-    its = sorted(seen)
-    return its, [seen[i] for i in its]
+    if p.is_file():
+        with p.open() as fh:
+            for line in fh:
+                try:
+                    row = json.loads(line)
+                except ValueError:
+                    continue
+                it, metrics = row.get("iteration"), row.get("metrics") or {}
+                if not isinstance(it, int):
+                    continue
+                for k in keys:
+                    v = metrics.get(k)
+                    if isinstance(v, int | float) and math.isfinite(float(v)):
+                        seen[k][it] = float(v)
+    return {k: (sorted(d), [d[i] for i in sorted(d)]) for k, d in seen.items()}
 
 
 def _read_json(path: Path) -> Any:
@@ -421,8 +431,8 @@ def load_run(path: str | Path, cfg: ComparisonConfig = DEFAULT) -> RunSeries:
     conf = _read_json(root / "config.json") or {}
     status = _read_json(root / "status.json") or {}
     ev = _read_json(root / "eval.json")
-    its, vals = read_metrics(root / "metrics.jsonl", cfg.return_key)
-    s_its, s_vals = read_metrics(root / "metrics.jsonl", SUCCESS_KEY)
+    series = read_metrics_keys(root / "metrics.jsonl", (cfg.return_key, SUCCESS_KEY))
+    (its, vals), (s_its, s_vals) = series[cfg.return_key], series[SUCCESS_KEY]
     method = str(conf.get("method", root.parent.name))
     cont = None
     if method == "mhit":

@@ -267,13 +267,8 @@ def _curves(summary: dict[str, Any], path: Path) -> None:
                 ax.axvline(cont, color=col, lw=0.8, ls=":")
         else:
             ax.plot(its, mean, color=col, lw=1.8, label=f"{_label(m)} (n={n})")
-    for m, s in summary["methods"].items():  # runs outside the aggregates: thin, dotted, one per seed
-        for pc in s.get("partial_curves", []):
-            its = np.asarray(pc["iterations"], dtype=float)
-            ax.plot(
-                its, pc["values"], color=_color(m), lw=0.9, ls=":",
-                label=f"{_label(m)} seed {pc['seed']} ({pc['state'] or 'unfinished'}, to {int(its[-1])})",
-            )  # fmt: skip
+    for m, s in summary["methods"].items():
+        _partial(ax, m, s.get("partial_curves", []))
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean episode return")
     ax.set_title(
@@ -283,6 +278,15 @@ def _curves(summary: dict[str, Any], path: Path) -> None:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8, loc="best")
     fig.savefig(path)
+
+
+def _partial(ax: Any, m: str, curves: list[dict[str, Any]], marker: str | None = None) -> None:
+    """Runs outside the aggregates: one thin dotted line per seed, labelled with its state and last iteration."""
+    for pc in curves:
+        ax.plot(
+            pc["iterations"], pc["values"], color=_color(m), lw=0.9, ls=":", marker=marker, ms=3,
+            label=f"{_label(m)} seed {pc['seed']} ({pc['state'] or 'unfinished'}, to {int(pc['iterations'][-1])})",
+        )  # fmt: skip
 
 
 def _success_curves(summary: dict[str, Any], path: Path) -> None:
@@ -304,11 +308,7 @@ def _success_curves(summary: dict[str, Any], path: Path) -> None:
                 ms=2.5,
                 label=f"{_label(m)} (n={max(c['count'])})",
             )
-        for pc in s["partial_success_curves"]:
-            ax.plot(
-                pc["iterations"], pc["values"], color=col, lw=0.9, ls=":", marker=".", ms=3,
-                label=f"{_label(m)} seed {pc['seed']} ({pc['state'] or 'unfinished'})",
-            )  # fmt: skip
+        _partial(ax, m, s["partial_success_curves"], marker=".")
         cont = s.get("continuation_iterations")
         if cont and (c["iterations"] or s["partial_success_curves"]):
             ax.axvline(cont, color=col, lw=0.8, ls=":")

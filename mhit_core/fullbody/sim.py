@@ -222,6 +222,7 @@ class FullBodySim:
         boxes = torch.as_tensor(scene_boxes(cfg.scene), dtype=torch.float64)
         # the scene's surfaces as the SRB sees them (reset foot placement, `_reset_joints`)
         self._surfaces = (boxes[:, 0], boxes[:, 1], torch.tensor(FACE_NORMALS, dtype=torch.float64))
+        self._boxes_np = (boxes[:, 0].numpy(), boxes[:, 1].numpy())  # the same boxes for `reset_kernel`
         cfg.physics.apply(self.model)
         self._full = homotopy.full_params(self.model)
         self.batch = mjbatch.Batch(self.model, n, nthread=self.threads, persistent=True)
@@ -394,8 +395,7 @@ class FullBodySim:
         robot into the air for its first periods, where the SRB starts in contact. Rows with no foot pushed keep
         `go1.HOME_JOINTS` exactly (mid-air restarts)."""
         if reset_kernel.HAVE_NUMBA:
-            lo, hi, _ = self._surfaces
-            return reset_kernel.reset_joints(pos, rot, lo.numpy(), hi.numpy(), go1.FOOT_RADIUS)
+            return reset_kernel.reset_joints(pos, rot, *self._boxes_np, go1.FOOT_RADIUS)
         return self._reset_joints_np(pos, rot)
 
     def _reset_joints_np(self, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
