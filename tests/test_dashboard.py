@@ -239,7 +239,8 @@ def test_smoothing_is_tensorboards_debiased_ema(service, page):
 
 
 def test_disturbance_grids_are_read_and_drawn_as_heatmaps(service, page):
-    """No trainer writes disturbance grids yet: check the page's reader and heatmap on the documented format."""
+    """The page's reader and heatmap on the documented eval.json format (what a run's final evaluation with
+    `disturbance.enabled`, or `mhit eval RUN --disturbance --record`, writes)."""
     page.goto(f"{service.url}/#/jobs")
     grid = {
         "force_norms": [0, 20, 40],

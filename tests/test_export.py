@@ -5,6 +5,7 @@ import contextlib
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -269,3 +270,30 @@ def test_a_trained_estimator_checkpoint_round_trips_through_eval(estimator_run):
     assert all(0.0 <= v <= 1.0 for row in grid["success"] for v in row)
     # 400 N (over 3 body weights) shortens the episodes of the same initial states and directions
     assert grid["episode_length_s"][1][0] < grid["episode_length_s"][0][0]
+
+
+def test_a_grid_recorded_after_training_is_the_one_training_wrote(estimator_run, tmp_path):
+    """`mhit eval RUN --disturbance --record` on a copy of the run whose eval.json lost its grid: the grid it
+    writes (the run's final-evaluation seed, its env and lambda) equals the one the training's final evaluation
+    wrote, cell for cell, and eval.json's other keys stay as they were."""
+    run = tmp_path / "run"
+    shutil.copytree(estimator_run, run)
+    ev = json.loads((run / "eval.json").read_text())
+    trained = ev.pop("disturbances")
+    (run / "eval.json").write_text(json.dumps(ev))
+    code, out, err = _cli("eval", str(run), "--disturbance", "--forces", "0,400", "--torques", "0",
+                          "--directions", "4", "--record", "--threads", "1", "--json", "--no-progress")  # fmt: skip
+    assert code == 0, err
+    recorded = json.loads((run / "eval.json").read_text())
+    grid = recorded.pop("disturbances")
+    assert recorded == ev
+    assert json.loads(out)["success"] == grid["success"]
+    for key in ("force_norms", "torque_norms", "directions", "seed", "lam", "success", "episode_length_s"):
+        assert grid[key] == trained[key], key
+    # a grid flag without --disturbance, or --record on a checkpoint file: one line, exit 2, eval.json untouched
+    for args in (["--record"], ["--forces", "0,1"], ["--disturbance", "--record", "--forces", "-1"]):
+        code, _, err = _cli("eval", str(run), *args)
+        assert code == 2 and len(err.strip().splitlines()) == 1, (args, err)
+    code, _, err = _cli("eval", str(run / "checkpoints" / "latest.pt"), "--disturbance", "--record")
+    assert code == 2 and "run directory" in err
+    assert json.loads((run / "eval.json").read_text())["disturbances"] == grid

@@ -3,13 +3,21 @@
 CHECKPOINT is a run's `checkpoints/*.pt`, a run directory (its latest checkpoint) or a zoo policy file.
 `--json` prints one JSON object with `success_rate`, `keyframe_orientation_error`, `rotation_rate`,
 `cross_axis_error`, `total_rotation` and more.
+
+`--disturbance` runs the disturbance grid of Sec. V-B instead (force norms x torque norms, `--directions`
+episodes per cell, wrenches applied continuously to the trunk; `evaluation.disturbance`) on the run's motion and
+environment, the full body at the run's final lambda. With `--record` (CHECKPOINT a run directory) the grid is
+written into the run's `eval.json` as `disturbances`, seeded as the run's final evaluation, so `mhit report` of
+a finished sweep draws the heatmaps without retraining anything.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
+from typing import Any
 
 from jobs.cli import UsageError
 
@@ -17,11 +25,36 @@ from jobs.cli import UsageError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", help="checkpoint file, run directory or zoo policy")
     parser.add_argument("--episodes", type=int, default=100, help="episodes to run (default 100)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the initial states (default 0)")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        help="seed of the initial states (default 0; with --disturbance on a run: its final evaluation's)",
+    )
     parser.add_argument(
         "--threads", type=int, help="torch threads (default: $MHIT_TORCH_THREADS or all cores)"
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    grid = parser.add_argument_group("disturbance grid (Sec. V-B)")
+    grid.add_argument("--disturbance", action="store_true", help="run the disturbance grid instead")
+    grid.add_argument("--forces", help="force norms in N, comma-separated (default 0,20,...,100)")
+    grid.add_argument("--torques", help="torque norms in N m, comma-separated (default 0,2,...,10)")
+    grid.add_argument("--directions", type=int, help="episodes (direction pairs) per cell (default 100)")
+    grid.add_argument(
+        "--record", action="store_true", help="write the grid into the run directory's eval.json"
+    )
+    grid.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _norms(text: str | None, flag: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{flag} must be comma-separated numbers, got {text!r}") from None
+    if not values or min(values) < 0:
+        raise UsageError(f"{flag} must be one or more norms >= 0, got {text!r}")
+    return values
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,20 +67,91 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--threads must be a positive integer, got {args.threads}")
     if not Path(args.checkpoint).exists():
         raise UsageError(f"no such checkpoint: {args.checkpoint}")
+    grid_flags = [f for f, v in (("--forces", args.forces), ("--torques", args.torques),
+                                 ("--directions", args.directions), ("--record", args.record or None)) if v is not None]  # fmt: skip
+    if grid_flags and not args.disturbance:
+        raise UsageError(f"{grid_flags[0]} needs --disturbance")
+    if args.disturbance:
+        return _disturbance(args)
     from mhit_core.evaluation.evaluate import evaluate_checkpoint
 
     try:
         res = evaluate_checkpoint(
-            args.checkpoint, episodes=args.episodes, seed=args.seed, threads=args.threads
+            args.checkpoint, episodes=args.episodes, seed=args.seed or 0, threads=args.threads
         )
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise UsageError(f"{args.checkpoint}: {exc}") from None
+    _print(res, args.json)
+    return 0
+
+
+def _disturbance(args: argparse.Namespace) -> int:
+    run_dir = Path(args.checkpoint)
+    if args.record and not (run_dir.is_dir() and (run_dir / "config.json").is_file()):
+        raise UsageError(f"--record needs a run directory (with config.json), got {args.checkpoint}")
+    if args.directions is not None and args.directions <= 0:
+        raise UsageError(f"--directions must be a positive integer, got {args.directions}")
+    forces, torques = _norms(args.forces, "--forces"), _norms(args.torques, "--torques")
+
+    import torch
+    from tqdm import tqdm
+
+    from mhit_core.evaluation.disturbance import disturbance_grid_for
+    from mhit_core.training.checkpoints import load_actor
+    from mhit_core.training.runner import final_evaluation_seed, resolve_threads
+
+    torch.set_num_threads(resolve_threads(args.threads))
+    try:
+        actor, cfg, ckpt = load_actor(args.checkpoint)
+        d = cfg.disturbance
+        d.force_norms = forces if forces is not None else d.force_norms
+        d.torque_norms = torques if torques is not None else d.torque_norms
+        d.directions = args.directions if args.directions is not None else d.directions
+        seed = args.seed if args.seed is not None else final_evaluation_seed(cfg)
+        bar = tqdm(total=len(d.force_norms) * len(d.torque_norms), unit="cell", file=sys.stderr,
+                   disable=args.no_progress)  # fmt: skip
+
+        def step(done: int, _total: int) -> None:
+            bar.update(done - bar.n)
+
+        try:
+            grid = disturbance_grid_for(actor, cfg, seed=seed, progress=step)
+        finally:
+            bar.close()
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        raise UsageError(f"{args.checkpoint}: {str(exc).splitlines()[0]}") from None
+    grid.update({"checkpoint": str(args.checkpoint), "method": cfg.method,
+                 "iteration": int(ckpt.get("next_iteration", 0))})  # fmt: skip
+    if args.record:
+        _record(run_dir / "eval.json", grid)
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps(grid))
         return 0
+    print(f"success rate per cell ({grid['directions']} episodes each; rows: force N, columns: torque N m)")
+    print("force \\ torque " + " ".join(f"{t:>6g}" for t in grid["torque_norms"]))
+    for f, row in zip(grid["force_norms"], grid["success"], strict=True):
+        print(f"{f:>14g} " + " ".join(f"{v:>6.2f}" for v in row))
+    if args.record:
+        print(f"recorded in {run_dir / 'eval.json'}")
+    return 0
+
+
+def _record(path: Path, grid: dict[str, Any]) -> None:
+    """eval.json gains (or replaces) `disturbances`; its other keys stay. Written to a temporary name and renamed,
+    so an interrupted write never leaves a torn file."""
+    data = json.loads(path.read_text()) if path.is_file() else {}
+    data["disturbances"] = grid
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data) + "\n")
+    tmp.replace(path)
+
+
+def _print(res: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(res))
+        return
     width = max(len(k) for k in res)
     for k, v in res.items():
         if isinstance(v, float):
             v = f"{v:.4f}"
         print(f"{k.ljust(width)}  {v}")
-    return 0

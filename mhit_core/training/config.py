@@ -356,22 +356,11 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Build from a dict; unknown keys are rejected by name (a typo must never be silently ignored).
+        """Build from a dict; unknown keys are rejected by name (a typo must never be silently ignored). A
+        recorded run's config gets the options newer than it set to what it ran with (`training.legacy`)."""
+        from mhit_core.training import legacy
 
-        A run recorded before an SRB option existed keeps the behaviour it was trained with: when its resolved SRB
-        backend (`resolved.env.backend`) lacks `torque_limited` (2026-12-14 16:40 UTC), `env.torque_limited` is
-        set false, so resuming and evaluating it (the zoo's entries included) rebuild what produced it. The same
-        for the full body's control: a resolved `control` section without `swing_damping` (2026-12-14 18:35 UTC) is
-        kept as recorded (its `stance_no_contact` "hold" included), with the world-velocity damping every run
-        before it used (`ControlConfig`; both defaults changed at 19:10 UTC)."""
-        cfg = _from_dict(cls, data, prefix="")
-        backend = ((cfg.resolved.get("env") or {}).get("backend") or {}) if cfg.resolved else {}
-        if isinstance(backend, dict) and "workspace_radius" in backend and "torque_limited" not in backend:
-            cfg.env.setdefault("torque_limited", False)
-        control = backend.get("control") if isinstance(backend, dict) else None
-        if isinstance(control, dict) and "swing_damping" not in control:
-            cfg.env["control"] = {**control, "swing_damping": "world", **(cfg.env.get("control") or {})}
-        return cfg
+        return legacy.upgrade_loaded(_from_dict(cls, data, prefix=""))
 
     @classmethod
     def from_json(cls, text: str) -> TrainConfig:

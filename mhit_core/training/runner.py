@@ -38,6 +38,7 @@ from typing import Any
 
 import torch
 
+from mhit_core.training import legacy
 from mhit_core.training.checkpoints import (
     FORMAT,
     RunDir,
@@ -230,8 +231,13 @@ def env_settings(env: Any) -> dict[str, Any]:
     return {}
 
 
-# go1.xml's solver options until 2026-12-14 12:50 UTC, what `physics: {..: null}` in a run's config.json meant
-LEGACY_MJCF_PHYSICS: dict[str, Any] = {"cone": "elliptic", "impratio": 100.0, "joint_frictionloss": 0.2}
+FINAL_EVALUATION_SEED_OFFSET = 1_000_003  # far from the periodic evaluations' seed + iteration
+
+
+def final_evaluation_seed(cfg: TrainConfig) -> int:
+    """The seed of a run's final evaluation (eval.json) and of its disturbance grid: `mhit eval --disturbance
+    --record` uses it too, so a grid added after training is the one `disturbance.enabled` would have written."""
+    return int(cfg.seed) + FINAL_EVALUATION_SEED_OFFSET
 
 
 class Trainer:
@@ -266,8 +272,8 @@ class Trainer:
         torch.set_num_threads(self.update_threads)
         seed_everything(cfg.seed)
         self.use_estimator = self._uses_estimator()
-        if self.resume:
-            self._pin_recorded_physics()
+        if self.resume and self.spec.backend == "fullbody":
+            legacy.pin_recorded_backend(cfg)
         self.env = build_env(cfg, self.spec, training=True)
         self.reference = None
         if self.spec.imitation:  # IT: the DeepMimic env around the motion env (innermost wrapper)
@@ -312,25 +318,6 @@ class Trainer:
         }
         if self.reference is not None:
             cfg.resolved["imitation_reference"] = {"file": "reference.npz", **self.reference.summary()}
-
-    # the full-body backend's sections whose defaults a later version may change (the nominal step did)
-    PINNED_BACKEND_SECTIONS: tuple[str, ...] = ("timestep", "physics", "control", "homotopy")
-
-    def _pin_recorded_physics(self) -> None:
-        """A resumed full-body run keeps the physics it was recorded with: each backend section the run did not set
-        in `env` is set from `resolved.env.backend` of its config.json, so a changed default (the 4 ms nominal step
-        of 2026-12-14) does not change a run halfway; config.json then names them."""
-        recorded = ((self.cfg.resolved.get("env") or {}).get("backend") or {}) if self.cfg.resolved else {}
-        if self.spec.backend != "fullbody" or not isinstance(recorded, dict):
-            return
-        for key in self.PINNED_BACKEND_SECTIONS:
-            if key not in self.cfg.env and isinstance(recorded.get(key), dict):
-                section = dict(recorded[key])
-                if (
-                    key == "physics"
-                ):  # None was "the MJCF's own" when PhysicsOptions held no values: 2026-12-14's
-                    section = {k: LEGACY_MJCF_PHYSICS[k] if v is None else v for k, v in section.items()}
-                self.cfg.env[key] = section
 
     def _uses_estimator(self) -> bool:
         """The method's estimator, unless `estimator.enabled` is off; a resumed run keeps the actor it was built
@@ -597,7 +584,7 @@ class Trainer:
         from mhit_core.evaluation.evaluate import evaluate_policy
 
         cfg = self.cfg
-        seed = cfg.seed + 1_000_003
+        seed = final_evaluation_seed(cfg)
         self.set_privileged_for(None)
         actor = self.alg.get_policy()
         threads = torch.get_num_threads()

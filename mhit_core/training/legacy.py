@@ -1,0 +1,62 @@
+"""Runs recorded before a default changed rebuild what produced them: every such rule in one place.
+
+A run's config.json records `resolved.env.backend`, the backend's whole config as the run built it. When a default
+changes later, a recorded run must not pick up the new value silently. Two kinds of rule:
+
+- `upgrade_loaded(cfg)`, applied by `TrainConfig.from_dict` to every loaded config (resume, eval, export, the
+  viewer, the zoo's entries): an option that did not exist when the run was recorded is set to the behaviour the
+  run had then;
+- `pin_recorded_backend(cfg)`, applied when a full-body run resumes: each physics section the run did not set in
+  `env` is set from what it recorded, so a changed default (the 4 ms nominal step of 2026-12-14) never changes a
+  run halfway; its config.json then names them.
+
+A new rule belongs here, with the date of the change it undoes for old runs.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from mhit_core.training.config import TrainConfig
+
+# go1.xml's solver options until 2026-12-14 12:50 UTC: what `physics: {..: null}` in a run's config.json meant
+LEGACY_MJCF_PHYSICS: dict[str, Any] = {"cone": "elliptic", "impratio": 100.0, "joint_frictionloss": 0.2}
+
+# the full-body backend's sections whose defaults a later version may change (the nominal step did)
+PINNED_BACKEND_SECTIONS: tuple[str, ...] = ("timestep", "physics", "control", "homotopy")
+
+
+def recorded_backend(cfg: TrainConfig) -> dict[str, Any]:
+    """`resolved.env.backend` of a loaded config ({} for a config that never ran)."""
+    backend = ((cfg.resolved.get("env") or {}).get("backend") or {}) if cfg.resolved else {}
+    return backend if isinstance(backend, dict) else {}
+
+
+def upgrade_loaded(cfg: TrainConfig) -> TrainConfig:
+    """Options newer than the recorded run, set to what the run did without them:
+    - the SRB's motor-torque bound (2026-12-14 16:40 UTC): a resolved SRB backend (it has `workspace_radius`)
+      without `torque_limited` ran unbounded, so `env.torque_limited` is set false;
+    - the full body's swing damping (2026-12-14 18:35 UTC; both defaults changed at 19:10 UTC): a resolved
+      `control` section without `swing_damping` is kept as recorded (its `stance_no_contact` "hold" included),
+      with the world-velocity damping every run before it used (`ControlConfig`)."""
+    backend = recorded_backend(cfg)
+    if "workspace_radius" in backend and "torque_limited" not in backend:
+        cfg.env.setdefault("torque_limited", False)
+    control = backend.get("control")
+    if isinstance(control, dict) and "swing_damping" not in control:
+        cfg.env["control"] = {**control, "swing_damping": "world", **(cfg.env.get("control") or {})}
+    return cfg
+
+
+def pin_recorded_backend(cfg: TrainConfig) -> TrainConfig:
+    """A resumed full-body run keeps the physics it was recorded with (`PINNED_BACKEND_SECTIONS`); a recorded
+    `physics` value None meant "the MJCF's own" while `PhysicsOptions` held no values (`LEGACY_MJCF_PHYSICS`)."""
+    recorded = recorded_backend(cfg)
+    for key in PINNED_BACKEND_SECTIONS:
+        if key not in cfg.env and isinstance(recorded.get(key), dict):
+            section = dict(recorded[key])
+            if key == "physics":
+                section = {k: LEGACY_MJCF_PHYSICS[k] if v is None else v for k, v in section.items()}
+            cfg.env[key] = section
+    return cfg
