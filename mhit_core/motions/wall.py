@@ -210,6 +210,9 @@ class WallMotion(Motion):
     def mid_start_state(
         self, n: int, control_dt: float, device: torch.device | str, generator: torch.Generator
     ) -> tuple[torch.Tensor, BodyInit]:
+        """n restarts, each the landing arrival or (share `train_wall_start_share`) the wall arrival. Both kinds
+        are drawn for all n and one kept per copy: no boolean indexing, and the generator advances by the same
+        amount whichever kinds are picked, so a run's later draws do not depend on the picks (n is ~1 a step)."""
         land = self._arrival(self.mid_start, n, control_dt, device, generator)
         wall = self._arrival(self.wall_start, n, control_dt, device, generator)
         pick = uniform((0.0, 1.0), (n,), generator, device) < self.train_wall_start_share
