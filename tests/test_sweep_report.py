@@ -163,9 +163,14 @@ def test_parallel_sweep_overlaps_runs_and_keeps_the_srb_dependency(tmp_path):
     a, b = runs["srb/seed_0"], runs["srb/seed_1"]
     assert a["started"] < b["ended"] and b["started"] < a["ended"]  # they overlapped
     for s in (0, 1):
-        assert runs[f"dt/seed_{s}"]["started"] >= runs[f"srb/seed_{s}"]["ended"]
+        run = runs[f"dt/seed_{s}"]
+        assert run["started"] >= runs[f"srb/seed_{s}"]["ended"]
         cmd = (out / "logs" / f"dt_seed_{s}.log").read_text().splitlines()[0]
-        share = max(1, (os.cpu_count() or 1) // 2)  # the cores shared out between the two
+        # the cores shared by the runs that could run beside it: dt/seed_0 has dt/seed_1 still to come; dt/seed_1,
+        # the last, shares them only with what was still running when it started
+        running = sum(x["started"] < run["started"] < x["ended"] for x in runs.values())
+        beside = 2 if s == 0 else min(2, 1 + running)
+        share = max(1, (os.cpu_count() or 1) // beside)
         assert f"--threads {share} " in cmd and f"srb/seed_{s}/checkpoints/latest.pt" in cmd
 
 
@@ -184,6 +189,35 @@ def test_interrupted_runs_resume_before_new_ones_start(tmp_path):
     order = [r["path"] for r in _Sweep(tmp_path, plan, None, progress=False, parallel=2).order(plan["runs"])]
     assert order == ["dt/seed_0", "mhit/seed_1", "srb/seed_0", "mhit/seed_0", "it/seed_0", "srb/seed_1",
                      "dt/seed_1", "it/seed_1"]  # fmt: skip
+
+
+def test_parallel_threads_share_the_cores_among_the_runs_left(tmp_path):
+    """With --parallel 2 on 4 cores a run gets 2 threads while another can run beside it, and all 4 when it is
+    the last unfinished run (finished ones do not count); --threads, or --parallel 1, is left as given."""
+    from argparse import Namespace
+
+    from jobs.commands.sweep import _Sweep, build_plan
+
+    args = Namespace(motion="backflip", methods="mhit,dt,it", seeds="2", iterations=10, srb_iterations=5,
+                     envs=None, overrides=[], threads=None, parallel=2)  # fmt: skip
+    plan = build_plan(args)
+    *done, last = plan["runs"]
+    for r in done:
+        d = tmp_path / r["path"]
+        (d / "checkpoints").mkdir(parents=True)
+        (d / "checkpoints" / "latest.pt").write_bytes(b"")
+        (d / "config.json").write_text("{}")
+        (d / "status.json").write_text(json.dumps({"state": "succeeded", "iteration": r["iterations"]}))
+    sweep = _Sweep(tmp_path, plan, None, progress=False, parallel=2, cores=4)
+    assert sweep.threads_for([]) == 4  # the last run alone
+    assert sweep.threads_for(list(done)) == 4  # finished runs never run beside it
+    assert sweep.threads_for([last]) == 2  # one more to come
+    (tmp_path / done[-1]["path"] / "status.json").write_text(
+        json.dumps({"state": "cancelled", "iteration": 3})
+    )
+    assert sweep.threads_for(list(done)) == 2  # an interrupted run will resume beside it
+    assert _Sweep(tmp_path, plan, 3, progress=False, parallel=2, cores=4).threads_for([]) == 3
+    assert _Sweep(tmp_path, plan, None, progress=False, parallel=1, cores=4).threads_for([last]) is None
 
 
 def test_sigterm_then_resume(tmp_path):

@@ -9,8 +9,9 @@ Examples:
 
 One SRB pretraining per seed (DIR/srb/seed_S) is shared by every method that starts from it (mhit, dt, it);
 then each method x seed trains in DIR/<method>/seed_S, one run after another (runs share the cores) or, with
---parallel P, up to P at once (each with cores / P threads unless --threads; a run waits for its seed's SRB
-pretraining), each as its own `mhit train` process, so SIGTERM and resume behave as for a single run. Re-running the same command
+--parallel P, up to P at once (a run waits for its seed's SRB pretraining; unless --threads, a run gets the
+cores shared by the runs that can still run beside it: cores / P while P are left, all of them for the last),
+each as its own `mhit train` process, so SIGTERM and resume behave as for a single run. Re-running the same command
 skips finished runs, resumes interrupted ones from their checkpoint and extends runs to a larger
 --iterations. DIR/sweep.json records the plan and every run's state; a method the trainer cannot run yet is
 recorded with the trainer's one-line message and the other runs go on. Logs: DIR/logs/<method>_seed_S.log.
@@ -203,11 +204,20 @@ def _read_json(path: Path) -> Any:
 
 class _Sweep:
     def __init__(
-        self, root: Path, plan: dict[str, Any], threads: int | None, progress: bool, parallel: int = 1
+        self,
+        root: Path,
+        plan: dict[str, Any],
+        threads: int | None,
+        progress: bool,
+        parallel: int = 1,
+        cores: int | None = None,
     ) -> None:
+        """threads: every run's torch threads (--threads); None with parallel > 1 shares `cores` out at each
+        start (`threads_for`); None with parallel 1 leaves them to the trainer."""
         self.root = root
         self.plan = plan
         self.threads = threads
+        self.cores = cores or os.cpu_count() or 1
         self.progress = progress
         self.parallel = parallel
         self.children: dict[
@@ -233,18 +243,34 @@ class _Sweep:
                 child.send_signal(self.stop_signal)
                 self._signalled.add(path)
 
-    def command(self, r: dict[str, Any]) -> tuple[list[str] | None, str]:
+    def finished(self, r: dict[str, Any]) -> bool:
+        """The run has succeeded through its planned iterations (nothing to train)."""
+        run_dir = self.root / r["path"]
+        if not ((run_dir / "config.json").is_file() and (run_dir / "checkpoints" / "latest.pt").is_file()):
+            return False
+        status = _read_json(run_dir / "status.json") or {}
+        want = r["iterations"] if r["iterations"] is not None else status.get("iterations")
+        return status.get("state") == "succeeded" and int(status.get("iteration", -1)) >= int(want or 0)
+
+    def threads_for(self, todo: list[dict[str, Any]]) -> int | None:
+        """Torch threads of a run starting now: --threads if given; with --parallel P, the cores shared by the
+        runs that can still run beside it (the running ones, it, and the unfinished rest, at most P), so the
+        sweep's last run gets every core rather than its 1/P share."""
+        if self.threads is not None or self.parallel <= 1:
+            return self.threads
+        beside = len(self.children) + 1 + sum(not self.finished(x) for x in todo)
+        return max(1, self.cores // min(self.parallel, beside))
+
+    def command(self, r: dict[str, Any], threads: int | None = None) -> tuple[list[str] | None, str]:
         """The `mhit train` command of a run and what it does (start/resume), or None when it is finished."""
         run_dir = self.root / r["path"]
-        status = _read_json(run_dir / "status.json") or {}
         latest = run_dir / "checkpoints" / "latest.pt"
         base = [sys.executable, "-m", "jobs.cli", "train", "--no-progress"]
-        if self.threads is not None:
-            base += ["--threads", str(self.threads)]
+        if threads is not None:
+            base += ["--threads", str(threads)]
         its = ["--iterations", str(r["iterations"])] if r["iterations"] is not None else []
         if (run_dir / "config.json").is_file() and latest.is_file():
-            want = r["iterations"] if r["iterations"] is not None else status.get("iterations")
-            if status.get("state") == "succeeded" and int(status.get("iteration", -1)) >= int(want or 0):
+            if self.finished(r):
                 return None, "done"
             return [*base, "--resume", str(run_dir), *its], "resume"
         if run_dir.exists():
@@ -335,7 +361,7 @@ class _Sweep:
                     self._advance(bar, r, tag)
                     continue
             todo.remove(r)
-            cmd, what = self.command(r)
+            cmd, what = self.command(r, self.threads_for(todo))
             if cmd is None:
                 r.update(state="succeeded", message=r.get("message") or "done")
                 self.save()
@@ -449,10 +475,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         plan.setdefault("created", None)
         plan["created"] = plan["created"] or time.time()
-        threads = args.threads
-        if threads is None and args.parallel > 1:  # the cores shared out: no run oversubscribes them
-            threads = max(1, (os.cpu_count() or 1) // args.parallel)
-        sweep = _Sweep(root.resolve(), plan, threads, progress=not args.no_progress, parallel=args.parallel)
+        # --threads, or with --parallel the cores shared out at each start: no run oversubscribes them
+        sweep = _Sweep(
+            root.resolve(), plan, args.threads, progress=not args.no_progress, parallel=args.parallel
+        )
         sweep.save()
         return sweep.run()
     finally:
