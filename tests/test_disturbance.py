@@ -113,3 +113,23 @@ def test_success_does_not_rise_as_the_force_grows(backend):
     assert s[0, 0] >= 0.95, s  # the policy meets the success criterion undisturbed
     assert (np.diff(s, axis=0) <= 0.02).all(), s  # 0.02: two of 100 episodes of slack, never a real rise
     assert s[-1].max() < s[0, 0] - 0.5, s  # and the disturbance matters
+
+
+def test_a_grid_without_norms_takes_the_motions_own():
+    """Norms left None resolve to the motion's `disturbance_forces` / `disturbance_torques` (here set through the
+    motion's overrides, as `--set env.motion.disturbance_forces=...` would); the classes' own grids: a flip's and
+    a wall motion's forces and torques end far below a gait's (a 10 N push already fails most backflips)."""
+    from mhit_core.motions import get_motion
+
+    res = disturbance_grid(StandController(), "trot", DisturbanceConfig(directions=2, seed=0),
+                           motion_overrides={**STAND, "disturbance_forces": [0.0, 7.0], "disturbance_torques": [0.5]},
+                           env_overrides={"threads": 1})  # fmt: skip
+    assert res["force_norms"] == [0.0, 7.0] and res["torque_norms"] == [0.5]
+    assert np.array(res["success"]).shape == (2, 1)
+    gait, flip, wall = get_motion("trot"), get_motion("backflip"), get_motion("wall_jump")
+    assert gait.disturbance_forces[-1] == 100.0 and gait.disturbance_torques[-1] == 10.0
+    for m in (flip, wall):
+        assert (
+            m.disturbance_forces[0] == 0.0 and m.disturbance_forces[-1] <= 0.2 * gait.disturbance_forces[-1]
+        )
+        assert m.disturbance_torques[-1] <= 0.2 * gait.disturbance_torques[-1]

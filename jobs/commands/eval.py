@@ -36,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     grid = parser.add_argument_group("disturbance grid (Sec. V-B)")
     grid.add_argument("--disturbance", action="store_true", help="run the disturbance grid instead")
-    grid.add_argument("--forces", help="force norms in N, comma-separated (default 0,20,...,100)")
-    grid.add_argument("--torques", help="torque norms in N m, comma-separated (default 0,2,...,10)")
+    grid.add_argument("--forces", help="force norms in N, comma-separated (default: the motion's grid)")
+    grid.add_argument("--torques", help="torque norms in N m, comma-separated (default: the motion's grid)")
     grid.add_argument("--directions", type=int, help="episodes (direction pairs) per cell (default 100)")
     grid.add_argument(
         "--record", action="store_true", help="write the grid into the run directory's eval.json"
@@ -108,10 +108,10 @@ def _disturbance(args: argparse.Namespace) -> int:
         d.torque_norms = torques if torques is not None else d.torque_norms
         d.directions = args.directions if args.directions is not None else d.directions
         seed = args.seed if args.seed is not None else final_evaluation_seed(cfg)
-        bar = tqdm(total=len(d.force_norms) * len(d.torque_norms), unit="cell", file=sys.stderr,
-                   disable=args.no_progress)  # fmt: skip
+        bar = tqdm(unit="cell", file=sys.stderr, disable=args.no_progress)
 
-        def step(done: int, _total: int) -> None:
+        def step(done: int, total: int) -> None:
+            bar.total = total
             bar.update(done - bar.n)
 
         try:

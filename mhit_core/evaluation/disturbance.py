@@ -28,35 +28,37 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from mhit_core.training.config import DISTURBANCE_FORCES as DEFAULT_FORCES  # N; the robot weighs 125 N
-from mhit_core.training.config import DISTURBANCE_TORQUES as DEFAULT_TORQUES  # N m
-
 
 @dataclass
 class DisturbanceConfig:
-    """The grid (JSON-serialisable)."""
+    """The grid (JSON-serialisable). Norms None: the motion's grid (`Motion.disturbance_forces` and
+    `disturbance_torques`), resolved when the environment is built."""
 
-    force_norms: list[float] = field(default_factory=lambda: list(DEFAULT_FORCES))
-    torque_norms: list[float] = field(default_factory=lambda: list(DEFAULT_TORQUES))
+    force_norms: list[float] | None = None  # N; the robot weighs 125 N
+    torque_norms: list[float] | None = None  # N m
     directions: int = 100  # episodes (parallel environments) per cell
     seed: int = 0  # directions and initial states
     lam: float = 1.0
     backend: str = "fullbody"
 
     def __post_init__(self) -> None:
-        self.force_norms = [float(f) for f in self.force_norms]
-        self.torque_norms = [float(t) for t in self.torque_norms]
-        if not self.force_norms or not self.torque_norms:
-            raise ValueError("the grid needs at least one force norm and one torque norm")
-        if min(self.force_norms) < 0 or min(self.torque_norms) < 0:
-            raise ValueError("force and torque norms must be >= 0")
+        for name in ("force_norms", "torque_norms"):
+            norms = getattr(self, name)
+            if norms is None:
+                continue
+            norms = [float(x) for x in norms]
+            if not norms:
+                raise ValueError("the grid needs at least one force norm and one torque norm")
+            if min(norms) < 0:
+                raise ValueError("force and torque norms must be >= 0")
+            setattr(self, name, norms)
         if not (isinstance(self.directions, int) and self.directions >= 1):
             raise ValueError(f"directions must be a positive integer, got {self.directions!r}")
 
@@ -112,14 +114,22 @@ def disturbance_grid(
         backend.set_lambda(cfg.lam)
     env, policy = bind_policy(policy, env)
     venv = MotionVecEnv(env)
+    forces = (
+        cfg.force_norms if cfg.force_norms is not None else [float(f) for f in env.motion.disturbance_forces]
+    )
+    torques = (
+        cfg.torque_norms
+        if cfg.torque_norms is not None
+        else [float(t) for t in env.motion.disturbance_torques]
+    )
     rng = np.random.default_rng(cfg.seed)
     dir_f, dir_t = sphere_directions(n, rng), sphere_directions(n, rng)
-    success = np.zeros((len(cfg.force_norms), len(cfg.torque_norms)))
+    success = np.zeros((len(forces), len(torques)))
     length = np.zeros_like(success)
     total, done = success.size, 0
     t0 = time.perf_counter()
-    for i, f in enumerate(cfg.force_norms):
-        for j, tq in enumerate(cfg.torque_norms):
+    for i, f in enumerate(forces):
+        for j, tq in enumerate(torques):
             backend.set_external_wrench(_t(f * dir_f, env.device), _t(tq * dir_t, env.device))
             env.generator.manual_seed(int(cfg.seed))  # the same initial states in every cell
             per = run_episodes(policy, venv)
@@ -130,8 +140,8 @@ def disturbance_grid(
                 progress(done, total)
     backend.set_external_wrench(_t(np.zeros((n, 3)), env.device), _t(np.zeros((n, 3)), env.device))
     return {
-        "force_norms": list(cfg.force_norms),
-        "torque_norms": list(cfg.torque_norms),
+        "force_norms": list(forces),
+        "torque_norms": list(torques),
         "success": success.tolist(),
         "episode_length_s": length.tolist(),
         "directions": n,
@@ -198,7 +208,7 @@ def disturbance_grid_for(
     """The grid of a run's final evaluation (`TrainConfig.disturbance`, enabled): the run's motion and env
     settings, the full body at the run's `schedule.lam_end`, directions and initial states seeded by `seed`."""
     d = train_cfg.disturbance
-    cfg = DisturbanceConfig(list(d.force_norms), list(d.torque_norms), int(d.directions), int(seed),
+    cfg = DisturbanceConfig(d.force_norms, d.torque_norms, int(d.directions), int(seed),
                             float(train_cfg.schedule.lam_end), "fullbody")  # fmt: skip
     env_kw, motion_kw = _run_env_overrides(train_cfg.to_dict(), cfg.seed)
     was_training = getattr(actor, "training", False)
@@ -220,10 +230,8 @@ def _floats(text: str) -> list[float]:
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m mhit_core.evaluation.disturbance", description=__doc__)
     p.add_argument("checkpoint")
-    p.add_argument("--forces", default=",".join(str(f) for f in DEFAULT_FORCES), help="N, comma-separated")
-    p.add_argument(
-        "--torques", default=",".join(str(t) for t in DEFAULT_TORQUES), help="N m, comma-separated"
-    )
+    p.add_argument("--forces", help="N, comma-separated (default: the motion's grid)")
+    p.add_argument("--torques", help="N m, comma-separated (default: the motion's grid)")
     p.add_argument("--directions", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--lam", type=float, default=1.0)
@@ -236,12 +244,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     bar = None
     try:
-        cfg = DisturbanceConfig(_floats(a.forces), _floats(a.torques), a.directions, a.seed, a.lam, a.backend)
+        forces = _floats(a.forces) if a.forces is not None else None
+        torques = _floats(a.torques) if a.torques is not None else None
+        cfg = DisturbanceConfig(forces, torques, a.directions, a.seed, a.lam, a.backend)
         if not Path(a.checkpoint).exists():
             raise FileNotFoundError(f"no such checkpoint: {a.checkpoint}")
-        bar = tqdm(total=len(cfg.force_norms) * len(cfg.torque_norms), unit="cell", file=sys.stderr)
+        bar = tqdm(unit="cell", file=sys.stderr)
 
-        def step(done: int, _total: int) -> None:
+        def step(done: int, total: int) -> None:
+            bar.total = total
             bar.update(done - bar.n)
 
         res = disturbance_grid_checkpoint(a.checkpoint, cfg, progress=step)

@@ -230,6 +230,11 @@ class Motion:
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
     grf_scale: tuple[float, float, float] = DEFAULT_GRF_SCALE
     success_cfg: SuccessConfig = field(default_factory=SuccessConfig)
+    # the disturbance grid's norms when an evaluation names none (Sec. V-B; `evaluation.disturbance`): N on the
+    # trunk and N m about it, continuous. The paper gives no values; each motion class sets a range in which its
+    # policies go from succeeding to failing, so the heatmap tells methods apart (docs/sim2real.md)
+    disturbance_forces: tuple[float, ...] = (0.0, 20.0, 40.0, 60.0, 80.0, 100.0)
+    disturbance_torques: tuple[float, ...] = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)
 
     # -- structure ----------------------------------------------------------------------------------------
 

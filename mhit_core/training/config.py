@@ -205,25 +205,28 @@ class DeepMimicConfig:
         return dataclasses.asdict(self)
 
 
-DISTURBANCE_FORCES = (0.0, 20.0, 40.0, 60.0, 80.0, 100.0)  # N; the robot weighs 125 N
-DISTURBANCE_TORQUES = (0.0, 2.0, 4.0, 6.0, 8.0, 10.0)  # N m
-
-
 @dataclass
 class DisturbanceEvalConfig:
     """The disturbance grid of the final evaluation (Sec. V-B; `evaluation.disturbance`), off by default: with
-    the paper's 100 directions a 6 x 6 grid is 3,600 full-body episodes."""
+    the paper's 100 directions a 6 x 6 grid is 3,600 full-body episodes. Norms None: the motion's grid
+    (`Motion.disturbance_forces` / `disturbance_torques`: 0-100 N, 0-10 N m for gaits, 0-12.5 N, 0-1.25 N m for
+    flips and wall motions)."""
 
     enabled: bool = False
-    force_norms: list[float] = field(default_factory=lambda: list(DISTURBANCE_FORCES))
-    torque_norms: list[float] = field(default_factory=lambda: list(DISTURBANCE_TORQUES))
+    force_norms: list[float] | None = None  # N; the robot weighs 125 N
+    torque_norms: list[float] | None = None  # N m
     directions: int = 100  # episodes (direction pairs) per cell
 
     def __post_init__(self) -> None:
-        if not self.force_norms or not self.torque_norms:
-            raise ValueError("disturbance: needs at least one force norm and one torque norm")
-        if min(self.force_norms) < 0 or min(self.torque_norms) < 0:
-            raise ValueError("disturbance: force and torque norms must be >= 0")
+        for name in ("force_norms", "torque_norms"):
+            norms = getattr(self, name)
+            if norms is None:
+                continue
+            if not norms:
+                raise ValueError(f"disturbance.{name}: needs at least one norm (or null: the motion's grid)")
+            if min(norms) < 0:
+                raise ValueError(f"disturbance.{name}: norms must be >= 0")
+            setattr(self, name, [float(x) for x in norms])
         if int(self.directions) < 1:
             raise ValueError(f"disturbance.directions must be >= 1, got {self.directions}")
 
