@@ -6,7 +6,8 @@ CHECKPOINT is a run's `checkpoints/*.pt`, a run directory (its latest checkpoint
 
 `--disturbance` runs the disturbance grid of Sec. V-B instead (force norms x torque norms, `--directions`
 episodes per cell, wrenches applied continuously to the trunk; `evaluation.disturbance`) on the run's motion and
-environment, the full body at the run's final lambda. With `--record` (CHECKPOINT a run directory) the grid is
+environment, the full body at the run's final lambda; without --forces / --torques, the motion's own grid
+(`Motion.disturbance_forces`, `disturbance_torques`). With `--record` (CHECKPOINT a run directory) the grid is
 written into the run's `eval.json` as `disturbances`, seeded as the run's final evaluation, so `mhit report` of
 a finished sweep draws the heatmaps without retraining anything.
 """
@@ -103,9 +104,8 @@ def _disturbance(args: argparse.Namespace) -> int:
     torch.set_num_threads(resolve_threads(args.threads))
     try:
         actor, cfg, ckpt = load_actor(args.checkpoint)
-        d = cfg.disturbance
-        d.force_norms = forces if forces is not None else d.force_norms
-        d.torque_norms = torques if torques is not None else d.torque_norms
+        d = cfg.disturbance  # the norms given, else the motion's grid (not the run's recorded training-time ones)
+        d.force_norms, d.torque_norms = forces, torques
         d.directions = args.directions if args.directions is not None else d.directions
         seed = args.seed if args.seed is not None else final_evaluation_seed(cfg)
         bar = tqdm(unit="cell", file=sys.stderr, disable=args.no_progress)
