@@ -291,7 +291,8 @@ def test_a_grid_recorded_after_training_is_the_one_training_wrote(estimator_run,
     for key in ("force_norms", "torque_norms", "directions", "seed", "lam", "success", "episode_length_s"):
         assert grid[key] == trained[key], key
     # a grid flag without --disturbance, or --record on a checkpoint file: one line, exit 2, eval.json untouched
-    for args in (["--record"], ["--forces", "0,1"], ["--disturbance", "--record", "--forces", "-1"]):
+    for args in (["--record"], ["--forces", "0,1"], ["--disturbance", "--record", "--forces", "-1"],
+                 ["--disturbance", "--lam", "0"], ["--disturbance", "--record", "--backend", "srb"]):  # fmt: skip
         code, _, err = _cli("eval", str(run), *args)
         assert code == 2 and len(err.strip().splitlines()) == 1, (args, err)
     code, _, err = _cli("eval", str(run / "checkpoints" / "latest.pt"), "--disturbance", "--record")

@@ -6,7 +6,7 @@ CHECKPOINT is a run's `checkpoints/*.pt`, a run directory (its latest checkpoint
 
 `--disturbance` runs the disturbance grid of Sec. V-B instead (force norms x torque norms, `--directions`
 episodes per cell, wrenches applied continuously to the trunk; `evaluation.disturbance`) on the run's motion and
-environment, the full body at the run's final lambda; without --forces / --torques, the motion's own grid
+environment, the full body at the run's final lambda (`--lam`, or `--backend srb` for the SRB model); without --forces / --torques, the motion's own grid
 (`Motion.disturbance_forces`, `disturbance_torques`). With `--record` (CHECKPOINT a run directory) the grid is
 written into the run's `eval.json` as `disturbances`, seeded as the run's final evaluation, so `mhit report` of
 a finished sweep draws the heatmaps without retraining anything.
@@ -40,6 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     grid.add_argument("--forces", help="force norms in N, comma-separated (default: the motion's grid)")
     grid.add_argument("--torques", help="torque norms in N m, comma-separated (default: the motion's grid)")
     grid.add_argument("--directions", type=int, help="episodes (direction pairs) per cell (default 100)")
+    grid.add_argument("--lam", type=float, help="lambda of the model (default: the run's schedule end, 1)")
+    grid.add_argument(
+        "--backend", choices=("fullbody", "srb"), default="fullbody", help="model the grid runs on"
+    )
     grid.add_argument(
         "--record", action="store_true", help="write the grid into the run directory's eval.json"
     )
@@ -92,22 +96,31 @@ def _disturbance(args: argparse.Namespace) -> int:
         raise UsageError(f"--record needs a run directory (with config.json), got {args.checkpoint}")
     if args.directions is not None and args.directions <= 0:
         raise UsageError(f"--directions must be a positive integer, got {args.directions}")
+    if args.lam is not None and not 0.0 < args.lam <= 1.0:
+        raise UsageError(f"--lam must be in (0, 1], got {args.lam}")
+    if args.record and args.backend != "fullbody":
+        raise UsageError("--record keeps the full body's grid (the comparison's); drop --backend srb")
     forces, torques = _norms(args.forces, "--forces"), _norms(args.torques, "--torques")
 
     import torch
     from tqdm import tqdm
 
-    from mhit_core.evaluation.disturbance import disturbance_grid_for
+    from mhit_core.evaluation.disturbance import DisturbanceConfig, run_disturbance_grid
     from mhit_core.training.checkpoints import load_actor
     from mhit_core.training.runner import final_evaluation_seed, resolve_threads
 
     torch.set_num_threads(resolve_threads(args.threads))
     try:
         actor, cfg, ckpt = load_actor(args.checkpoint)
-        d = cfg.disturbance  # the norms given, else the motion's grid (not the run's recorded training-time ones)
-        d.force_norms, d.torque_norms = forces, torques
-        d.directions = args.directions if args.directions is not None else d.directions
-        seed = args.seed if args.seed is not None else final_evaluation_seed(cfg)
+        # the norms given, else the motion's grid (not the norms a run recorded for its training-time grid)
+        grid_cfg = DisturbanceConfig(
+            forces,
+            torques,
+            args.directions if args.directions is not None else int(cfg.disturbance.directions),
+            args.seed if args.seed is not None else final_evaluation_seed(cfg),
+            args.lam if args.lam is not None else float(cfg.schedule.lam_end),
+            args.backend,
+        )
         bar = tqdm(unit="cell", file=sys.stderr, disable=args.no_progress)
 
         def step(done: int, total: int) -> None:
@@ -115,7 +128,7 @@ def _disturbance(args: argparse.Namespace) -> int:
             bar.update(done - bar.n)
 
         try:
-            grid = disturbance_grid_for(actor, cfg, seed=seed, progress=step)
+            grid = run_disturbance_grid(actor, cfg, grid_cfg, progress=step)
         finally:
             bar.close()
     except (FileNotFoundError, ValueError, KeyError) as exc:

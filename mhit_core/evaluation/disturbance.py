@@ -17,19 +17,15 @@ Choices (docs/sim2real.md, "Disturbance grid"):
 
 `disturbance_grid(policy, motion)` returns a JSON-serialisable dict
 `{force_norms, torque_norms, success: [[...]] (rows: forces, columns: torques), ...}` for the report's and the
-dashboard's heatmaps. `python -m mhit_core.evaluation.disturbance CHECKPOINT --out grid.json` runs it on a
-checkpoint.
+dashboard's heatmaps. `mhit eval CHECKPOINT --disturbance` runs it on a checkpoint (`--record`: into a run's
+eval.json).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -166,16 +162,8 @@ def _t(a: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(a, dtype=torch.float64, device=device)
 
 
-def checkpoint_policy(path: str) -> tuple[Any, dict[str, Any]]:
-    """The deterministic actor of a checkpoint (run or zoo file; `checkpoints.load_actor`) and its config."""
-    from mhit_core.training.checkpoints import load_actor
-
-    actor, _cfg, ckpt = load_actor(path)
-    return actor, ckpt["config"]
-
-
 def _run_env_overrides(conf: dict[str, Any], seed: int) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """The run's environment settings (as its training built them) for the grid's full-body batch."""
+    """The run's environment settings (as its training built them) for the grid's batch."""
     from mhit_core.training.methods import METHOD_SPECS
     from mhit_core.training.runner import sim2real_seeds
 
@@ -186,31 +174,14 @@ def _run_env_overrides(conf: dict[str, Any], seed: int) -> tuple[dict[str, Any],
     return sim2real_seeds(env_kw, seed), motion_kw
 
 
-def disturbance_grid_checkpoint(
-    path: str, cfg: DisturbanceConfig | None = None, progress: Callable[[int, int], None] | None = None
+def run_disturbance_grid(
+    actor: Any, train_cfg: Any, cfg: DisturbanceConfig, progress: Callable[[int, int], None] | None = None
 ) -> dict[str, Any]:
-    """`disturbance_grid` for a checkpoint, on its motion with its run's environment settings."""
-    cfg = cfg or DisturbanceConfig()
-    actor, conf = checkpoint_policy(path)
-    env_kw, motion_kw = _run_env_overrides(conf, cfg.seed)
+    """`disturbance_grid` of a run's actor on the run's motion with its environment settings (the SRB backend
+    without the full body's sim-to-real options); the actor's train/eval mode is restored afterwards."""
+    env_kw, motion_kw = _run_env_overrides(train_cfg.to_dict(), cfg.seed)
     if cfg.backend != "fullbody":
         env_kw.pop("sim2real", None)
-    with torch.no_grad():
-        res = disturbance_grid(actor, conf["motion"], cfg, env_overrides=env_kw, motion_overrides=motion_kw,
-                               progress=progress)  # fmt: skip
-    res.update({"checkpoint": str(path), "method": conf.get("method")})
-    return res
-
-
-def disturbance_grid_for(
-    actor: Any, train_cfg: Any, seed: int, progress: Callable[[int, int], None] | None = None
-) -> dict[str, Any]:
-    """The grid of a run's final evaluation (`TrainConfig.disturbance`, enabled): the run's motion and env
-    settings, the full body at the run's `schedule.lam_end`, directions and initial states seeded by `seed`."""
-    d = train_cfg.disturbance
-    cfg = DisturbanceConfig(d.force_norms, d.torque_norms, int(d.directions), int(seed),
-                            float(train_cfg.schedule.lam_end), "fullbody")  # fmt: skip
-    env_kw, motion_kw = _run_env_overrides(train_cfg.to_dict(), cfg.seed)
     was_training = getattr(actor, "training", False)
     if hasattr(actor, "eval"):
         actor.eval()
@@ -223,56 +194,29 @@ def disturbance_grid_for(
             actor.train(was_training)
 
 
-def _floats(text: str) -> list[float]:
-    return [float(x) for x in text.split(",") if x.strip()]
+def disturbance_grid_for(
+    actor: Any, train_cfg: Any, seed: int, progress: Callable[[int, int], None] | None = None
+) -> dict[str, Any]:
+    """The grid of a run's final evaluation (`TrainConfig.disturbance`, enabled): the full body at the run's
+    `schedule.lam_end`, directions and initial states seeded by `seed`."""
+    d = train_cfg.disturbance
+    cfg = DisturbanceConfig(d.force_norms, d.torque_norms, int(d.directions), int(seed),
+                            float(train_cfg.schedule.lam_end), "fullbody")  # fmt: skip
+    return run_disturbance_grid(actor, train_cfg, cfg, progress)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mhit_core.evaluation.disturbance", description=__doc__)
-    p.add_argument("checkpoint")
-    p.add_argument("--forces", help="N, comma-separated (default: the motion's grid)")
-    p.add_argument("--torques", help="N m, comma-separated (default: the motion's grid)")
-    p.add_argument("--directions", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--lam", type=float, default=1.0)
-    p.add_argument("--backend", choices=("fullbody", "srb"), default="fullbody")
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", help="write the JSON here (default: stdout)")
-    a = p.parse_args(argv)
-    torch.set_num_threads(max(1, a.threads))
-    from tqdm import tqdm
+def disturbance_grid_checkpoint(
+    path: str, cfg: DisturbanceConfig | None = None, progress: Callable[[int, int], None] | None = None
+) -> dict[str, Any]:
+    """`run_disturbance_grid` for a checkpoint (run or zoo file; `checkpoints.load_actor`)."""
+    from mhit_core.training.checkpoints import load_actor
 
-    bar = None
-    try:
-        forces = _floats(a.forces) if a.forces is not None else None
-        torques = _floats(a.torques) if a.torques is not None else None
-        cfg = DisturbanceConfig(forces, torques, a.directions, a.seed, a.lam, a.backend)
-        if not Path(a.checkpoint).exists():
-            raise FileNotFoundError(f"no such checkpoint: {a.checkpoint}")
-        bar = tqdm(unit="cell", file=sys.stderr)
-
-        def step(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
-        res = disturbance_grid_checkpoint(a.checkpoint, cfg, progress=step)
-    except (ValueError, FileNotFoundError, KeyError) as exc:
-        if bar is not None:
-            bar.close()
-        sys.stderr.write(f"disturbance: error: {str(exc).splitlines()[0]}\n")
-        return 2
-    bar.close()
-    text = json.dumps(res)
-    if a.out:
-        with open(a.out, "w") as fh:
-            fh.write(text + "\n")
-    else:
-        print(text)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    actor, train_cfg, ckpt = load_actor(path)
+    res = run_disturbance_grid(actor, train_cfg, cfg or DisturbanceConfig(), progress)
+    res.update(
+        {"checkpoint": str(path), "method": train_cfg.method, "iteration": int(ckpt.get("next_iteration", 0))}
+    )
+    return res
 
 
 __all__ = [
@@ -280,5 +224,6 @@ __all__ = [
     "disturbance_grid",
     "disturbance_grid_checkpoint",
     "disturbance_grid_for",
+    "run_disturbance_grid",
     "sphere_directions",
 ]
