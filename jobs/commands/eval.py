@@ -72,8 +72,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--threads must be a positive integer, got {args.threads}")
     if not Path(args.checkpoint).exists():
         raise UsageError(f"no such checkpoint: {args.checkpoint}")
-    grid_flags = [f for f, v in (("--forces", args.forces), ("--torques", args.torques),
-                                 ("--directions", args.directions), ("--record", args.record or None)) if v is not None]  # fmt: skip
+    given = {"--forces": args.forces, "--torques": args.torques, "--directions": args.directions,
+             "--lam": args.lam, "--record": args.record or None}  # fmt: skip
+    grid_flags = [flag for flag, value in given.items() if value is not None]
     if grid_flags and not args.disturbance:
         raise UsageError(f"{grid_flags[0]} needs --disturbance")
     if args.disturbance:
