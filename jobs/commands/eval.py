@@ -151,13 +151,13 @@ def _disturbance(args: argparse.Namespace) -> int:
 
 
 def _record(path: Path, grid: dict[str, Any]) -> None:
-    """eval.json gains (or replaces) `disturbances`; its other keys stay. Written to a temporary name and renamed,
-    so an interrupted write never leaves a torn file."""
+    """eval.json gains (or replaces) `disturbances`; its other keys stay. Written by the run directory's own
+    writer (`RunDir.write_eval`: a temporary name renamed, never a torn file)."""
+    from mhit_core.training.checkpoints import RunDir
+
     data = json.loads(path.read_text()) if path.is_file() else {}
     data["disturbances"] = grid
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data) + "\n")
-    tmp.replace(path)
+    RunDir(path.parent).write_eval(data)
 
 
 def _print(res: dict[str, Any], as_json: bool) -> None:

@@ -31,6 +31,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from mhit_core.training.config import check_norms
+
 
 @dataclass
 class DisturbanceConfig:
@@ -45,16 +47,8 @@ class DisturbanceConfig:
     backend: str = "fullbody"
 
     def __post_init__(self) -> None:
-        for name in ("force_norms", "torque_norms"):
-            norms = getattr(self, name)
-            if norms is None:
-                continue
-            norms = [float(x) for x in norms]
-            if not norms:
-                raise ValueError("the grid needs at least one force norm and one torque norm")
-            if min(norms) < 0:
-                raise ValueError("force and torque norms must be >= 0")
-            setattr(self, name, norms)
+        self.force_norms = check_norms("force_norms", self.force_norms)
+        self.torque_norms = check_norms("torque_norms", self.torque_norms)
         if not (isinstance(self.directions, int) and self.directions >= 1):
             raise ValueError(f"directions must be a positive integer, got {self.directions!r}")
 

@@ -199,6 +199,13 @@ class SuccessConfig:
 # --- the motion ------------------------------------------------------------------------------------------
 
 
+# the disturbance grid of ballistic motions (flips, wall motions; `Motion.disturbance_forces`): a flip fails under
+# far less than a gait does. MHIT's full-body backflip (sweep_bf3 seed 0, 50 directions): 98 % undisturbed,
+# 90 / 30 / 0 % at 5 / 10 / 15 N, 82 / 28 / 8 % at 0.5 / 1 / 1.5 N m; the gait grid gave 0 % in every cell but (0, 0)
+BALLISTIC_DISTURBANCE_FORCES: tuple[float, ...] = (0.0, 2.5, 5.0, 7.5, 10.0, 12.5)  # N
+BALLISTIC_DISTURBANCE_TORQUES: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25)  # N m
+
+
 @dataclass
 class Motion:
     """Base class of the three motion classes (gaits.py, flips.py, wall.py)."""

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 
 from mhit_core.motions.base import (
+    BALLISTIC_DISTURBANCE_FORCES,
+    BALLISTIC_DISTURBANCE_TORQUES,
     Z_ONLY,
     ContactPlan,
     Interval,
@@ -98,11 +100,8 @@ class Flip(Motion):
     # The two agree for the yaw spin, whose legs lift and land together.
     gate: str = "flight"
     grf_scale: tuple[float, float, float] = (50.0, 50.0, 100.0)  # N per unit stance action (actions.py)
-    # the disturbance grid (Motion): a flip fails under far less than a gait does. MHIT's full-body backflip
-    # (sweep_bf3 seed 0, 50 directions): 98 % undisturbed, 90 / 30 / 0 % at 5 / 10 / 15 N, 82 / 28 / 8 % at
-    # 0.5 / 1 / 1.5 N m; the 0-100 N, 0-10 N m gait grid gave 0 % in every cell but the undisturbed one
-    disturbance_forces: tuple[float, ...] = (0.0, 2.5, 5.0, 7.5, 10.0, 12.5)
-    disturbance_torques: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25)
+    disturbance_forces: tuple[float, ...] = BALLISTIC_DISTURBANCE_FORCES  # the disturbance grid (Motion)
+    disturbance_torques: tuple[float, ...] = BALLISTIC_DISTURBANCE_TORQUES
     mid_start: MidStart = field(default_factory=MidStart)
     train_mid_starts: float = 0.3  # fraction of training resets that are MidStart restarts (0: none)
     train_hold_s: float = 1.0  # s of landing the trainer appends to each episode (Motion.train_hold_s)

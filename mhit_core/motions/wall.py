@@ -22,6 +22,8 @@ import numpy as np
 import torch
 
 from mhit_core.motions.base import (
+    BALLISTIC_DISTURBANCE_FORCES,
+    BALLISTIC_DISTURBANCE_TORQUES,
     FULL,
     NONE,
     Z_ONLY,
@@ -166,9 +168,9 @@ class WallMotion(Motion):
     # intervals are 0.15-0.4 s, and at 0.4 s a policy skipped the jump-up stance whole (docs/motions.md)
     train_flight_grace_s: float | None = 0.1
     train_entropy_coef: float = 0.0025  # PPO entropy coefficient unless the run sets one (Motion)
-    # the disturbance grid (Motion): the flips' fine one (Flip); a wall motion is as ballistic as a flip
-    disturbance_forces: tuple[float, ...] = (0.0, 2.5, 5.0, 7.5, 10.0, 12.5)
-    disturbance_torques: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25)
+    # the disturbance grid (Motion): a wall motion is as ballistic as a flip
+    disturbance_forces: tuple[float, ...] = BALLISTIC_DISTURBANCE_FORCES
+    disturbance_torques: tuple[float, ...] = BALLISTIC_DISTURBANCE_TORQUES
     # s by which a training episode must have touched the wall (Motion); None: the end of the plan's wall phase.
     # Table III's position reward (b = 0.1) is nearly flat: `wall_turn_s4` learned to turn in place, upright at
     # the target, without ever going to the wall, which its success requires (docs/motions.md)

@@ -205,6 +205,19 @@ class DeepMimicConfig:
         return dataclasses.asdict(self)
 
 
+def check_norms(name: str, norms: Any) -> list[float] | None:
+    """A disturbance grid's force or torque norms as floats: None (the motion's grid) or one or more values
+    >= 0 (`DisturbanceEvalConfig`, `evaluation.disturbance.DisturbanceConfig`)."""
+    if norms is None:
+        return None
+    values = [float(x) for x in norms]
+    if not values:
+        raise ValueError(f"disturbance.{name}: needs at least one norm (or null: the motion's grid)")
+    if min(values) < 0:
+        raise ValueError(f"disturbance.{name}: norms must be >= 0")
+    return values
+
+
 @dataclass
 class DisturbanceEvalConfig:
     """The disturbance grid of the final evaluation (Sec. V-B; `evaluation.disturbance`), off by default: with
@@ -218,15 +231,8 @@ class DisturbanceEvalConfig:
     directions: int = 100  # episodes (direction pairs) per cell
 
     def __post_init__(self) -> None:
-        for name in ("force_norms", "torque_norms"):
-            norms = getattr(self, name)
-            if norms is None:
-                continue
-            if not norms:
-                raise ValueError(f"disturbance.{name}: needs at least one norm (or null: the motion's grid)")
-            if min(norms) < 0:
-                raise ValueError(f"disturbance.{name}: norms must be >= 0")
-            setattr(self, name, [float(x) for x in norms])
+        self.force_norms = check_norms("force_norms", self.force_norms)
+        self.torque_norms = check_norms("torque_norms", self.torque_norms)
         if int(self.directions) < 1:
             raise ValueError(f"disturbance.directions must be >= 1, got {self.directions}")
 
