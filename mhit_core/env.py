@@ -157,6 +157,8 @@ class MotionEnv:
         self.tracker = MotionTracker(n, dev)
         self.phase = torch.zeros(n, dtype=f32, device=dev)  # observation phase (read by the viewer)
         self.nonfinite_total = 0
+        # False: step() leaves finished episodes as they ended, for a wrapper that starts them itself (IT's RSI)
+        self.auto_reset = True
         self._obs: dict[str, torch.Tensor] | None = None
         self._feet_b: tuple[BodyState, torch.Tensor] | None = None
         # The fused step (SRB backend with `compile`): the whole step, resets and observations included, as two
@@ -272,11 +274,15 @@ class MotionEnv:
         self._obs = self._observe()
         return self._obs
 
-    def _reset_ids(self, ids: torch.Tensor) -> None:
+    def _reset_ids(self, ids: torch.Tensor, init: BodyInit | None = None) -> None:
+        """Start new episodes in envs `ids`: from `init` when given (IT's reference state initialisation, which
+        then sets the step counter itself), else from the motion's initial state with `InitNoise` or a mid-start."""
         n = int(ids.numel())
-        init = self._noisy_init(n)
+        mid = None
+        if init is None:
+            init = self._noisy_init(n)
+            mid = self._draw_mid_starts(n)
         start = torch.zeros(n, dtype=torch.long, device=self.device)
-        mid = self._draw_mid_starts(n)
         if mid is not None:
             pick, (steps, state) = mid
             start = torch.where(pick, steps, start)
@@ -395,11 +401,12 @@ class MotionEnv:
         n_bad = int(nonfinite.sum())
         self.nonfinite_total += n_bad
         info = self._info(terms, time_outs, terminated, success, done, nonfinite, n_bad)
-        # 8. resets, observations
+        # 8. resets, observations (a wrapper that resets finished episodes itself, IT's RSI, turns `auto_reset` off)
         if bool(done.any()):
             info["episode_metrics"] = self.tracker.metrics()
-            self._reset_ids(done.nonzero().squeeze(-1))
-            s1 = None  # the backend state changed for the reset environments
+            if self.auto_reset:
+                self._reset_ids(done.nonzero().squeeze(-1))
+                s1 = None  # the backend state changed for the reset environments
         self._obs = self._observe(s1)
         return self._obs, reward, done, info
 

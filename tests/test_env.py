@@ -78,6 +78,18 @@ def test_timeout_at_the_motion_end_and_reset():
     assert torch.allclose(env.backend.state().pos[:, 2], torch.full((2,), 0.288), atol=0.011)
 
 
+def test_without_auto_reset_finished_episodes_stay_as_they_ended():
+    """`auto_reset` off (IT's RSI restarts episodes itself): a time-out is reported, nothing is reset."""
+    env = make_env("backflip", num_envs=2, terminate_on_trunk_contact=False)
+    env.auto_reset = False
+    env.episode_length_buf[:] = torch.tensor([98, 10])
+    env.step(torch.zeros(2, 12))
+    _, _, done, info = env.step(torch.zeros(2, 12))
+    assert done.tolist() == [True, False] and info["time_outs"][0]
+    assert "episode_metrics" in info  # the finished episode's metrics, as with auto_reset
+    assert env.episode_length_buf.tolist() == [100, 12]  # not restarted (auto_reset: [0, 12])
+
+
 def test_trunk_contact_terminates_and_fails():
     env = make_env("backflip", num_envs=2)
     init = BodyInit(pos=torch.tensor([[0.0, 0.0, 0.03]]), rot=torch.eye(3)[None], lin_vel=torch.zeros(1, 3),

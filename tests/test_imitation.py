@@ -217,6 +217,11 @@ def test_imitation_env_rewards_resets_by_rsi_and_terminates_early(reference):
     )
     assert len(set(env.episode_length_buf.tolist())) > 1  # every env starts at an RSI state
     venv = MotionVecEnv(env)
+    # every finished episode (time-out, termination or ET) restarts once, by RSI: count the base resets
+    sim, resets = env.tap.inner, []
+    base_reset = sim.reset
+    sim.reset = lambda ids, init: (resets.append(int(ids.numel())), base_reset(ids, init))[1]
+    assert env.env.auto_reset is False
     ended, et_seen = 0, 0
     for _ in range(15):
         before = env.episode_length_buf.clone()
@@ -236,6 +241,7 @@ def test_imitation_env_rewards_resets_by_rsi_and_terminates_early(reference):
             assert torch.allclose(st.pos[d], ref.pos, atol=1e-5)
             assert torch.allclose(st.proprio[d, :12], ref.joints, atol=1e-6)
     assert ended > 0 and et_seen > 0  # a random policy leaves the reference: ET fires and resets by RSI
+    assert sum(resets) == ended  # one base reset per new episode (was 2-3: the env's own, then RSI's)
 
 
 # ------------------------------------------------------------------------------------------- method `it` end to end

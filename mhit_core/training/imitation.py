@@ -361,8 +361,7 @@ def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Ten
         ids = ids.nonzero().squeeze(-1)
     if ids.numel() == 0:
         return env.get_observations()
-    env._reset_ids(ids)
-    env.backend.reset(ids, rsi.init)
+    env._reset_ids(ids, init=rsi.init)  # one base reset at the reference pose (trackers, commands with it)
     set_joint_state(env.backend, ids, rsi.joints, rsi.joint_vel)
     step = rsi.step.to(env.episode_length_buf.device)
     env.episode_length_buf[ids] = step
@@ -417,6 +416,7 @@ class ImitationEnv:
         self.cfg = DeepMimicConfig.from_any(cfg)
         self.tap = _StateTap(env.backend)
         env.backend = self.tap
+        env.auto_reset = False  # every finished episode (time-out, termination or ET) restarts once, by RSI below
         self.generator = torch.Generator(device=env.device)
         self.generator.manual_seed(int(getattr(env.cfg, "seed", 0)) + 7919)
         self.reset()
