@@ -416,7 +416,8 @@ class ImitationEnv:
         self.cfg = DeepMimicConfig.from_any(cfg)
         self.tap = _StateTap(env.backend)
         env.backend = self.tap
-        env.auto_reset = False  # every finished episode (time-out, termination or ET) restarts once, by RSI below
+        # every finished episode (time-out, termination or ET) restarts once, by RSI in step()
+        env.auto_reset = False
         self.generator = torch.Generator(device=env.device)
         self.generator.manual_seed(int(getattr(env.cfg, "seed", 0)) + 7919)
         self.reset()
