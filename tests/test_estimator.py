@@ -86,6 +86,25 @@ def test_cached_policy_inputs_give_the_same_actions():
         assert not torch.equal(actor(cached[idx]), actor(obs[idx]))
 
 
+def test_rows_normalised_once_give_the_minibatch_losses_bit_for_bit():
+    """The estimator's epochs normalise the rollout's rows once (its normaliser is fixed during them): a
+    minibatch's loss and gradients are bit for bit those of normalising the minibatch's rows."""
+    actor, obs = _small_actor(privileged=False, n=512)
+    x, (v, c) = actor.estimator_input(obs), actor.targets(obs)
+    xn = actor.estimator_normalizer(x).detach()
+    idx = torch.randperm(512, generator=torch.Generator().manual_seed(0))[:128]
+    params = actor.estimator_parameters()
+    per_batch, _ = actor.estimator_loss_of(x[idx], v[idx], c[idx])
+    once, _ = actor.estimator_loss_of(xn[idx], v[idx], c[idx], normalized=True)
+    assert torch.equal(per_batch, once)
+    g1 = torch.autograd.grad(per_batch, params)
+    g2 = torch.autograd.grad(once, params)
+    assert all(torch.equal(a, b) for a, b in zip(g1, g2, strict=True))
+    # and the flag matters: raw rows taken as normalised give another loss
+    raw, _ = actor.estimator_loss_of(x[idx], v[idx], c[idx], normalized=True)
+    assert not torch.equal(raw, per_batch)
+
+
 @pytest.mark.parametrize("privileged", [False, True])
 def test_export_matches_tensordict_call(privileged, tmp_path):
     actor, obs = _small_actor(privileged=privileged)

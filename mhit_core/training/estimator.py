@@ -256,12 +256,13 @@ class EstimatorActor(MLPModel):
         return self.estimator_loss_of(self.estimator_input(obs), *self.targets(obs))
 
     def estimator_loss_of(
-        self, x: torch.Tensor, v_true: torch.Tensor, c_true: torch.Tensor
+        self, x: torch.Tensor, v_true: torch.Tensor, c_true: torch.Tensor, normalized: bool = False
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """`estimator_loss` on the estimator's input rows and their targets (the update gathers minibatches of
-        these three tensors instead of indexing every observation group of the rollout)."""
+        these three tensors instead of indexing every observation group of the rollout). `normalized`: the rows
+        have been through the estimator's normaliser already (its epochs normalise the rollout once)."""
         c = self.estimator_cfg
-        out = self.estimator(self.estimator_normalizer(x))
+        out = self.estimator(x if normalized else self.estimator_normalizer(x))
         v_hat, logits = out[:, :VEL_DIM], out[:, VEL_DIM:]
         prob = torch.sigmoid(logits)
         vel_sq = (v_hat - v_true).square().sum(-1)
@@ -486,12 +487,16 @@ class EstimatorPPO(PPO):
         n = data[0].shape[0]
         size = max(1, n // c.num_mini_batches)
         params = actor.estimator_parameters()
+        # the normaliser is fixed during the epochs (updated just before them): normalise every row once, not
+        # each minibatch's rows 8 times (elementwise, so bit-identical)
+        with torch.no_grad():
+            data = (actor.estimator_normalizer(data[0]), data[1], data[2])
         total, count = 0.0, 0
         for _ in range(c.num_learning_epochs):
             perm = torch.randperm(n, device=data[0].device)
             for i in range(c.num_mini_batches):
                 idx = perm[i * size : (i + 1) * size]
-                loss, _ = actor.estimator_loss_of(*(t.index_select(0, idx) for t in data))
+                loss, _ = actor.estimator_loss_of(*(t.index_select(0, idx) for t in data), normalized=True)
                 self.estimator_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(params, c.max_grad_norm)
