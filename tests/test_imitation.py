@@ -218,7 +218,7 @@ def test_imitation_env_rewards_resets_by_rsi_and_terminates_early(reference):
     assert len(set(env.episode_length_buf.tolist())) > 1  # every env starts at an RSI state
     venv = MotionVecEnv(env)
     # every finished episode (time-out, termination or ET) restarts once, by RSI: count the base resets
-    sim, resets = env.tap.inner, []
+    sim, resets = env.env.backend, []
     base_reset = sim.reset
     sim.reset = lambda ids, init: (resets.append(int(ids.numel())), base_reset(ids, init))[1]
     assert env.env.auto_reset is False

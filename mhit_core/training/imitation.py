@@ -373,24 +373,6 @@ def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Ten
     return env._obs
 
 
-class _StateTap:
-    """A backend proxy that keeps the state right after each `step` (before the env resets finished envs)."""
-
-    def __init__(self, backend: Any) -> None:
-        self.__dict__["inner"] = backend
-        self.__dict__["after_step"] = None
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.__dict__["inner"], name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        setattr(self.__dict__["inner"], name, value)
-
-    def step(self, cmd: Any) -> None:
-        self.inner.step(cmd)
-        self.__dict__["after_step"] = self.inner.state()
-
-
 class ImitationEnv:
     """A full-body MotionEnv trained by imitation (IT): DeepMimic reward, RSI at every reset, ET.
 
@@ -414,9 +396,8 @@ class ImitationEnv:
         self.reference.device = str(env.device)
         self.reference.__dict__.pop("_cache", None)
         self.cfg = DeepMimicConfig.from_any(cfg)
-        self.tap = _StateTap(env.backend)
-        env.backend = self.tap
-        # every finished episode (time-out, termination or ET) restarts once, by RSI in step()
+        # every finished episode (time-out, termination or ET) restarts once, by RSI in step(); so the backend's
+        # state after env.step is the state the step ended in, which the imitation reward and ET judge
         env.auto_reset = False
         self.generator = torch.Generator(device=env.device)
         self.generator.manual_seed(int(getattr(env.cfg, "seed", 0)) + 7919)
@@ -442,7 +423,7 @@ class ImitationEnv:
         env = self.env
         ref = self.reference.at_step(env.episode_length_buf + 1)  # the sample of the state after this step
         _, motion_reward, done, info = env.step(actions)
-        s1 = self.tap.after_step
+        s1 = env.backend.state()  # cached by the env's step: no reset since
         reward, terms = deepmimic_reward(s1, None, None, ref, self.cfg)
         et = early_termination(s1, ref, self.cfg) & ~done
         if bool(et.any()):
