@@ -304,13 +304,17 @@ class MotionEnv:
             self.prev_stance[ids] = torch.where(start[:, None] > 0, before, True)
         else:
             self.prev_stance[ids] = True
+        self.start_liftoff(ids)
+        self.tracker.reset(ids)
+
+    def start_liftoff(self, ids: torch.Tensor) -> None:
+        """The lift-off points of envs `ids` at their current feet (a new episode; IT after writing its joints)."""
         st = self.backend.state()
         feet = st.feet.index_select(0, ids)  # index_select: 3-6x cheaper than advanced indexing on a CPU
         self.liftoff_world[ids] = feet.to(self.liftoff_world.dtype)
         self.liftoff_base[ids] = mtv_rel(
             st.rot.index_select(0, ids), feet, st.pos.index_select(0, ids)
         ).float()
-        self.tracker.reset(ids)
 
     def _draw_mid_starts(self, n: int) -> tuple[torch.Tensor, tuple[torch.Tensor, BodyInit]] | None:
         """Which of n resets restart inside the motion, and where (None: mid-starts off or undefined)."""

@@ -355,8 +355,6 @@ def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Ten
     """Put full-body MotionEnv envs `ids` into the RSI state: the standard reset (trackers, commands), then the
     base pose/velocity and joints of the reference, and the env's step counter at the sampled step so that its
     contact plan and phase follow the reference. Returns the env's new observations."""
-    from mhit_core.srb.dynamics import mtv
-
     if ids.dtype == torch.bool:
         ids = ids.nonzero().squeeze(-1)
     if ids.numel() == 0:
@@ -366,9 +364,7 @@ def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Ten
     step = rsi.step.to(env.episode_length_buf.device)
     env.episode_length_buf[ids] = step
     env.prev_stance[ids] = env.tables.stance[env._row(step)]
-    st = env.backend.state()
-    env.liftoff_world[ids] = st.feet[ids].to(env.liftoff_world.dtype)
-    env.liftoff_base[ids] = mtv(st.rot[ids].unsqueeze(1), st.feet[ids] - st.pos[ids].unsqueeze(1)).float()
+    env.start_liftoff(ids)  # at the reference's feet
     env._obs = env._observe()
     return env._obs
 
