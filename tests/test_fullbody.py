@@ -663,3 +663,155 @@ def test_reset_kernel_equals_the_array_reference():
         np.testing.assert_allclose(got, ref, atol=1e-12)
         home = (ref == go1.HOME_JOINTS).all(1)
         assert home.any() and (~home).sum() > n // 2  # rows left at home and rows bent were both compared
+
+
+def test_reset_writes_the_keyframe_state_row_and_the_kernel_equals_the_array_form():
+    """A reset writes the home keyframe's whole integration state (what `Batch.reset(keyframe)` writes: time,
+    warm start, userdata, applied forces...) and then the base pose; `reset_kernel.write_state` (one compiled
+    pass) gives the same qpos / qvel as `_write_state_np` on tumbling poses, 180-degree turns included."""
+    import mujoco
+
+    from mhit_core.fullbody import reset_kernel
+    from mhit_core.srb.dynamics import so3_exp
+
+    sim = FullBodySim(FullBodyConfig(num_envs=4, threads=1))
+    for _ in range(3):
+        sim.step_torque(np.full(12, 5.0))
+    b = sim.batch
+    b.bind("userdata")[:, 3] = 2.5
+    b.bind("qacc_warmstart")[:] = 1.0
+    init = _init(2, 0.45, ang_vel=torch.tensor([[0.0, 3.0, 0.0], [1.0, 0.0, -2.0]]))
+    sim.reset(torch.tensor([1, 3]), init)
+    ref = mujoco.MjData(sim.model)
+    mujoco.mj_resetDataKeyframe(sim.model, ref, sim.model.key(go1.HOME_KEY).id)
+    for row in (1, 3):
+        assert b.bind("time")[row] == ref.time
+        np.testing.assert_array_equal(b.bind("userdata")[row], ref.userdata)
+        np.testing.assert_array_equal(b.bind("qacc_warmstart")[row], ref.qacc_warmstart)
+        np.testing.assert_array_equal(b.bind("ctrl")[row], 0.0)
+    assert (b.bind("userdata")[[0, 2], 3] == 2.5).all() and (b.bind("qacc_warmstart")[[0, 2]] == 1.0).all()
+    np.testing.assert_allclose(sim.state().pos[[1, 3], 2].numpy(), 0.45, atol=1e-6)
+    np.testing.assert_allclose(sim.state().ang_vel[3].numpy(), [1.0, 0.0, -2.0], atol=1e-6)  # world frame
+
+    if not reset_kernel.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    n = 300
+    g = torch.Generator().manual_seed(5)
+    rot = so3_exp(6.0 * (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5))
+    rot[:3] = torch.diag_embed(torch.tensor([[1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]]))
+    pos, lin, ang = (torch.rand(n, 3, generator=g, dtype=torch.float64) for _ in range(3))
+    joints = torch.rand(n, 12, generator=g, dtype=torch.float64)
+    big = FullBodySim(FullBodyConfig(num_envs=n + 5, threads=1))
+    idx = np.arange(5, n + 5)
+    arrays = [x.numpy() for x in (pos, rot, lin, ang, joints)]
+    big._write_state_np(idx, *arrays)
+    q_ref, v_ref = big._qpos.copy(), big._qvel.copy()
+    big._qpos[:] = 0.0
+    big._qvel[:] = 7.0
+    reset_kernel.write_state(big._qpos, big._qvel, idx, *arrays)
+    np.testing.assert_allclose(big._qpos[idx], q_ref[idx], atol=1e-12)
+    np.testing.assert_allclose(big._qvel[idx], v_ref[idx], atol=1e-12)
+    assert (big._qpos[:5] == 0.0).all() and (big._qvel[:5] == 7.0).all()  # rows not reset are left alone
+    assert (big._qpos[idx, 3] >= 0.0).all()
+
+
+def test_cone_kernel_equals_the_torch_projection():
+    """`kernels.project_cones` (the backend's per-period projection) against `control.project_friction_cone` on
+    forces inside the cone, pulling, beyond it and above the bound, against tilted normals."""
+    from mhit_core.control import project_friction_cone
+    from mhit_core.fullbody import kernels
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(2)
+    f = rng.normal(size=(500, 4, 3)) * 100.0
+    f[..., 2] += 40.0
+    normal = rng.normal(size=(500, 4, 3))
+    normal[..., 2] = np.abs(normal[..., 2]) + 1.5
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    normal[:200] = [0.0, 0.0, 1.0]
+    got = kernels.project_cones(f, normal, 0.6, 150.0)
+    ref = project_friction_cone(torch.from_numpy(f), torch.from_numpy(normal), 0.6, 150.0).numpy()
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    fn = (ref * normal).sum(-1)
+    kinds = [
+        (np.abs(ref - f).max(-1) < 1e-12),  # inside: unchanged
+        (np.abs(ref).max(-1) == 0.0),  # pulling: zero
+        (np.linalg.norm(ref, axis=-1) > 150.0 - 1e-9),  # at the bound
+        (fn > 0) & (np.abs(ref - f).max(-1) > 1e-6),  # moved onto the surface
+    ]
+    assert all(k.any() for k in kinds)
+
+
+def test_state_fields_are_contiguous_float32_copies_of_the_physics_state():
+    """The packed state (`state_kernel.pack_state`, one pass) equals the array form field by field, bit for bit,
+    with feet in and out of contact and a trunk on the floor (an upside-down copy)."""
+    sim = FullBodySim(FullBodyConfig(num_envs=5, threads=1))
+    sim.reset(torch.tensor([2]), _init(1, 0.5, ang_vel=torch.tensor([[0.5, -1.0, 2.0]])))
+    flipped = _init(1, 0.12)
+    flipped.rot[0] = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    sim.reset(torch.tensor([4]), flipped)
+    for _ in range(5):
+        sim.step_torque(np.full(12, 3.0))
+    s, ref = sim.state(), sim._state_np()
+    arrays = sim._compute_state_np()
+    for name in ("pos", "rot", "lin_vel", "ang_vel", "feet", "contact", "grf", "trunk_contact", "nonfinite"):
+        assert torch.equal(getattr(s, name), getattr(arrays, name)), name
+    assert torch.equal(s.proprio, arrays.proprio)
+    assert bool(s.trunk_contact[4]) and not bool(s.trunk_contact[0]) and bool(s.contact[0].all())
+    for name in ("pos", "rot", "lin_vel", "ang_vel", "feet", "proprio"):
+        t = getattr(s, name)
+        assert t.dtype == torch.float32 and t.is_contiguous() and t.shape == ref[name].shape
+        assert torch.equal(t, torch.from_numpy(ref[name]).float())
+    assert torch.equal(s.grf, torch.from_numpy(sim._grf_applied).float())
+    assert s.contact.dtype == torch.bool and torch.equal(s.contact, torch.from_numpy(ref["contact"]))
+    assert s.trunk_contact.shape == s.nonfinite.shape == (5,) and not bool(s.nonfinite.any())
+
+
+@pytest.mark.parametrize("rule", ["latch", "hold"])
+def test_fused_period_equals_the_array_form(rule):
+    """`period_kernel` (the in-step period's bookkeeping in three compiled passes) against the array form
+    (`fast_period = False`) on the same commands: swing and stance feet, feet planned in stance while in the air
+    (the latch rule), non-finite targets and GRFs, a copy corrupted between periods (the guard)."""
+    from mhit_core.fullbody import period_kernel
+
+    if not period_kernel.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    cfg = FullBodyConfig(num_envs=6, threads=1, control=ControlConfig(stance_no_contact=rule))
+    sims = [FullBodySim(cfg), FullBodySim(cfg)]
+    sims[1].fast_period = False
+    init = _init(6, go1.HOME_HEIGHT + 0.15)  # dropped from 15 cm: feet in stance in the air, then landing
+    for sim in sims:
+        sim.reset(torch.arange(6), init)
+    g = torch.Generator().manual_seed(9)
+    mg = go1.TOTAL_MASS_M * 9.81 / 4
+    for k in range(40):
+        stance = torch.rand(6, 4, generator=g) < 0.6
+        grf = torch.zeros(6, 4, 3)
+        grf[..., 2] = mg * (0.5 + torch.rand(6, 4, generator=g))
+        grf[..., :2] = 40.0 * (torch.rand(6, 4, 2, generator=g) - 0.5)
+        st = sims[0].state()
+        target = st.feet + 0.05 * (torch.rand(6, 4, 3, generator=g) - 0.5)
+        if k % 7 == 3:
+            target[1, 2] = float("nan")
+            grf[2, 1, 0] = float("inf")
+        cmd = LegCommand(stance=stance, grf=grf, foot_target=target)
+        if k == 20:
+            for sim in sims:
+                sim.batch.bind("qvel")[4, 9] = np.nan
+        for sim in sims:
+            sim.step(cmd)
+        a, b = sims
+        np.testing.assert_allclose(a.batch.state, b.batch.state, rtol=0, atol=1e-8, err_msg=f"period {k}")
+        np.testing.assert_allclose(a._tau, b._tau, atol=1e-8)
+        np.testing.assert_allclose(a._grf_applied, b._grf_applied, atol=1e-8)
+        assert np.array_equal(a._in_contact, b._in_contact) and np.array_equal(a._nonfinite, b._nonfinite)
+        assert np.array_equal(a._latched, b._latched)
+        np.testing.assert_allclose(a._latch_b[a._latched], b._latch_b[b._latched], atol=1e-8)
+        np.testing.assert_allclose(a._swing_b, b._swing_b, atol=1e-8)  # nan where neither swings
+        assert (
+            a.batch.bind("userdata")[:, 0] == 0.0
+        ).all()  # the callback's flag is cleared after the period
+    assert a.nonfinite_total == b.nonfinite_total == 1
+    if rule == "latch":
+        assert b._latched.any() or np.isfinite(b._latch_b).any()  # the rule was exercised

@@ -260,3 +260,28 @@ def test_method_sections_validate_by_name(override, field):
     with pytest.raises(ConfigError) as err:
         apply_overrides(TrainConfig(), [override])
     assert field in str(err.value) and "\n" not in str(err.value)
+
+
+def test_iteration_term_means_are_the_mean_of_every_steps_env_mean():
+    """`MotionVecEnv` sums each reward term's mean over the envs in one stacked reduction per step; the popped
+    sums equal the per-term means computed one by one from the same steps' info, and `extras["log"]` carries
+    this step's means of the trained reward's terms."""
+    import torch
+
+    from mhit_core.env import make_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    venv = MotionVecEnv(make_env("trot", backend="srb", num_envs=6, seed=2))
+    g = torch.Generator().manual_seed(0)
+    want: dict[str, float] = {}
+    for _ in range(15):
+        _, _, _, extras = venv.step(torch.randn(6, 12, generator=g))
+        terms = venv.last_info["reward_terms"]
+        for k, v in terms.items():
+            want[k] = want.get(k, 0.0) + float(v.float().mean())
+            assert float(extras["log"][f"reward/{k}"]) == pytest.approx(float(v.float().mean()), abs=1e-6)
+    stats = venv.pop_stats()
+    assert set(stats.term_sums) == set(want) and stats.steps == 15
+    for k, v in want.items():
+        assert stats.term_sums[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+    assert venv.pop_stats().term_sums == {}  # a new iteration starts from zero

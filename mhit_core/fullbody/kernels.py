@@ -215,10 +215,10 @@ def _cone(f0: float, f1: float, f2: float, n0: float, n1: float, n2: float, mu: 
         o0, o1, o2 = 0.0, 0.0, 0.0
     else:
         a = (mu * ft + fn) / (1.0 + mu * mu)
-        inv = 1.0 / max(ft, 1e-12)
-        o0 = a * n0 + mu * a * (t0 * inv)
-        o1 = a * n1 + mu * a * (t1 * inv)
-        o2 = a * n2 + mu * a * (t2 * inv)
+        d = max(ft, 1e-12)  # divided, not multiplied by 1 / d: the torch form's rounding exactly
+        o0 = a * n0 + mu * a * (t0 / d)
+        o1 = a * n1 + mu * a * (t1 / d)
+        o2 = a * n2 + mu * a * (t2 / d)
     norm = np.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
     if norm > f_max:
         s = f_max / max(norm, 1e-12)
@@ -227,6 +227,29 @@ def _cone(f0: float, f1: float, f2: float, n0: float, n1: float, n2: float, mu: 
 
 
 _cone_jit = numba.njit(cache=True, nogil=True, inline="always")(_cone) if HAVE_NUMBA else _cone
+
+
+def _cones_kernel(f: np.ndarray, normal: np.ndarray, mu: float, f_max: float, out: np.ndarray) -> None:
+    for i in range(f.shape[0]):
+        for j in range(f.shape[1]):
+            fv, nv = f[i, j], normal[i, j]
+            o = _cone_jit(fv[0], fv[1], fv[2], nv[0], nv[1], nv[2], mu, f_max)
+            out[i, j, 0], out[i, j, 1], out[i, j, 2] = o[0], o[1], o[2]
+
+
+_cones = numba.njit(cache=True, nogil=True)(_cones_kernel) if HAVE_NUMBA else None
+
+
+def project_cones(f: np.ndarray, normal: np.ndarray, mu: float, f_max: float) -> np.ndarray:
+    """`control.project_friction_cone` of (N, 4, 3) forces against (N, 4, 3) unit normals in one compiled pass
+    (the torch form is ~20 tensor ops whatever N; the full-body backend projects every control period). Requires
+    numba (`HAVE_NUMBA`)."""
+    out = np.empty_like(f, dtype=np.float64)
+    _cones(
+        np.ascontiguousarray(f, dtype=np.float64), np.ascontiguousarray(normal, dtype=np.float64), float(mu),
+        float(f_max), out,
+    )  # fmt: skip
+    return out
 
 
 def _in_step_torques(

@@ -5,7 +5,8 @@ surfaces to the foot radius, reached by the legs' inverse kinematics. Its array 
 boxes' signed distance in torch, `go1.leg_ik` for both abduction roots) is ~80 array calls whatever the number of
 copies, and training resets about one copy per control period; this kernel does the same arithmetic per copy and
 leg (tests/test_fullbody.py checks the two agree to 1e-12). The array form stays the reference and the fallback
-without numba.
+without numba. `write_state` then writes the reset copies' base pose (the quaternion from the rotation), base
+velocity and joints into the batch's rows in the same pass style (~13 numpy calls in `_write_state_np`).
 """
 
 from __future__ import annotations
@@ -122,10 +123,60 @@ def _reset_joints_kernel(
             out[i, 3 * j], out[i, 3 * j + 1], out[i, 3 * j + 2] = _ik_leg(b0, b1, b2, j, ranges, hip, side_y)
 
 
+def _quat(m: np.ndarray):
+    """`fullbody.sim.rot_to_quat` for one rotation (3, 3): Shepperd's choice of the largest of the four
+    candidates in the denominator, w >= 0, normalised."""
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    k, best = 0, tr
+    for c in range(3):
+        if m[c, c] > best:
+            k, best = c + 1, m[c, c]
+    r = 2.0 * math.sqrt(max(1.0 + 2.0 * best - tr, 1e-12))  # = 4 |q_k|
+    if k == 0:
+        w, x, y, z = 0.25 * r, (m[2, 1] - m[1, 2]) / r, (m[0, 2] - m[2, 0]) / r, (m[1, 0] - m[0, 1]) / r
+    elif k == 1:
+        w, x, y, z = (m[2, 1] - m[1, 2]) / r, 0.25 * r, (m[0, 1] + m[1, 0]) / r, (m[0, 2] + m[2, 0]) / r
+    elif k == 2:
+        w, x, y, z = (m[0, 2] - m[2, 0]) / r, (m[0, 1] + m[1, 0]) / r, 0.25 * r, (m[1, 2] + m[2, 1]) / r
+    else:
+        w, x, y, z = (m[1, 0] - m[0, 1]) / r, (m[0, 2] + m[2, 0]) / r, (m[1, 2] + m[2, 1]) / r, 0.25 * r
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    return w / norm, x / norm, y / norm, z / norm
+
+
+def _write_state_kernel(
+    qpos: np.ndarray,  # (N, 19) the batch's bound state rows
+    qvel: np.ndarray,  # (N, 18)
+    idx: np.ndarray,  # (n,) the reset copies
+    pos: np.ndarray,  # (n, 3)
+    rot: np.ndarray,  # (n, 3, 3)
+    lin_vel: np.ndarray,  # (n, 3)
+    ang_vel: np.ndarray,  # (n, 3) world frame
+    joints: np.ndarray,  # (n, 12)
+) -> None:
+    for i in range(idx.shape[0]):
+        e = idx[i]
+        w, x, y, z = _quat(rot[i])
+        for a in range(3):
+            qpos[e, a] = pos[i, a]
+            qvel[e, a] = lin_vel[i, a]
+            # the free joint's angular velocity is in the body frame: R^T omega
+            qvel[e, 3 + a] = (
+                rot[i, 0, a] * ang_vel[i, 0] + rot[i, 1, a] * ang_vel[i, 1] + rot[i, 2, a] * ang_vel[i, 2]
+            )
+        qpos[e, 3], qpos[e, 4], qpos[e, 5], qpos[e, 6] = w, x, y, z
+        for k in range(12):
+            qpos[e, 7 + k] = joints[i, k]
+            qvel[e, 6 + k] = 0.0
+
+
 if HAVE_NUMBA:
     _inline = kernels.numba.njit(cache=True, nogil=True, inline="always")
-    _surface, _wrap, _ik_leg = _inline(_surface), _inline(_wrap), _inline(_ik_leg)
+    _surface, _wrap, _ik_leg, _quat = _inline(_surface), _inline(_wrap), _inline(_ik_leg), _inline(_quat)
     _compiled = kernels.numba.njit(cache=True, nogil=True)(_reset_joints_kernel)
+    _write_state = kernels.numba.njit(cache=True, nogil=True)(_write_state_kernel)
 
 
 def reset_joints(
@@ -142,4 +193,27 @@ def reset_joints(
     return out
 
 
-__all__ = ["HAVE_NUMBA", "reset_joints"]
+def write_state(
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    idx: np.ndarray,
+    pos: np.ndarray,
+    rot: np.ndarray,
+    lin_vel: np.ndarray,
+    ang_vel: np.ndarray,
+    joints: np.ndarray,
+) -> None:
+    """Write reset copies `idx`' base pose, base velocity (`ang_vel` in the world frame) and leg joints (at
+    rest) into the batch's qpos (N, 19) and qvel (N, 18) rows, as `FullBodySim._write_state_np` does. Requires
+    numba (`HAVE_NUMBA`)."""
+
+    def f64(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a, dtype=np.float64)
+
+    _write_state(
+        qpos, qvel, np.ascontiguousarray(idx, dtype=np.int64), f64(pos), f64(rot), f64(lin_vel), f64(ang_vel),
+        f64(joints),
+    )  # fmt: skip
+
+
+__all__ = ["HAVE_NUMBA", "reset_joints", "write_state"]

@@ -41,7 +41,7 @@ from mhit_core.control import (
     project_friction_cone,
     quat_to_rot,
 )
-from mhit_core.fullbody import in_step, kernels, reset_kernel, state_kernel
+from mhit_core.fullbody import in_step, kernels, period_kernel, reset_kernel, state_kernel
 from mhit_core.fullbody import sim2real as s2r
 from mhit_core.robot import go1
 from mhit_core.robot.scenes import SceneConfig, build_model, environment_geom_names
@@ -50,6 +50,7 @@ from mhit_core.state import BodyInit, BodyState, LegCommand
 from mhit_core.timestep import TimestepConfig, substeps
 
 _FLOOR_NORMAL = np.array([0.0, 0.0, 1.0])
+
 CONVERSIONS: tuple[str, ...] = ("in_step", "kernel", "numpy")
 log = logging.getLogger("mhit.fullbody")
 
@@ -247,6 +248,8 @@ class FullBodySim:
         self._latched = np.zeros((n, 4), dtype=bool)
         self._swing_b = np.full((n, 4, 3), np.nan)
         self._user = self.batch.bind("userdata")
+        # the in-step period's bookkeeping in `period_kernel` (False: the array form, its reference)
+        self.fast_period = True
         self.set_conversion(cfg.conversion)
         self.nonfinite_total = 0
         # wall seconds spent in the control periods' physics substeps (MuJoCo's steps with the Sec. IV-B conversion)
@@ -257,6 +260,8 @@ class FullBodySim:
         self.substeps = cfg.timestep.nominal_substeps
         self.dt = cfg.timestep.nominal_dt
         self._init = self._default_init(np.arange(n))
+        self.batch.reset(np.arange(1), keyframe=self._home_key, stage=int(mujoco.mjtStage.mjSTAGE_NONE))
+        self._home_row = self.batch.state[0].copy()  # the home keyframe's integration state (`_reset_np`)
         self._setup_sim2real()
         self.set_lambda(cfg.lam)
         self._reset_np(np.arange(n), self._init)
@@ -437,19 +442,22 @@ class FullBodySim:
 
     def _reset_np(self, idx: np.ndarray, init: dict[str, np.ndarray]) -> None:
         """Reset copies `idx` to `init` (arrays aligned with idx): home joints, base pose and velocity."""
-        self.batch.reset(idx, keyframe=self._home_key, stage=int(mujoco.mjtStage.mjSTAGE_NONE))
-        rot = init["rot"]
+        # = batch.reset(idx, keyframe=home, stage=mjSTAGE_NONE): the keyframe's whole integration state (time,
+        # qpos, qvel, warm start, ctrl, applied forces, userdata) is the row `_home_row` recorded from such a
+        # reset; writing it here saves a round trip through the batch's sleeping threads (~0.1 ms a call)
+        self.batch.state[idx] = self._home_row
+        rot, pos = init["rot"], init["pos"]
         if self.cfg.sim2real.randomize.init_joints.enabled:
             joints = go1.HOME_JOINTS + self._rand.joint_offset[idx]
-            self._qpos[idx, 0:3] = s2r.lift_to_clear_floor(init["pos"], rot, joints)
-            self._qpos[idx, 7:] = joints
+            pos = s2r.lift_to_clear_floor(pos, rot, joints)
         else:
-            self._qpos[idx, 0:3] = init["pos"]
-            self._qpos[idx, 7:] = self._reset_joints(init["pos"], rot)
-        self._qpos[idx, 3:7] = rot_to_quat(rot)
-        self._qvel[idx, 0:3] = init["lin_vel"]
-        self._qvel[idx, 3:6] = np.einsum("nji,nj->ni", rot, init["ang_vel"])  # free joint: body-frame omega
-        self._qvel[idx, 6:] = 0.0
+            joints = self._reset_joints(pos, rot)
+        if reset_kernel.HAVE_NUMBA:
+            reset_kernel.write_state(
+                self._qpos, self._qvel, idx, pos, rot, init["lin_vel"], init["ang_vel"], joints
+            )
+        else:
+            self._write_state_np(idx, pos, rot, init["lin_vel"], init["ang_vel"], joints)
         self._ctrl[idx] = 0.0
         self._tau[idx] = 0.0
         self._grf_applied[idx] = 0.0
@@ -463,6 +471,24 @@ class FullBodySim:
             for k, ring in self._sense_rings.items():
                 ring.fill(idx, now[k][idx])
 
+    def _write_state_np(
+        self,
+        idx: np.ndarray,
+        pos: np.ndarray,
+        rot: np.ndarray,
+        lin_vel: np.ndarray,
+        ang_vel: np.ndarray,
+        joints: np.ndarray,
+    ) -> None:
+        """The reset copies' qpos and qvel in array ops: the reference of `reset_kernel.write_state` (and its
+        fallback without numba)."""
+        self._qpos[idx, 0:3] = pos
+        self._qpos[idx, 3:7] = rot_to_quat(rot)
+        self._qpos[idx, 7:] = joints
+        self._qvel[idx, 0:3] = lin_vel
+        self._qvel[idx, 3:6] = np.einsum("nji,nj->ni", rot, ang_vel)  # free joint: body-frame omega
+        self._qvel[idx, 6:] = 0.0
+
     # ------------------------------------------------------------------------------------------------- step
     def _contacts(self) -> tuple[np.ndarray, np.ndarray]:
         s = self._sens[:, :16].reshape(-1, 4, 4)
@@ -474,11 +500,16 @@ class FullBodySim:
 
     def _project(self, grf: np.ndarray, normal: np.ndarray) -> np.ndarray:
         c = self.cfg.control
+        if kernels.HAVE_NUMBA and grf.ndim == 3:
+            return kernels.project_cones(grf, normal, c.mu, c.grf_max)
         out = project_friction_cone(torch.from_numpy(grf), torch.from_numpy(normal), c.mu, c.grf_max)
         return out.numpy()
 
     def step(self, cmd: LegCommand) -> None:
         """One control period of `substeps` physics steps with the Sec. IV-B conversion at every substep."""
+        if self.conversion == "in_step" and period_kernel.HAVE_NUMBA and self.fast_period:
+            self._step_fused(cmd)
+            return
         stance = cmd.stance.detach().cpu().numpy().astype(bool)
         grf_cmd = np.nan_to_num(cmd.grf.detach().cpu().double().numpy(), nan=0.0, posinf=0.0, neginf=0.0)
         target = cmd.foot_target.detach().cpu().double().numpy()
@@ -500,6 +531,46 @@ class FullBodySim:
         self.physics_s += time.perf_counter() - t0
         self._guard(t_start)
         self._record_sensed()
+
+    def _step_fused(self, cmd: LegCommand) -> None:
+        """`step` with the in-step conversion and the period's bookkeeping in `fullbody.period_kernel`: the same
+        contacts, cone projection, hold points ("latch" or "hold"), userdata, outputs and guard as the array form
+        (`fast_period = False`), in three compiled passes around the one `Batch.step` call."""
+        stance = cmd.stance.detach().cpu().numpy()
+        grf_cmd = cmd.grf.detach().cpu().double().numpy()
+        target = cmd.foot_target.detach().cpu().double().numpy()
+        if self._cmd_k > 0:
+            stance, grf_cmd, target = self._delay_command(stance.astype(bool), grf_cmd, target)
+        t_start = self._time.copy()
+        c, u = self.cfg.control, self._user
+        period_kernel.begin(
+            self._qpos, self._sens, stance, grf_cmd, target, c.stance_no_contact == "latch", self._latched,
+            self._latch_b, self._swing_b, c.mu, c.grf_max, self._params(), u,
+        )  # fmt: skip
+        if self._ts_on:
+            in_step.view(u, "qd_max")[:] = self._qd_max
+        if self._strength_on:
+            in_step.view(u, "strength")[:] = self._rand.motor_strength
+        t0 = time.perf_counter()
+        try:
+            self.batch.step(nstep=self.substeps, stage=self._stage_vel)
+        finally:
+            period_kernel.end(
+                u, self._tau, self._in_contact, self._grf_applied
+            )  # (clears the callback's flag)
+        self.physics_s += time.perf_counter() - t0
+        self.invalidate_state()  # the end of every step
+        t_min = t_start + 0.5 * self.control_dt
+        self._reset_bad(period_kernel.guard(self._qpos, self._qvel, self._time, t_min, self.cfg.max_qvel))
+        self._record_sensed()
+
+    def _params(self) -> np.ndarray:
+        """The conversion's gains and switches (userdata block "params")."""
+        c = self.cfg.control
+        return np.array(
+            [c.kp, c.kd, c.mu, c.grf_max, float(c.stance_no_contact == "zero"), float(c.gravity_compensation),
+             float(self._ts_on), float(self._strength_on), float(c.swing_damping == "base")]
+        )  # fmt: skip
 
     def _delay_command(
         self, stance: np.ndarray, grf: np.ndarray, target: np.ndarray
@@ -539,20 +610,10 @@ class FullBodySim:
     ) -> None:
         """The period's command into every copy's userdata block, then one `Batch.step(nstep=substeps)`: MuJoCo
         calls `fullbody.in_step`'s conversion at each substep; the outputs come back through the same block."""
-        c, n = self.cfg.control, self.num_envs
+        n = self.num_envs
         u, v = self._user, in_step.view
         u[:, 0] = in_step.MAGIC
-        v(u, "params")[:] = (
-            c.kp,
-            c.kd,
-            c.mu,
-            c.grf_max,
-            float(c.stance_no_contact == "zero"),
-            float(c.gravity_compensation),
-            float(self._ts_on),
-            float(self._strength_on),
-            float(c.swing_damping == "base"),
-        )
+        v(u, "params")[:] = self._params()
         v(u, "stance")[:] = stance
         v(u, "use_hold")[:] = use_hold
         v(u, "grf_cmd")[:] = grf_cmd.reshape(n, 12)
@@ -702,6 +763,10 @@ class FullBodySim:
         bad = ~np.isfinite(q).all(1) | ~np.isfinite(v).all(1)
         bad |= np.abs(np.nan_to_num(v, nan=0.0)).max(1) > self.cfg.max_qvel
         bad |= self._time < t_start + 0.5 * self.control_dt  # mj_checkPos/Vel/Acc reset the copy mid-period
+        self._reset_bad(bad)
+
+    def _reset_bad(self, bad: np.ndarray) -> None:
+        """Reset the copies the guard found to their episode's initial state, flag and count them."""
         self._nonfinite = bad
         if bad.any():
             idx = np.flatnonzero(bad)
@@ -757,6 +822,39 @@ class FullBodySim:
         return self._state
 
     def _compute_state(self) -> BodyState:
+        """The state as float32 / bool tensors: on a CPU one `state_kernel.pack_state` pass, each field a contiguous
+        block of one new buffer (~25 us against ~0.1 ms for the array form's ten conversions); else the array form."""
+        if not (state_kernel.HAVE_NUMBA and self.device.type == "cpu"):
+            return self._compute_state_np()
+        n = self.num_envs
+        flat, flags = state_kernel.pack_state(
+            self._qpos,
+            self._qvel,
+            self._sens,
+            self._n_env_geoms,
+            self._tau,
+            self._grf_applied,
+            self._nonfinite,
+        )
+        t = {
+            name: torch.from_numpy(flat[n * at : n * (at + width)].reshape(n, *shape))
+            for name, shape, at, width in state_kernel.PACKED_FLOATS
+        }
+        return BodyState(
+            pos=t["pos"],
+            rot=t["rot"],
+            lin_vel=t["lin_vel"],
+            ang_vel=t["ang_vel"],
+            feet=t["feet"],
+            contact=torch.from_numpy(flags[: 4 * n].reshape(n, 4)),
+            grf=t["grf"],
+            trunk_contact=torch.from_numpy(flags[4 * n : 5 * n]),
+            nonfinite=torch.from_numpy(flags[5 * n :]),
+            proprio=t["proprio"],
+        )
+
+    def _compute_state_np(self) -> BodyState:
+        """`_compute_state` in array ops: the reference of `state_kernel.pack_state` (and the path off a CPU)."""
         s = self._state_np()
         found = s["contact"]
         robot_env = self._sens[:, 16 : 16 + self._n_env_geoms].sum(1)

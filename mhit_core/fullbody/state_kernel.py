@@ -55,8 +55,61 @@ def _state_kernel(
             found_out[i, j] = sens[i, 4 * j] > 0.5
 
 
+def _pack_kernel(
+    qpos: np.ndarray,  # (N, 19)
+    qvel: np.ndarray,  # (N, 18)
+    sens: np.ndarray,  # (N, 16 + E): per foot (found, normal), then per environment geom its robot contacts
+    n_env: int,  # E
+    tau: np.ndarray,  # (N, 12) torque commands
+    grf: np.ndarray,  # (N, 4, 3) applied GRFs
+    nonfinite: np.ndarray,  # (N,) bool
+    hip: np.ndarray,
+    side_y: np.ndarray,
+    l1: float,
+    l2: float,
+    flat: np.ndarray,  # (N * 78,) float32: pos, rot, lin_vel, ang_vel, feet, grf, proprio blocks, in that order
+    flags: np.ndarray,  # (N * 6,) bool: contact (N, 4), trunk_contact (N,), nonfinite (N,) blocks
+) -> None:
+    n = qpos.shape[0]
+    o_rot, o_lin, o_ang, o_feet, o_grf, o_pro = 3 * n, 12 * n, 15 * n, 18 * n, 30 * n, 42 * n
+    for i in range(n):
+        r = kernels._rotation(qpos[i, 3], qpos[i, 4], qpos[i, 5], qpos[i, 6])
+        for a in range(3):
+            flat[3 * i + a] = qpos[i, a]
+            flat[o_lin + 3 * i + a] = qvel[i, a]
+            flat[o_ang + 3 * i + a] = (
+                r[3 * a] * qvel[i, 3] + r[3 * a + 1] * qvel[i, 4] + r[3 * a + 2] * qvel[i, 5]
+            )
+        for a in range(9):
+            flat[o_rot + 9 * i + a] = r[a]
+        feet_found = 0
+        for j in range(4):
+            k = 7 + 3 * j
+            lg = kernels._leg(
+                qpos[i, k], qpos[i, k + 1], qpos[i, k + 2], side_y[j], hip[j, 0], hip[j, 1], hip[j, 2], l1, l2
+            )
+            for a in range(3):
+                flat[o_feet + 12 * i + 3 * j + a] = qpos[i, a] + (
+                    r[3 * a] * lg[0] + r[3 * a + 1] * lg[1] + r[3 * a + 2] * lg[2]
+                )
+                flat[o_grf + 12 * i + 3 * j + a] = grf[i, j, a]
+            found = sens[i, 4 * j] > 0.5
+            flags[4 * i + j] = found
+            feet_found += 1 if found else 0
+        for k in range(12):
+            flat[o_pro + 36 * i + k] = qpos[i, 7 + k]
+            flat[o_pro + 36 * i + 12 + k] = qvel[i, 6 + k]
+            flat[o_pro + 36 * i + 24 + k] = tau[i, k]
+        robot_env = 0.0
+        for g in range(n_env):
+            robot_env += sens[i, 16 + g]
+        flags[4 * n + i] = robot_env > feet_found + 0.5  # a robot contact that is not a foot's
+        flags[5 * n + i] = nonfinite[i]
+
+
 if HAVE_NUMBA:
     _compiled = kernels.numba.njit(cache=True, nogil=True)(_state_kernel)
+    _pack = kernels.numba.njit(cache=True, nogil=True)(_pack_kernel)
 
 
 def kinematic_state(
@@ -84,4 +137,33 @@ def kinematic_state(
     return rot, ang, feet, found, feet_b
 
 
-__all__ = ["HAVE_NUMBA", "kinematic_state"]
+# `pack_state`'s float blocks: name, shape per copy, offset and width in floats per copy (the kernel's order)
+PACKED_FLOATS: tuple[tuple[str, tuple[int, ...], int, int], ...] = (
+    ("pos", (3,), 0, 3), ("rot", (3, 3), 3, 9), ("lin_vel", (3,), 12, 3), ("ang_vel", (3,), 15, 3),
+    ("feet", (4, 3), 18, 12), ("grf", (4, 3), 30, 12), ("proprio", (36,), 42, 36),
+)  # fmt: skip
+PACKED_WIDTH = 78
+
+
+def pack_state(
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    sens: np.ndarray,
+    n_env: int,
+    tau: np.ndarray,
+    grf: np.ndarray,
+    nonfinite: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The whole `BodyState` of N copies in one pass: a float32 buffer of the `PACKED_FLOATS` blocks (each field
+    contiguous, N x its width) and a bool buffer of contact (N, 4), trunk contact (N,), non-finite (N,), with the
+    values `FullBodySim._compute_state_np` gives (its float64 arithmetic, then float32). Requires numba."""
+    n = qpos.shape[0]
+    flat, flags = np.empty(n * PACKED_WIDTH, dtype=np.float32), np.empty(n * 6, dtype=np.bool_)
+    _pack(
+        qpos, qvel, sens, int(n_env), tau, grf, nonfinite, kernels._HIP, kernels._SIDE_Y, kernels._L1, kernels._L2,
+        flat, flags,
+    )  # fmt: skip
+    return flat, flags
+
+
+__all__ = ["HAVE_NUMBA", "PACKED_FLOATS", "PACKED_WIDTH", "kinematic_state", "pack_state"]

@@ -39,6 +39,9 @@ class IterationStats:
     lengths: list[float] = field(default_factory=list)
     successes: list[float] = field(default_factory=list)
     term_sums: dict[str, Any] = field(default_factory=dict)  # name -> sum over steps of the mean over envs
+    # the same sums while the run's steps share one set of terms: one (n_terms,) tensor (pop_stats folds it in)
+    term_names: tuple[str, ...] = ()
+    term_vec: Any = None
     steps: int = 0
     reward_sum: Any = 0.0  # sum over steps of the mean over envs of the reward PPO optimised
     nonfinite: Any = 0  # summed as tensors (no sync per step), ints after pop_stats
@@ -97,6 +100,9 @@ class MotionVecEnv(VecEnv):
         self._train_ret = torch.zeros(self.num_envs, device=self.device)
         self._elen = torch.zeros(self.num_envs, device=self.device)
         self.stats = IterationStats()
+        self._term_means: dict[
+            str, torch.Tensor
+        ] = {}  # this step's reward-term means (`_count`, `_step_log`)
         self.recent_returns: deque[float] = deque(maxlen=100)
         self.recent_success: deque[float] = deque(maxlen=100)
         self.last_info: dict = {}
@@ -161,6 +167,10 @@ class MotionVecEnv(VecEnv):
     def pop_stats(self) -> IterationStats:
         out, self.stats = self.stats, IterationStats()
         out.term_sums = {k: float(v) for k, v in out.term_sums.items()}
+        if out.term_vec is not None:
+            for k, v in zip(out.term_names, out.term_vec.tolist(), strict=True):
+                out.term_sums[k] = out.term_sums.get(k, 0.0) + v
+            out.term_vec = None
         out.reward_sum = float(out.reward_sum)
         out.nonfinite, out.timeouts = int(out.nonfinite), int(out.timeouts)
         return out
@@ -179,8 +189,24 @@ class MotionVecEnv(VecEnv):
         if self._own_len:
             self._len_buf += 1
         s.steps += 1
-        for name, value in self._terms(info).items():
-            s.term_sums[name] = s.term_sums.get(name, 0.0) + value.detach().float().mean()
+        # every term's mean over the envs in one stacked reduction (a dozen terms: one op, not a dozen)
+        terms = self._terms(info)
+        self._term_means = {}
+        if terms and len({v.numel() for v in terms.values()}) == 1:
+            means = torch.stack([v.detach().reshape(-1).float() for v in terms.values()]).mean(1)
+            self._term_means = dict(zip(terms, means.unbind(), strict=True))
+            names = tuple(terms)
+            if s.term_vec is None:
+                s.term_names, s.term_vec = names, means
+            elif names == s.term_names:
+                s.term_vec = s.term_vec + means
+            else:  # another set of terms than the first step's (not seen in practice): sum them by name
+                for name, value in self._term_means.items():
+                    s.term_sums[name] = s.term_sums.get(name, 0.0) + value
+        elif terms:
+            self._term_means = {k: v.detach().float().mean() for k, v in terms.items()}
+            for name, value in self._term_means.items():
+                s.term_sums[name] = s.term_sums.get(name, 0.0) + value
         nonfinite = info.get("nonfinite")
         if isinstance(nonfinite, torch.Tensor):
             s.nonfinite += nonfinite.sum()
@@ -222,8 +248,12 @@ class MotionVecEnv(VecEnv):
                 self._len_buf[ended] = 0
 
     def _step_log(self, info: dict) -> dict[str, torch.Tensor]:
-        log = {f"reward/{k}": v.float().mean() for k, v in reward_terms_of(info).items()}
-        return log
+        """The trained reward's terms, their means over the envs (`_count` of the same step computed them)."""
+        means = self._term_means
+        return {
+            f"reward/{k}": means[k] if k in means else v.float().mean()
+            for k, v in reward_terms_of(info).items()
+        }
 
     def _terms(self, info: dict) -> dict[str, torch.Tensor]:
         """Every reward term of the step: the trained reward's and (IT) the motion's own Table II terms."""
