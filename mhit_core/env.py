@@ -252,15 +252,17 @@ class MotionEnv:
     def _init_from_noise(self, init: BodyInit, raw: torch.Tensor) -> BodyInit:
         """The motion's initial state plus `InitNoise` from the draws of `_draw_init_noise` (a pure function)."""
         z = self.cfg.init_noise
-
-        def u(k: int, scale: float) -> torch.Tensor:
-            return (2.0 * raw[:, 3 * k : 3 * k + 3] - 1.0) * scale
-
+        # the four half-widths per draw column, as one row: one scaled tensor instead of four (the same float32
+        # products: the Python floats were cast to float32 for each column's product before)
+        scale = torch.tensor(
+            [z.rot] * 3 + [z.pos] * 3 + [z.lin_vel] * 3 + [z.ang_vel] * 3, dtype=raw.dtype, device=raw.device
+        )
+        u = (2.0 * raw - 1.0) * scale
         return BodyInit(
-            pos=init.pos + u(1, z.pos),
-            rot=so3_exp(u(0, z.rot)) @ init.rot,
-            lin_vel=init.lin_vel + u(2, z.lin_vel),
-            ang_vel=init.ang_vel + u(3, z.ang_vel),
+            pos=init.pos + u[:, 3:6],
+            rot=so3_exp(u[:, 0:3]) @ init.rot,
+            lin_vel=init.lin_vel + u[:, 6:9],
+            ang_vel=init.ang_vel + u[:, 9:12],
         )
 
     def reset(self, ids: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

@@ -285,3 +285,33 @@ def test_iteration_term_means_are_the_mean_of_every_steps_env_mean():
     for k, v in want.items():
         assert stats.term_sums[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
     assert venv.pop_stats().term_sums == {}  # a new iteration starts from zero
+
+
+def test_episode_metric_sums_follow_the_episodes_that_ended():
+    """The per-iteration motion metrics (`episode_sums` / `episode_counts`) sum each ended full episode's value,
+    the orientation error only over episodes that reached an orientation keyframe (computed here one episode at
+    a time from the same steps' info)."""
+    import torch
+
+    from mhit_core.env import make_env
+    from mhit_core.training.vecenv import MotionVecEnv
+
+    venv = MotionVecEnv(make_env("backflip", backend="srb", num_envs=8, seed=4, mid_starts=0.3))
+    g = torch.Generator().manual_seed(1)
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    for _ in range(150):
+        _, _, done, _ = venv.step(torch.randn(8, 12, generator=g))
+        info = venv.last_info
+        em = info.get("episode_metrics") or {}
+        for i in torch.nonzero(done.bool() & info["full_episode"]).flatten().tolist():
+            for key in venv.episode_metrics:
+                if key not in em or (key == "orientation_error" and float(em["orientation_steps"][i]) <= 0):
+                    continue
+                sums[key] = sums.get(key, 0.0) + float(em[key][i])
+                counts[key] = counts.get(key, 0) + 1
+    stats = venv.pop_stats()
+    assert counts and stats.episode_counts == counts
+    for key, total in sums.items():
+        assert stats.episode_sums[key] == pytest.approx(total, rel=1e-5, abs=1e-5), key
+    assert counts.get("orientation_error", 0) < counts["total_rotation"]  # the mask was exercised

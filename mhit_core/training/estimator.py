@@ -248,21 +248,31 @@ class EstimatorActor(MLPModel):
             return policy
         with torch.no_grad():
             vel, prob = self.estimate(obs)
+        return self._substituted(policy, vel, prob)
+
+    def _substituted(self, policy: torch.Tensor, vel: torch.Tensor, prob: torch.Tensor) -> torch.Tensor:
         lin, con = POLICY_SLICES["lin_vel_b"], POLICY_SLICES["contact"]
-        return _substitute(policy, vel.to(policy.dtype), prob, c.contact_threshold, lin, con)
+        return _substitute(policy, vel.to(policy.dtype), prob, self.estimator_cfg.contact_threshold, lin, con)
 
     def estimator_loss(self, obs: TensorDict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_est = ||v_hat - v||^2 + w ||c_hat - c||^2 (per sample, batch mean) and detached diagnostics."""
         return self.estimator_loss_of(self.estimator_input(obs), *self.targets(obs))
 
     def estimator_loss_of(
-        self, x: torch.Tensor, v_true: torch.Tensor, c_true: torch.Tensor, normalized: bool = False
+        self,
+        x: torch.Tensor,
+        v_true: torch.Tensor,
+        c_true: torch.Tensor,
+        normalized: bool = False,
+        out: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """`estimator_loss` on the estimator's input rows and their targets (the update gathers minibatches of
         these three tensors instead of indexing every observation group of the rollout). `normalized`: the rows
-        have been through the estimator's normaliser already (its epochs normalise the rollout once)."""
+        have been through the estimator's normaliser already (its epochs normalise the rollout once); `out`: the
+        estimator's outputs for these rows, when the caller has them."""
         c = self.estimator_cfg
-        out = self.estimator(x if normalized else self.estimator_normalizer(x))
+        if out is None:
+            out = self.estimator(x if normalized else self.estimator_normalizer(x))
         v_hat, logits = out[:, :VEL_DIM], out[:, VEL_DIM:]
         prob = torch.sigmoid(logits)
         vel_sq = (v_hat - v_true).square().sum(-1)
@@ -449,11 +459,18 @@ class EstimatorPPO(PPO):
         )  # PPO's clear() only rewinds the cursor: still valid after
         data = (actor.estimator_input(obs), *actor.targets(obs))  # the estimator's rows, gathered once
         with torch.no_grad():
-            _, before = actor.estimator_loss_of(*data)
+            # one forward pass over the rollout gives the held-out error and the policy's inputs
+            out = actor.estimator(actor.estimator_normalizer(data[0]))
+            _, before = actor.estimator_loss_of(*data, out=out)
             # PPO's epochs re-read every stored row 8 times; the estimator is fixed until after them, so its
             # substituted policy inputs are computed once here (bit-identical to recomputing them per minibatch)
             stored = self.storage.observations
-            policy_in = actor.policy_input(obs).reshape(*stored.batch_size, -1)
+            if actor.estimator_cfg.privileged:
+                policy_in = actor.policy_input(obs)
+            else:
+                policy = obs[actor.estimator_cfg.policy_group]
+                policy_in = actor._substituted(policy, out[:, :VEL_DIM], torch.sigmoid(out[:, VEL_DIM:]))
+            policy_in = policy_in.reshape(*stored.batch_size, -1)
         # PPO's minibatches gather every stored group row by row; its epochs read only the policy inputs and the
         # critic's groups, so they see a view of those (the estimator's history, 180 numbers a row, is the
         # largest group and is read by the estimator's own epochs below from `data`)

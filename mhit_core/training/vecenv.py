@@ -229,23 +229,33 @@ class MotionVecEnv(VecEnv):
                 succ = success.reshape(-1)[ids].float().tolist()
                 s.successes += succ
                 self.recent_success.extend(succ)
-            em = info.get("episode_metrics") or {}
-            for key, value in em.items():
-                if key not in self.episode_metrics:
-                    continue
-                sel = ids
-                if key == "orientation_error" and "orientation_steps" in em:
-                    # only episodes that reached an orientation keyframe have an orientation error
-                    sel = ids[em["orientation_steps"].reshape(-1)[ids] > 0]
-                if sel.numel():
-                    s.episode_sums[key] = s.episode_sums.get(key, 0.0) + float(value.reshape(-1)[sel].sum())
-                    s.episode_counts[key] = s.episode_counts.get(key, 0) + int(sel.numel())
+            self._count_episode_metrics(info.get("episode_metrics") or {}, ids)
             self._ret[ended] = 0.0
             self._elen[ended] = 0.0
             if separate:
                 self._train_ret[ended] = 0.0
             if self._own_len:
                 self._len_buf[ended] = 0
+
+    def _count_episode_metrics(self, em: dict[str, torch.Tensor], ids: torch.Tensor) -> None:
+        """Sum the motion metrics of the episodes `ids` that ended (one stacked gather for all of them)."""
+        s = self.stats
+        keys = [k for k in em if k in self.episode_metrics]
+        # only episodes that reached an orientation keyframe have an orientation error
+        masked = "orientation_error" in keys and "orientation_steps" in em
+        plain = [k for k in keys if not (masked and k == "orientation_error")]
+        groups = [(plain, ids)]
+        if masked:
+            groups.append((["orientation_error"], ids[em["orientation_steps"].reshape(-1)[ids] > 0]))
+        for names, sel in groups:
+            if not names or not sel.numel():
+                continue
+            rows = (
+                torch.stack([em[k].reshape(-1).float() for k in names]).index_select(1, sel).sum(1).tolist()
+            )
+            for key, total in zip(names, rows, strict=True):
+                s.episode_sums[key] = s.episode_sums.get(key, 0.0) + total
+                s.episode_counts[key] = s.episode_counts.get(key, 0) + int(sel.numel())
 
     def _step_log(self, info: dict) -> dict[str, torch.Tensor]:
         """The trained reward's terms, their means over the envs (`_count` of the same step computed them)."""
