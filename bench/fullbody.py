@@ -458,6 +458,14 @@ def _iteration(args: argparse.Namespace) -> int:
         cfg = apply_overrides(cfg, args.overrides).validate()
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
+    # a training run's env compiles its per-step pieces after `compile_after` steps (methods.py); these few
+    # iterations measure that steady state, so the env is compiled from the start (the compile is in the warm-up)
+    from mhit_core.training.methods import get_method
+
+    env_kw = {**get_method(cfg.method).env_overrides, **cfg.env}
+    compiled = bool(env_kw.get("compile")) or env_kw.get("compile_after") is not None
+    if compiled:
+        cfg.env["compile"] = True
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, tmp, progress=False, evaluate=False)
         tr._setup()
@@ -494,6 +502,7 @@ def _iteration(args: argparse.Namespace) -> int:
         "num_envs": n,
         "control_periods": periods,
         "threads": args.threads,
+        "env_compiled": compiled,
         "iteration_s": sum(wall) / len(wall),
         "iteration_cpu_s": sum(cpu) / len(cpu),
         "collect_s": sum(r["perf/collect_s"] for r in rows) / len(rows),
@@ -513,7 +522,7 @@ def _iteration(args: argparse.Namespace) -> int:
     else:
         print(
             f"{args.method} {args.motion} lambda={lam:.3g} ({out['substeps']} substeps), {n} envs x {periods} periods, "
-            f"{args.threads} threads: iteration {out['iteration_s']:.2f} s (CPU {out['iteration_cpu_s']:.2f} s) = "
+            f"{args.threads} threads, env {'compiled' if compiled else 'eager'}: iteration {out['iteration_s']:.2f} s (CPU {out['iteration_cpu_s']:.2f} s) = "
             f"collect {out['collect_s']:.2f} s (env {out['env_s']:.2f} s, of it physics {out['physics_s']:.2f} s) + "
             f"update {out['learn_s']:.2f} s (estimator {out['estimator_update_s']:.2f} s); raw "
             f"physics of the same steps {floor_wall:.2f} s (CPU {floor_cpu:.2f} s), physics share "

@@ -76,8 +76,9 @@ class MotionEnvConfig:
     wall_by_s: float | None = None
     # SRB: the fused step compiled whole (docs/srb.md "Speed"); other backends: the task's per-step math compiled
     compile: bool = False
-    # SRB: switch to the compiled fused step after this many steps (None: never, unless `compile`): short runs
-    # and tests never pay the compile, long ones do once (the two paths compute the same step)
+    # switch to the compiled step after this many steps (None: never, unless `compile`): the fused step on the SRB,
+    # the task's per-step pieces (command, rewards, observations) on other backends. Short runs and tests never
+    # pay the compile, long ones do once (the two paths compute the same step to float rounding)
     compile_after: int | None = None
 
     def __post_init__(self) -> None:
@@ -179,13 +180,27 @@ class MotionEnv:
             if wall_by is None or not self.has_wall
             else max(0, int(round(wall_by / self.control_dt)) - 1)
         )
-        self._command_fn = _maybe_compile(self._command, self.cfg.compile and not use_fused)
-        self._evaluate_fn = _maybe_compile(self._evaluate, self.cfg.compile and not use_fused)
-        self._observe_fn = _maybe_compile(self._observe_groups, self.cfg.compile and not use_fused)
+        self._command_fn, self._evaluate_fn, self._observe_fn = (
+            self._command,
+            self._evaluate,
+            self._observe_groups,
+        )
+        self.compiled = False  # the generic path's pieces compiled (`compile`, `compile_after`)
+        if self.cfg.compile and not use_fused:
+            self._compile_pieces()
         self._rows_cache: tuple | None = None
         if use_fused:
             self._setup_fused(compile=bool(self.cfg.compile))
         self.reset()
+
+    def _compile_pieces(self) -> None:
+        """The generic step's pure pieces through torch.compile (eager again, with a warning, if compiling fails).
+        On the full body they are most of the task's ~300 small tensor ops per step: compiled, the env's time
+        outside the physics drops by ~20 % at the paper's batch (docs/benchmarks.md, session 10)."""
+        self._command_fn = _maybe_compile(self._command, True)
+        self._evaluate_fn = _maybe_compile(self._evaluate, True)
+        self._observe_fn = _maybe_compile(self._observe_groups, True)
+        self.compiled = True
 
     # -- plan lookup --------------------------------------------------------------------------------------
 
@@ -377,8 +392,11 @@ class MotionEnv:
     def step(self, actions: torch.Tensor) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
         self.steps_taken += 1
         after = self.cfg.compile_after
-        if not self.fused and after is not None and self.steps_taken > after and _is_srb(self.backend):
-            self._setup_fused(compile=True)
+        if not self.fused and after is not None and self.steps_taken > after and not self.compiled:
+            if _is_srb(self.backend):
+                self._setup_fused(compile=True)
+            else:
+                self._compile_pieces()
         if self.fused:
             return self._step_fused(actions)
         actions = torch.nan_to_num(actions.to(self.device, torch.float32), nan=0.0, posinf=0.0, neginf=0.0)

@@ -282,3 +282,43 @@ def test_backend_overrides_keep_what_the_other_backend_takes():
     assert backend_overrides({"threads": 1, "mu": 0.7}, "srb") == {"mu": 0.7}
     with pytest.raises(ValueError, match="backend"):
         backend_overrides({}, "gpu")
+
+
+@pytest.mark.slow  # compiles the full-body env's three task pieces (~10-60 s; inductor caches them)
+def test_fullbody_compile_after_compiles_the_task_pieces_without_recompiles():
+    """`compile_after` on the full body (the full-body methods' default, 5,000 steps): eager until then, then the
+    command, rewards and observations compiled; in step with an eager env to float rounding (the physics sees
+    the same commands to ~1e-6), no fallback to eager, no recompilation in steady state. The viewer's live lanes
+    never compile (a run's `compile_after` is dropped there)."""
+    import warnings
+
+    from torch._dynamo.utils import counters
+
+    kw = dict(backend="fullbody", num_envs=4, threads=1, seed=5)
+    ref = make_env("backflip", **kw)
+    env = make_env("backflip", compile_after=4, **kw)
+    gen = torch.Generator().manual_seed(2)
+    d_obs = d_rew = 0.0
+    graphs = None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for k in range(30):
+            a = torch.randn(4, 12, generator=gen) * 0.3
+            with torch.inference_mode():
+                oa, ra, da, _ = ref.step(a)
+                ob, rb, db, _ = env.step(a)
+            assert env.compiled == (k >= 4) and not ref.compiled
+            assert torch.equal(da, db), k
+            d_obs = max(d_obs, float((oa["critic"] - ob["critic"]).abs().max()))
+            d_rew = max(d_rew, float((ra - rb).abs().max()))
+            if k == 8:
+                graphs = counters["stats"]["unique_graphs"]
+    assert not [w for w in caught if "torch.compile failed" in str(w.message)]
+    assert counters["stats"]["unique_graphs"] == graphs  # no recompilation after the first compiled steps
+    assert d_obs < 1e-4 and d_rew < 1e-5, (d_obs, d_rew)  # measured 1.1e-6 and 1.8e-7
+
+    from mhit_core.viewer.sources_env import _make_env
+
+    lane = _make_env("backflip", "fullbody", 1, {"compile_after": 0, "compile": True})
+    lane.step(torch.zeros(1, 12))
+    assert not lane.compiled

@@ -44,6 +44,12 @@ class MethodSpec:
     imitation: bool = False  # train on IT's DeepMimic env (reference from --from, RSI, ET)
 
 
+# The full-body methods' env compiles its per-step task pieces (command, rewards, observations) after 5,000 steps,
+# as the SRB's does its fused step: the env's time outside MuJoCo drops by ~20 % (~0.1 s of a ~3 s iteration at
+# the paper's batch, docs/benchmarks.md session 10), equal to float rounding; the compile (seconds with inductor's
+# cache warm, about a minute cold) is paid once by long runs and never by tests. env.compile_after=null: eager.
+_FULLBODY_COMPILE: dict[str, Any] = {"compile_after": 5000}
+
 METHOD_SPECS: dict[str, MethodSpec] = {
     "srb": MethodSpec(
         "srb",
@@ -64,9 +70,16 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         "schedule",
         "fine-tune the SRB policy along the lambda path, then at lambda = 1 (Sec. IV)",
         estimator=True,
+        env_overrides=dict(_FULLBODY_COMPILE),
     ),
     "dt": MethodSpec(
-        "dt", "fullbody", True, "one", "fine-tune the SRB policy directly at lambda = 1", estimator=True
+        "dt",
+        "fullbody",
+        True,
+        "one",
+        "fine-tune the SRB policy directly at lambda = 1",
+        estimator=True,
+        env_overrides=dict(_FULLBODY_COMPILE),
     ),
     "it": MethodSpec(
         "it",
@@ -78,6 +91,7 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         load_critic=False,
         estimator=True,
         imitation=True,
+        env_overrides=dict(_FULLBODY_COMPILE),
     ),
     "vanilla": MethodSpec(
         "vanilla",
@@ -86,6 +100,7 @@ METHOD_SPECS: dict[str, MethodSpec] = {
         "one",
         "motion rewards at lambda = 1 from a random policy",
         estimator=True,
+        env_overrides=dict(_FULLBODY_COMPILE),
     ),
 }
 assert tuple(METHOD_SPECS) == METHODS

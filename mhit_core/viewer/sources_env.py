@@ -49,6 +49,11 @@ def _make_env(motion: str, backend: str, num_envs: int, env_overrides: dict | No
     from mhit_core.env import backend_overrides, make_env
 
     kw = backend_overrides(dict(env_overrides or {}), backend)  # e.g. an SRB run's substeps on the full body
+    for key in (
+        "compile",
+        "compile_after",
+    ):  # a live lane never stalls for torch.compile (a run's long-run setting)
+        kw.pop(key, None)
     if backend == "fullbody":
         kw.setdefault("threads", 1)  # one robot per lane: MuJoCo's batch threads would only contend
     return make_env(motion, backend=backend, num_envs=num_envs, device="cpu", **kw)
