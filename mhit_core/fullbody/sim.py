@@ -554,10 +554,8 @@ class FullBodySim:
         t0 = time.perf_counter()
         try:
             self.batch.step(nstep=self.substeps, stage=self._stage_vel)
-        finally:
-            period_kernel.end(
-                u, self._tau, self._in_contact, self._grf_applied
-            )  # (clears the callback's flag)
+        finally:  # the outputs, and the callback's flag cleared (a bare Batch.step stays a bare step)
+            period_kernel.end(u, self._tau, self._in_contact, self._grf_applied)
         self.physics_s += time.perf_counter() - t0
         self.invalidate_state()  # the end of every step
         t_min = t_start + 0.5 * self.control_dt
