@@ -522,7 +522,8 @@ def _iteration(args: argparse.Namespace) -> int:
     else:
         print(
             f"{args.method} {args.motion} lambda={lam:.3g} ({out['substeps']} substeps), {n} envs x {periods} periods, "
-            f"{args.threads} threads, env {'compiled' if compiled else 'eager'}: iteration {out['iteration_s']:.2f} s (CPU {out['iteration_cpu_s']:.2f} s) = "
+            f"{args.threads} threads, env {'compiled' if compiled else 'eager'}: "
+            f"iteration {out['iteration_s']:.2f} s (CPU {out['iteration_cpu_s']:.2f} s) = "
             f"collect {out['collect_s']:.2f} s (env {out['env_s']:.2f} s, of it physics {out['physics_s']:.2f} s) + "
             f"update {out['learn_s']:.2f} s (estimator {out['estimator_update_s']:.2f} s); raw "
             f"physics of the same steps {floor_wall:.2f} s (CPU {floor_cpu:.2f} s), physics share "

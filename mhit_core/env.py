@@ -180,11 +180,8 @@ class MotionEnv:
             if wall_by is None or not self.has_wall
             else max(0, int(round(wall_by / self.control_dt)) - 1)
         )
-        self._command_fn, self._evaluate_fn, self._observe_fn = (
-            self._command,
-            self._evaluate,
-            self._observe_groups,
-        )
+        self._command_fn, self._evaluate_fn = self._command, self._evaluate
+        self._observe_fn = self._observe_groups
         self.compiled = False  # the generic path's pieces compiled (`compile`, `compile_after`)
         if self.cfg.compile and not use_fused:
             self._compile_pieces()

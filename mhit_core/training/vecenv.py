@@ -100,9 +100,8 @@ class MotionVecEnv(VecEnv):
         self._train_ret = torch.zeros(self.num_envs, device=self.device)
         self._elen = torch.zeros(self.num_envs, device=self.device)
         self.stats = IterationStats()
-        self._term_means: dict[
-            str, torch.Tensor
-        ] = {}  # this step's reward-term means (`_count`, `_step_log`)
+        # this step's reward-term means (`_count` computes them, `_step_log` reads them)
+        self._term_means: dict[str, torch.Tensor] = {}
         self.recent_returns: deque[float] = deque(maxlen=100)
         self.recent_success: deque[float] = deque(maxlen=100)
         self.last_info: dict = {}
