@@ -1,7 +1,7 @@
 """The full-body control period's bookkeeping around MuJoCo's substeps, for every copy in one compiled pass.
 
 With the in-step conversion (`fullbody.in_step`) a control period is one `Batch.step(nstep=substeps)` call, and
-what surrounds it is array work whose cost is per call, not per copy (~30 numpy calls, ~0.4 ms a period at 100
+what surrounds it is array work whose cost is per call, not per copy (~30 numpy calls, ~0.55 ms a period at 100
 copies): the contacts from the sensors, the cone projection of the commanded GRFs (`control.project_friction_cone`),
 the feet in the base frame, the "latch" rule of stance feet in the air (`FullBodySim._latch_hold`), the command
 into every copy's userdata block; after the substeps the outputs back out of it; then the non-finite guard's test.
