@@ -462,7 +462,7 @@ def _iteration(args: argparse.Namespace) -> int:
     # iterations measure that steady state, so the env is compiled from the start (the compile is in the warm-up)
     from mhit_core.training.methods import get_method
 
-    env_kw = {**get_method(cfg.method).env_overrides, **cfg.env}
+    env_kw = get_method(cfg.method).env_settings(cfg.env)
     compiled = bool(env_kw.get("compile")) or env_kw.get("compile_after") is not None
     if compiled:
         cfg.env["compile"] = True

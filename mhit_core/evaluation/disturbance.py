@@ -162,7 +162,7 @@ def _run_env_overrides(conf: dict[str, Any], seed: int) -> tuple[dict[str, Any],
     from mhit_core.training.runner import sim2real_seeds
 
     spec = METHOD_SPECS.get(conf.get("method", ""), None)
-    env_kw = {**(spec.env_overrides if spec else {}), **(conf.get("env") or {})}
+    env_kw = spec.env_settings(conf.get("env")) if spec else dict(conf.get("env") or {})
     env_kw.pop("seed", None)
     motion_kw = env_kw.pop("motion", None)
     return sim2real_seeds(env_kw, seed), motion_kw

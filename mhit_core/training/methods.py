@@ -43,6 +43,10 @@ class MethodSpec:
     estimator: bool = False  # the concurrent estimator (Sec. IV-C) feeds the policy's velocity and contacts
     imitation: bool = False  # train on IT's DeepMimic env (reference from --from, RSI, ET)
 
+    def env_settings(self, env: dict[str, Any] | None) -> dict[str, Any]:
+        """A run's env settings: this method's overrides under the run's own `env` config (the run's win)."""
+        return {**self.env_overrides, **(env or {})}
+
 
 # The full-body methods' env compiles its per-step task pieces (command, rewards, observations) after 5,000 steps,
 # as the SRB's does its fused step: the env's time outside MuJoCo drops by ~20 % (~0.1 s of a ~3 s iteration at

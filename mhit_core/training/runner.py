@@ -105,7 +105,7 @@ def build_env(
     from mhit_core.motions import get_motion
 
     run_seed = cfg.seed if seed is None else seed
-    kwargs: dict[str, Any] = {**spec.env_overrides, **cfg.env}
+    kwargs: dict[str, Any] = spec.env_settings(cfg.env)
     if not training:
         kwargs["mid_starts"] = 0.0
         for key in TRAINING_TERMINATIONS:  # evaluation judges the motion at its end
