@@ -201,6 +201,7 @@ def test_runner_trains_the_estimator_concurrently_and_logs_it(tmp_path):
     assert cfg["resolved"]["rsl_rl"]["actor"]["class_name"].endswith(":EstimatorActor")
     assert cfg["resolved"]["rsl_rl"]["obs_groups"]["actor"] == ["policy", "estimator"]
     assert cfg["resolved"]["obs_dims"]["estimator"] == 36 * 5
+    assert isinstance(cfg["resolved"]["onednn_matmul"], bool)  # what `training.matmul.use_onednn` decided
     ckpt = torch.load(run / "checkpoints" / "latest.pt", weights_only=False)
     assert "estimator_optimizer_state_dict" in ckpt and any(
         k.startswith("estimator.") for k in ckpt["actor_state_dict"]

@@ -106,36 +106,26 @@ def _disturbance(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from mhit_core.evaluation.disturbance import DisturbanceConfig, run_disturbance_grid
-    from mhit_core.training.checkpoints import load_actor
-    from mhit_core.training.runner import final_evaluation_seed, resolve_threads
+    from mhit_core.evaluation.disturbance import disturbance_grid_checkpoint
+    from mhit_core.training.runner import resolve_threads
 
     torch.set_num_threads(resolve_threads(args.threads))
+    bar = tqdm(unit="cell", file=sys.stderr, disable=args.no_progress)
+
+    def step(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
     try:
-        actor, cfg, ckpt = load_actor(args.checkpoint)
         # the norms given, else the motion's grid (not the norms a run recorded for its training-time grid)
-        grid_cfg = DisturbanceConfig(
-            forces,
-            torques,
-            args.directions if args.directions is not None else int(cfg.disturbance.directions),
-            args.seed if args.seed is not None else final_evaluation_seed(cfg),
-            args.lam if args.lam is not None else float(cfg.schedule.lam_end),
-            args.backend,
-        )
-        bar = tqdm(unit="cell", file=sys.stderr, disable=args.no_progress)
-
-        def step(done: int, total: int) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
-
-        try:
-            grid = run_disturbance_grid(actor, cfg, grid_cfg, progress=step)
-        finally:
-            bar.close()
+        grid = disturbance_grid_checkpoint(
+            args.checkpoint, progress=step, force_norms=forces, torque_norms=torques, directions=args.directions,
+            seed=args.seed, lam=args.lam, backend=args.backend,
+        )  # fmt: skip
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise UsageError(f"{args.checkpoint}: {str(exc).splitlines()[0]}") from None
-    grid.update({"checkpoint": str(args.checkpoint), "method": cfg.method,
-                 "iteration": int(ckpt.get("next_iteration", 0))})  # fmt: skip
+    finally:
+        bar.close()
     if args.record:
         _record(run_dir / "eval.json", grid)
     if args.json:

@@ -173,6 +173,8 @@ def run_disturbance_grid(
 ) -> dict[str, Any]:
     """`disturbance_grid` of a run's actor on the run's motion with its environment settings (the SRB backend
     without the full body's sim-to-real options); the actor's train/eval mode is restored afterwards."""
+    from mhit_core.training.matmul import onednn
+
     env_kw, motion_kw = _run_env_overrides(train_cfg.to_dict(), cfg.seed)
     if cfg.backend != "fullbody":
         env_kw.pop("sim2real", None)
@@ -180,7 +182,7 @@ def run_disturbance_grid(
     if hasattr(actor, "eval"):
         actor.eval()
     try:
-        with torch.no_grad():
+        with torch.no_grad(), onednn(train_cfg.onednn_matmul):  # the products as the run computed them
             return disturbance_grid(actor, train_cfg.motion, cfg, env_overrides=env_kw,
                                     motion_overrides=motion_kw, progress=progress)  # fmt: skip
     finally:
@@ -188,25 +190,50 @@ def run_disturbance_grid(
             actor.train(was_training)
 
 
+def grid_config_for(
+    train_cfg: Any,
+    *,
+    force_norms: list[float] | None = None,
+    torque_norms: list[float] | None = None,
+    directions: int | None = None,
+    seed: int | None = None,
+    lam: float | None = None,
+    backend: str = "fullbody",
+) -> DisturbanceConfig:
+    """A run's grid: each field given, else the run's own (norms: the motion's grid; `directions` of its
+    `disturbance` config; the seed of its final evaluation, so a grid added after training is the one
+    `disturbance.enabled` would have written; lambda its schedule's end)."""
+    from mhit_core.training.runner import final_evaluation_seed
+
+    return DisturbanceConfig(
+        force_norms,
+        torque_norms,
+        int(directions) if directions is not None else int(train_cfg.disturbance.directions),
+        int(seed) if seed is not None else final_evaluation_seed(train_cfg),
+        float(lam) if lam is not None else float(train_cfg.schedule.lam_end),
+        backend,
+    )
+
+
 def disturbance_grid_for(
     actor: Any, train_cfg: Any, seed: int, progress: Callable[[int, int], None] | None = None
 ) -> dict[str, Any]:
-    """The grid of a run's final evaluation (`TrainConfig.disturbance`, enabled): the full body at the run's
-    `schedule.lam_end`, directions and initial states seeded by `seed`."""
+    """The grid of a run's final evaluation (`TrainConfig.disturbance`, enabled): its recorded norms, the full body
+    at the run's `schedule.lam_end`, directions and initial states seeded by `seed`."""
     d = train_cfg.disturbance
-    cfg = DisturbanceConfig(d.force_norms, d.torque_norms, int(d.directions), int(seed),
-                            float(train_cfg.schedule.lam_end), "fullbody")  # fmt: skip
+    cfg = grid_config_for(train_cfg, force_norms=d.force_norms, torque_norms=d.torque_norms, seed=seed)
     return run_disturbance_grid(actor, train_cfg, cfg, progress)
 
 
 def disturbance_grid_checkpoint(
-    path: str, cfg: DisturbanceConfig | None = None, progress: Callable[[int, int], None] | None = None
+    path: str, progress: Callable[[int, int], None] | None = None, **grid: Any
 ) -> dict[str, Any]:
-    """`run_disturbance_grid` for a checkpoint (run or zoo file; `checkpoints.load_actor`)."""
+    """`run_disturbance_grid` for a checkpoint (run or zoo file; `checkpoints.load_actor`) on the grid
+    `grid_config_for(its run, **grid)`; `mhit eval CHECKPOINT --disturbance` is this."""
     from mhit_core.training.checkpoints import load_actor
 
     actor, train_cfg, ckpt = load_actor(path)
-    res = run_disturbance_grid(actor, train_cfg, cfg or DisturbanceConfig(), progress)
+    res = run_disturbance_grid(actor, train_cfg, grid_config_for(train_cfg, **grid), progress)
     res.update(
         {"checkpoint": str(path), "method": train_cfg.method, "iteration": int(ckpt.get("next_iteration", 0))}
     )
@@ -218,6 +245,7 @@ __all__ = [
     "disturbance_grid",
     "disturbance_grid_checkpoint",
     "disturbance_grid_for",
+    "grid_config_for",
     "run_disturbance_grid",
     "sphere_directions",
 ]

@@ -116,8 +116,9 @@ def evaluate_policy(
     policy: Any, cfg: TrainConfig, episodes: int = 100, seed: int = 0, device: str | None = None
 ) -> dict[str, Any]:
     """Evaluate an actor model (an rsl-rl MLPModel or the estimator's EstimatorActor) on `episodes` fresh
-    environments of the run's motion."""
+    environments of the run's motion, its products computed as the run's (`training.matmul.onednn`)."""
     from mhit_core.training.checkpoints import bind_policy, rng_state, seed_everything, set_rng_state
+    from mhit_core.training.matmul import onednn
     from mhit_core.training.methods import METHOD_SPECS
     from mhit_core.training.runner import apply_lambda, build_env
     from mhit_core.training.vecenv import MotionVecEnv
@@ -136,7 +137,8 @@ def evaluate_policy(
             apply_lambda(env, cfg.schedule.lam_end)
         env, bound = bind_policy(policy, env)
         venv = MotionVecEnv(env)
-        per = run_episodes(lambda o: bound(o.to(venv.device)), venv)
+        with onednn(cfg.onednn_matmul):
+            per = run_episodes(lambda o: bound(o.to(venv.device)), venv)
         # Metrics a motion does not define are reported as null, not as a misleading 0.
         if float(env.axis.norm()) == 0.0:
             for key in ("total_rotation", "rotation_rate", "cross_axis_error"):

@@ -101,6 +101,7 @@ def tracking_rmse(
 
     from mhit_core.rewards import heading_velocity
     from mhit_core.training.checkpoints import bind_policy, load_actor
+    from mhit_core.training.matmul import onednn
     from mhit_core.training.runner import apply_lambda
     from mhit_core.training.vecenv import MotionVecEnv
 
@@ -126,7 +127,7 @@ def tracking_rmse(
     wz = np.zeros((steps, n))
     alive_t = np.zeros((steps, n), dtype=bool)
     alive = torch.ones(n, dtype=torch.bool)
-    with torch.inference_mode():
+    with torch.inference_mode(), onednn(rc.onednn_matmul):  # the products as the run computed them
         obs = venv.reset()
         for t in range(steps):
             obs, _r, done, _ = venv.step(policy(obs))

@@ -499,9 +499,12 @@ class FullBodySim:
         return found, normal
 
     def _project(self, grf: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """`project_friction_cone` of forces (..., 3) against their normals: the period's (N, 4, 3) and the
+        re-projections of a subset's (k, 3) alike."""
         c = self.cfg.control
-        if kernels.HAVE_NUMBA and grf.ndim == 3:
-            return kernels.project_cones(grf, normal, c.mu, c.grf_max)
+        if kernels.HAVE_NUMBA:
+            flat = kernels.project_cones(grf.reshape(-1, 1, 3), normal.reshape(-1, 1, 3), c.mu, c.grf_max)
+            return flat.reshape(grf.shape)
         out = project_friction_cone(torch.from_numpy(grf), torch.from_numpy(normal), c.mu, c.grf_max)
         return out.numpy()
 

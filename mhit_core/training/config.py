@@ -258,6 +258,9 @@ class TrainConfig:
     # per-op overhead, where intra-op threads only add synchronisation (measured: 21 ms/step with 1 thread,
     # 260 ms with 2 on the shared 2-core machine); null: the same as `threads`.
     rollout_threads: int | None = 1
+    # fp32 matrix products through oneDNN instead of MKL where a start-up probe finds them at fp32 accuracy
+    # (`training.matmul`: 2-3x faster products on the development machine's AMD CPU); False: PyTorch's default
+    onednn_matmul: bool = True
     device: str = "cpu"
     init_checkpoint: str | None = None  # `--from`: an SRB checkpoint to start from (mhit, dt, it)
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -295,6 +298,8 @@ class TrainConfig:
             raise ConfigError(f"threads: must be a positive integer, got {self.threads}")
         if self.rollout_threads is not None and self.rollout_threads <= 0:
             raise ConfigError(f"rollout_threads: must be a positive integer, got {self.rollout_threads}")
+        if not isinstance(self.onednn_matmul, bool):
+            raise ConfigError(f"onednn_matmul: must be true or false, got {self.onednn_matmul!r}")
         if self.method in METHODS_FROM_SRB and not self.init_checkpoint:
             raise ConfigError(
                 f"init_checkpoint: method {self.method!r} starts from an SRB checkpoint (--from)"

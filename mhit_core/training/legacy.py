@@ -39,7 +39,11 @@ def upgrade_loaded(cfg: TrainConfig) -> TrainConfig:
       without `torque_limited` ran unbounded, so `env.torque_limited` is set false;
     - the full body's swing damping (2026-12-14 18:35 UTC; both defaults changed at 19:10 UTC): a resolved
       `control` section without `swing_damping` is kept as recorded (its `stance_no_contact` "hold" included),
-      with the world-velocity damping every run before it used (`ControlConfig`)."""
+      with the world-velocity damping every run before it used (`ControlConfig`);
+    - oneDNN's fp32 products (`training.matmul`, 2026-12-21): a config that ran (`resolved` written) without
+      `resolved.onednn_matmul` multiplied with MKL, so `onednn_matmul` is set false (its evaluations reproduce)."""
+    if cfg.resolved and "onednn_matmul" not in cfg.resolved:
+        cfg.onednn_matmul = False
     backend = recorded_backend(cfg)
     if "workspace_radius" in backend and "torque_limited" not in backend:
         cfg.env.setdefault("torque_limited", False)

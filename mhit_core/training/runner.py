@@ -48,6 +48,7 @@ from mhit_core.training.checkpoints import (
     set_rng_state,
 )
 from mhit_core.training.config import ConfigError, TrainConfig
+from mhit_core.training.matmul import use_onednn
 from mhit_core.training.methods import MethodSpec, get_method
 from mhit_core.training.schedule import LambdaSchedule, dt_for_lambda
 from mhit_core.training.vecenv import MotionVecEnv
@@ -270,6 +271,7 @@ class Trainer:
         self.update_threads = resolve_threads(cfg.threads)
         self.rollout_threads = min(self.update_threads, cfg.rollout_threads or self.update_threads)
         torch.set_num_threads(self.update_threads)
+        self.onednn_matmul = use_onednn(cfg.onednn_matmul)
         seed_everything(cfg.seed)
         self.use_estimator = self._uses_estimator()
         if self.resume and self.spec.backend == "fullbody":
@@ -310,6 +312,7 @@ class Trainer:
             "num_actions": self.venv.num_actions,
             "threads": self.update_threads,
             "rollout_threads": self.rollout_threads,
+            "onednn_matmul": self.onednn_matmul,
             "backend": self.spec.backend,
             "estimator": self.use_estimator,
             "return_upper_bound": self.return_bound,
