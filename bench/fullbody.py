@@ -503,6 +503,7 @@ def _iteration(args: argparse.Namespace) -> int:
         "control_periods": periods,
         "threads": args.threads,
         "env_compiled": compiled,
+        "onednn_matmul": bool(tr.onednn_matmul),
         "iteration_s": sum(wall) / len(wall),
         "iteration_cpu_s": sum(cpu) / len(cpu),
         "collect_s": sum(r["perf/collect_s"] for r in rows) / len(rows),
@@ -522,7 +523,8 @@ def _iteration(args: argparse.Namespace) -> int:
     else:
         print(
             f"{args.method} {args.motion} lambda={lam:.3g} ({out['substeps']} substeps), {n} envs x {periods} periods, "
-            f"{args.threads} threads, env {'compiled' if compiled else 'eager'}: "
+            f"{args.threads} threads, env {'compiled' if compiled else 'eager'}, "
+            f"{'oneDNN' if out['onednn_matmul'] else 'MKL'} products: "
             f"iteration {out['iteration_s']:.2f} s (CPU {out['iteration_cpu_s']:.2f} s) = "
             f"collect {out['collect_s']:.2f} s (env {out['env_s']:.2f} s, of it physics {out['physics_s']:.2f} s) + "
             f"update {out['learn_s']:.2f} s (estimator {out['estimator_update_s']:.2f} s); raw "
