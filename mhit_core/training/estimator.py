@@ -14,7 +14,7 @@ It plugs into rsl-rl-lib 5.5.1 through `class_name` hooks, without a fork:
 - `EstimatorActor` (an `MLPModel`): owns the estimator; its obs set is `[policy, estimator]`; the estimated slices
   are substituted into the policy group before the actor's normaliser and MLP. It exports (`as_jit`, `as_onnx`)
   to a module over the concatenated `[policy, estimator]` tensor.
-- `EstimatorPPO` (a `PPO`): PPO's update first (with the estimator the rollout used), then the estimator's own
+- `EstimatorPPO` (a `PPO`, through `minibatches.PackedPPO`): PPO's update first (with the estimator the rollout used), then the estimator's own
   supervised epochs over the stored rollout observations with its own optimizer; checkpoints carry that optimizer.
 - `ProprioHistory` / `EstimatorObservations`: the `estimator` observation group (the history window, newest
   first), a vectorised ring buffer refilled per environment at reset.
@@ -31,7 +31,6 @@ from typing import Any
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from rsl_rl.algorithms import PPO
 from rsl_rl.models import MLPModel
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from rsl_rl.utils import resolve_optimizer
@@ -39,6 +38,7 @@ from tensordict import TensorDict
 
 from mhit_core.observations import CRITIC_SLICES, POLICY_DIM, POLICY_SLICES, PROPRIO_DIM
 from mhit_core.training.config import NONPRIVILEGED_POLICY_DIM, PROPRIO_PER_STEP, EstimatorConfig
+from mhit_core.training.minibatches import PackedPPO
 
 HISTORY_GROUP = "estimator"
 VEL_DIM, CONTACT_DIM = 3, 4
@@ -438,7 +438,7 @@ def _fused(opt_class: type, params: list[nn.Parameter]) -> dict[str, bool]:
     return {}
 
 
-class EstimatorPPO(PPO):
+class EstimatorPPO(PackedPPO):
     """PPO plus the estimator's supervised update on the same rollout (rsl-rl `algorithm.class_name`).
 
     Order per iteration: rollout-time estimator metrics (the held-out error: this rollout is new data), PPO's

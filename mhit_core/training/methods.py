@@ -34,7 +34,9 @@ class MethodSpec:
     lam: str  # "none" | "schedule" | "one"
     description: str
     implemented: bool = True
-    algorithm_class: Any = "PPO"  # rsl-rl-lib class_name: short name, "pkg.mod:Class" or a class
+    # rsl-rl-lib class_name: short name, "pkg.mod:Class" or a class. PackedPPO is rsl-rl-lib's PPO with each
+    # mini-batch gathered in one index (bit-identical results, training/minibatches.py)
+    algorithm_class: Any = "mhit_core.training.minibatches:PackedPPO"
     actor_class: Any = "MLPModel"
     critic_class: Any = "MLPModel"
     env_overrides: dict[str, Any] = field(default_factory=dict)
