@@ -306,6 +306,9 @@ SOLVER_VARIANTS: tuple[tuple[str, dict], ...] = (
     ("impratio 1", {"impratio": 1.0}),
     ("pyramidal", {"cone": "pyramidal"}),
     ("pyramidal, frictionloss 0", {"cone": "pyramidal", "joint_frictionloss": 0.0}),
+    ("Newton tolerance 1e-6", {"solver_tolerance": 1e-6}),
+    ("Newton tolerance 1e-4", {"solver_tolerance": 1e-4}),
+    ("at most 3 Newton iterations", {"solver_iterations": 3}),
     ("no constraints at all (floor)", {"disable_constraints": True}),
 )
 

@@ -600,6 +600,15 @@ def test_physics_options_apply_and_are_validated():
         PhysicsOptions(impratio=0.5)
     with pytest.raises(ValueError, match="physics.jacobian"):
         PhysicsOptions(jacobian="banded")
+    with pytest.raises(ValueError, match="physics.solver_iterations"):
+        PhysicsOptions(solver_iterations=0)
+    with pytest.raises(ValueError, match="physics.solver_tolerance"):
+        PhysicsOptions(solver_tolerance=-1.0)
+    loose = FullBodySim(
+        FullBodyConfig(num_envs=1, threads=1, physics={"solver_tolerance": 1e-5, "solver_iterations": 7})
+    )
+    assert loose.model.opt.tolerance == pytest.approx(1e-5) and loose.model.opt.iterations == 7
+    assert loose.batch.get_model(0).opt.iterations == 7
 
 
 def test_sparse_jacobian_is_the_same_physics():

@@ -82,6 +82,11 @@ class PhysicsOptions:
     # dense below 60 dofs (the Go1 has 18), yet sparse is x0.85 per mj_step on trot states (the Go1's legs are 4
     # independent 3-dof chains: each contact row touches 9 of the 18 dofs; `mhit bench fullbody --solver-study`)
     jacobian: Literal["auto", "dense", "sparse"] = "sparse"
+    # Newton's stopping rule (MuJoCo's defaults). On trot states it stops after 3.5 iterations on average and a
+    # looser tolerance saves under 3 % of a step; a cap of 3 iterations saves 20 % but moves the base 8 cm in
+    # 0.2 s against the converged solve (docs/physics.md "Solver options", `mhit bench fullbody --solver-study`)
+    solver_tolerance: float = 1e-8
+    solver_iterations: int = 100
 
     def __post_init__(self) -> None:
         if self.cone not in ("elliptic", "pyramidal"):
@@ -92,6 +97,14 @@ class PhysicsOptions:
             raise ValueError(f"physics.joint_frictionloss must be >= 0, got {self.joint_frictionloss}")
         if self.jacobian not in ("auto", "dense", "sparse"):
             raise ValueError(f"physics.jacobian must be 'auto', 'dense' or 'sparse', got {self.jacobian!r}")
+        if not self.solver_tolerance >= 0.0:
+            raise ValueError(f"physics.solver_tolerance must be >= 0, got {self.solver_tolerance}")
+        if isinstance(self.solver_iterations, bool) or not (
+            isinstance(self.solver_iterations, int) and self.solver_iterations >= 1
+        ):
+            raise ValueError(
+                f"physics.solver_iterations must be an integer >= 1, got {self.solver_iterations!r}"
+            )
 
     def apply(self, model: mujoco.MjModel) -> None:
         cones = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
@@ -103,6 +116,8 @@ class PhysicsOptions:
             "sparse": mujoco.mjtJacobian.mjJAC_SPARSE,
         }  # fmt: skip
         model.opt.jacobian = jacobians[self.jacobian]
+        model.opt.tolerance = self.solver_tolerance
+        model.opt.iterations = self.solver_iterations
 
 
 @dataclass
