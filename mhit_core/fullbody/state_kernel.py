@@ -16,6 +16,35 @@ from mhit_core.fullbody import kernels
 HAVE_NUMBA = kernels.HAVE_NUMBA
 
 
+def _copy_kinematics(
+    qpos: np.ndarray,  # (N, 19)
+    qvel: np.ndarray,  # (N, 18)
+    i: int,
+    hip: np.ndarray,  # (4, 3)
+    side_y: np.ndarray,  # (4,)
+    l1: float,
+    l2: float,
+    rot: np.ndarray,  # (9,) out: the base rotation, row-major
+    ang: np.ndarray,  # (3,) out: world angular velocity
+    feet: np.ndarray,  # (12,) out: foot centres in the world, leg-major
+    feet_b: np.ndarray,  # (12,) out: foot centres in the base frame
+) -> None:
+    """Copy i's kinematics, written into the given rows (both kernels' arithmetic, once)."""
+    r = kernels._rotation(qpos[i, 3], qpos[i, 4], qpos[i, 5], qpos[i, 6])
+    for a in range(9):
+        rot[a] = r[a]
+    for a in range(3):  # the free joint's angular velocity is in the body frame
+        ang[a] = r[3 * a] * qvel[i, 3] + r[3 * a + 1] * qvel[i, 4] + r[3 * a + 2] * qvel[i, 5]
+    for j in range(4):
+        k = 7 + 3 * j
+        lg = kernels._leg(
+            qpos[i, k], qpos[i, k + 1], qpos[i, k + 2], side_y[j], hip[j, 0], hip[j, 1], hip[j, 2], l1, l2
+        )
+        for a in range(3):
+            feet[3 * j + a] = qpos[i, a] + (r[3 * a] * lg[0] + r[3 * a + 1] * lg[1] + r[3 * a + 2] * lg[2])
+            feet_b[3 * j + a] = lg[a]
+
+
 def _state_kernel(
     qpos: np.ndarray,  # (N, 19)
     qvel: np.ndarray,  # (N, 18)
@@ -24,34 +53,17 @@ def _state_kernel(
     side_y: np.ndarray,  # (4,)
     l1: float,
     l2: float,
-    rot_out: np.ndarray,  # (N, 3, 3)
+    rot_out: np.ndarray,  # (N, 9) the rotations, row-major
     ang_out: np.ndarray,  # (N, 3) world angular velocity
-    feet_out: np.ndarray,  # (N, 4, 3) foot centres in the world
+    feet_out: np.ndarray,  # (N, 12) foot centres in the world, leg-major
     found_out: np.ndarray,  # (N, 4) bool
-    feet_b_out: np.ndarray,  # (N, 4, 3) foot centres in the base frame
+    feet_b_out: np.ndarray,  # (N, 12) foot centres in the base frame
 ) -> None:
     for i in range(qpos.shape[0]):
-        r = kernels._rotation(qpos[i, 3], qpos[i, 4], qpos[i, 5], qpos[i, 6])
-        for a in range(3):
-            for b in range(3):
-                rot_out[i, a, b] = r[3 * a + b]
-        w0, w1, w2 = (
-            qvel[i, 3],
-            qvel[i, 4],
-            qvel[i, 5],
-        )  # the free joint's angular velocity is in the body frame
-        for a in range(3):
-            ang_out[i, a] = r[3 * a] * w0 + r[3 * a + 1] * w1 + r[3 * a + 2] * w2
+        _copy_kinematics(
+            qpos, qvel, i, hip, side_y, l1, l2, rot_out[i], ang_out[i], feet_out[i], feet_b_out[i]
+        )
         for j in range(4):
-            k = 7 + 3 * j
-            lg = kernels._leg(
-                qpos[i, k], qpos[i, k + 1], qpos[i, k + 2], side_y[j], hip[j, 0], hip[j, 1], hip[j, 2], l1, l2
-            )
-            for a in range(3):
-                feet_out[i, j, a] = qpos[i, a] + (
-                    r[3 * a] * lg[0] + r[3 * a + 1] * lg[1] + r[3 * a + 2] * lg[2]
-                )
-                feet_b_out[i, j, a] = lg[a]
             found_out[i, j] = sens[i, 4 * j] > 0.5
 
 
@@ -72,26 +84,18 @@ def _pack_kernel(
 ) -> None:
     n = qpos.shape[0]
     o_rot, o_lin, o_ang, o_feet, o_grf, o_pro = 3 * n, 12 * n, 15 * n, 18 * n, 30 * n, 42 * n
+    feet_b = np.empty(12)  # not packed
     for i in range(n):
-        r = kernels._rotation(qpos[i, 3], qpos[i, 4], qpos[i, 5], qpos[i, 6])
+        _copy_kinematics(
+            qpos, qvel, i, hip, side_y, l1, l2, flat[o_rot + 9 * i : o_rot + 9 * i + 9],
+            flat[o_ang + 3 * i : o_ang + 3 * i + 3], flat[o_feet + 12 * i : o_feet + 12 * i + 12], feet_b,
+        )  # fmt: skip
         for a in range(3):
             flat[3 * i + a] = qpos[i, a]
             flat[o_lin + 3 * i + a] = qvel[i, a]
-            flat[o_ang + 3 * i + a] = (
-                r[3 * a] * qvel[i, 3] + r[3 * a + 1] * qvel[i, 4] + r[3 * a + 2] * qvel[i, 5]
-            )
-        for a in range(9):
-            flat[o_rot + 9 * i + a] = r[a]
         feet_found = 0
         for j in range(4):
-            k = 7 + 3 * j
-            lg = kernels._leg(
-                qpos[i, k], qpos[i, k + 1], qpos[i, k + 2], side_y[j], hip[j, 0], hip[j, 1], hip[j, 2], l1, l2
-            )
             for a in range(3):
-                flat[o_feet + 12 * i + 3 * j + a] = qpos[i, a] + (
-                    r[3 * a] * lg[0] + r[3 * a + 1] * lg[1] + r[3 * a + 2] * lg[2]
-                )
                 flat[o_grf + 12 * i + 3 * j + a] = grf[i, j, a]
             found = sens[i, 4 * j] > 0.5
             flags[4 * i + j] = found
@@ -108,6 +112,7 @@ def _pack_kernel(
 
 
 if HAVE_NUMBA:
+    _copy_kinematics = kernels.numba.njit(cache=True, nogil=True, inline="always")(_copy_kinematics)
     _compiled = kernels.numba.njit(cache=True, nogil=True)(_state_kernel)
     _pack = kernels.numba.njit(cache=True, nogil=True)(_pack_kernel)
 
@@ -118,8 +123,8 @@ def kinematic_state(
     """(rot (N, 3, 3), world angular velocity (N, 3), feet in the world (N, 4, 3), foot contact found (N, 4),
     feet in the base frame (N, 4, 3)), as `FullBodySim._kinematic_state_np` computes them. Requires numba."""
     n = qpos.shape[0]
-    rot, ang = np.empty((n, 3, 3)), np.empty((n, 3))
-    feet, found, feet_b = np.empty((n, 4, 3)), np.empty((n, 4), dtype=bool), np.empty((n, 4, 3))
+    rot, ang = np.empty((n, 9)), np.empty((n, 3))
+    feet, found, feet_b = np.empty((n, 12)), np.empty((n, 4), dtype=bool), np.empty((n, 12))
     _compiled(
         qpos,
         qvel,
@@ -134,7 +139,7 @@ def kinematic_state(
         found,
         feet_b,
     )
-    return rot, ang, feet, found, feet_b
+    return rot.reshape(n, 3, 3), ang, feet.reshape(n, 4, 3), found, feet_b.reshape(n, 4, 3)
 
 
 # `pack_state`'s float blocks: name, shape per copy, offset and width in floats per copy (the kernel's order)
