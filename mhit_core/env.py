@@ -288,9 +288,16 @@ class MotionEnv:
         self._obs = self._observe()
         return self._obs
 
-    def _reset_ids(self, ids: torch.Tensor, init: BodyInit | None = None) -> None:
+    def _reset_ids(
+        self,
+        ids: torch.Tensor,
+        init: BodyInit | None = None,
+        joints: torch.Tensor | None = None,
+        joint_vel: torch.Tensor | None = None,
+    ) -> None:
         """Start new episodes in envs `ids`: from `init` when given (IT's reference state initialisation, which
-        then sets the step counter itself), else from the motion's initial state with `InitNoise` or a mid-start."""
+        then sets the step counter itself; with the legs' `joints` and `joint_vel`, full-body backend only), else
+        from the motion's initial state with `InitNoise` or a mid-start."""
         n = int(ids.numel())
         mid = None
         if init is None:
@@ -307,7 +314,10 @@ class MotionEnv:
                 lin_vel=torch.where(p1, state.lin_vel.to(init.lin_vel.dtype), init.lin_vel),
                 ang_vel=torch.where(p1, state.ang_vel.to(init.ang_vel.dtype), init.ang_vel),
             )
-        self.backend.reset(ids, init)
+        if joints is None:
+            self.backend.reset(ids, init)
+        else:
+            self.backend.reset(ids, init, joints=joints, joint_vel=joint_vel)
         self.episode_length_buf[ids] = start
         self.full_episode[ids] = start == 0
         self.commands[ids] = self.motion.sample_commands(n, self.device, self.generator).to(

@@ -167,6 +167,8 @@ def test_rsi_puts_fullbody_envs_at_the_reference_state(reference):
     assert torch.allclose(st.proprio[ids, :12], ref.joints, atol=1e-6)
     assert torch.allclose(st.proprio[ids, 12:24], ref.joint_vel, atol=1e-5)
     assert torch.allclose(st.feet[ids], ref.feet, atol=1e-5)  # MuJoCo's feet = the reference's IK feet
+    # the lift-off bookkeeping starts at the reference's feet (the reset wrote the joints before its forward)
+    assert torch.allclose(env.liftoff_world[ids], ref.feet.to(env.liftoff_world.dtype), atol=1e-5)
     total, _ = deepmimic_reward(st, None, None, reference.at_step(env.episode_length_buf))
     assert torch.all(total[ids] > 0.999)
     # env 1 was not touched: it is at the motion's start, home joints
@@ -220,7 +222,7 @@ def test_imitation_env_rewards_resets_by_rsi_and_terminates_early(reference):
     # every finished episode (time-out, termination or ET) restarts once, by RSI: count the base resets
     sim, resets = env.env.backend, []
     base_reset = sim.reset
-    sim.reset = lambda ids, init: (resets.append(int(ids.numel())), base_reset(ids, init))[1]
+    sim.reset = lambda ids, init, **kw: (resets.append(int(ids.numel())), base_reset(ids, init, **kw))[1]
     assert env.env.auto_reset is False
     ended, et_seen = 0, 0
     for _ in range(15):

@@ -433,8 +433,17 @@ class FullBodySim:
             joints[rows] = q.reshape(rows.size, 12)
         return joints
 
-    def reset(self, ids: torch.Tensor, init: BodyInit) -> None:
-        """Put copies `ids` at the requested base pose and velocity with the legs at the home joint angles."""
+    def reset(
+        self,
+        ids: torch.Tensor,
+        init: BodyInit,
+        joints: torch.Tensor | None = None,
+        joint_vel: torch.Tensor | None = None,
+    ) -> None:
+        """Put copies `ids` at the requested base pose and velocity with the legs at the home joint angles, or at
+        `joints` (n, 12) moving at `joint_vel` (n, 12) when given (IT's reference state initialisation: the whole
+        state written before the one forward pass, so the state, lift-off points and delayed-observation rings
+        start from it)."""
         idx = ids.detach().cpu().numpy().reshape(-1)
         idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.int64)  # a mask or indices
         if idx.size == 0:
@@ -453,16 +462,25 @@ class FullBodySim:
                 self._apply_friction(idx)
             if self._dr_trunk:
                 self._apply_trunk(idx)
-        self._reset_np(idx, fields)
+        legs = None
+        if joints is not None:
+            vel = torch.zeros_like(joints) if joint_vel is None else joint_vel
+            legs = (joints.detach().cpu().double().numpy(), vel.detach().cpu().double().numpy())
+        self._reset_np(idx, fields, legs)
 
-    def _reset_np(self, idx: np.ndarray, init: dict[str, np.ndarray]) -> None:
-        """Reset copies `idx` to `init` (arrays aligned with idx): home joints, base pose and velocity."""
+    def _reset_np(
+        self, idx: np.ndarray, init: dict[str, np.ndarray], legs: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> None:
+        """Reset copies `idx` to `init` (arrays aligned with idx): base pose and velocity, the legs at home (or
+        at `legs`' joint angles and velocities)."""
         # = batch.reset(idx, keyframe=home, stage=mjSTAGE_NONE): the keyframe's whole integration state (time,
         # qpos, qvel, warm start, ctrl, applied forces, userdata) is the row `_home_row` recorded from such a
         # reset; writing it here saves a round trip through the batch's sleeping threads (~0.1 ms a call)
         self.batch.state[idx] = self._home_row
         rot, pos = init["rot"], init["pos"]
-        if self.cfg.sim2real.randomize.init_joints.enabled:
+        if legs is not None:
+            joints = legs[0]
+        elif self.cfg.sim2real.randomize.init_joints.enabled:
             joints = go1.HOME_JOINTS + self._rand.joint_offset[idx]
             pos = s2r.lift_to_clear_floor(pos, rot, joints)
         else:
@@ -473,6 +491,8 @@ class FullBodySim:
             )
         else:
             self._write_state_np(idx, pos, rot, init["lin_vel"], init["ang_vel"], joints)
+        if legs is not None:
+            self._qvel[idx, 6:] = legs[1]
         self._ctrl[idx] = 0.0
         self._tau[idx] = 0.0
         self._grf_applied[idx] = 0.0

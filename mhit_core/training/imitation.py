@@ -336,21 +336,6 @@ def early_termination(
 
 
 # ---------------------------------------------------------------------------------------- full-body plumbing
-def set_joint_state(sim: Any, ids: torch.Tensor, joints: torch.Tensor, joint_vel: torch.Tensor) -> None:
-    """Write joint angles/velocities of copies `ids` into a `FullBodySim` (after its `reset`, which puts the
-    legs at the home pose), then recompute its derived quantities. Uses the batch's bound qpos/qvel views."""
-    import mujoco
-
-    idx = ids.detach().cpu().numpy().reshape(-1)
-    idx = np.flatnonzero(idx) if idx.dtype == bool else idx.astype(np.int64)
-    if idx.size == 0:
-        return
-    sim._qpos[idx, 7:] = joints.detach().cpu().double().numpy()
-    sim._qvel[idx, 6:] = joint_vel.detach().cpu().double().numpy()
-    sim.batch.forward(idx, stage=int(mujoco.mjtStage.mjSTAGE_VEL))
-    sim.invalidate_state()
-
-
 def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Tensor]:
     """Put full-body MotionEnv envs `ids` into the RSI state: the standard reset (trackers, commands), then the
     base pose/velocity and joints of the reference, and the env's step counter at the sampled step so that its
@@ -359,12 +344,12 @@ def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Ten
         ids = ids.nonzero().squeeze(-1)
     if ids.numel() == 0:
         return env.get_observations()
-    env._reset_ids(ids, init=rsi.init)  # one base reset at the reference pose (trackers, commands with it)
-    set_joint_state(env.backend, ids, rsi.joints, rsi.joint_vel)
+    # one reset at the reference's base pose, joints and velocities (trackers, commands and the lift-off points
+    # at the reference's feet with it)
+    env._reset_ids(ids, init=rsi.init, joints=rsi.joints, joint_vel=rsi.joint_vel)
     step = rsi.step.to(env.episode_length_buf.device)
     env.episode_length_buf[ids] = step
     env.prev_stance[ids] = env.tables.stance[env._row(step)]
-    env.start_liftoff(ids)  # at the reference's feet
     env._obs = env._observe()
     return env._obs
 
@@ -562,5 +547,4 @@ __all__ = [
     "record_from_checkpoint",
     "record_reference",
     "rotation_angle",
-    "set_joint_state",
 ]
