@@ -14,8 +14,9 @@ It plugs into rsl-rl-lib 5.5.1 through `class_name` hooks, without a fork:
 - `EstimatorActor` (an `MLPModel`): owns the estimator; its obs set is `[policy, estimator]`; the estimated slices
   are substituted into the policy group before the actor's normaliser and MLP. It exports (`as_jit`, `as_onnx`)
   to a module over the concatenated `[policy, estimator]` tensor.
-- `EstimatorPPO` (a `PPO`, through `minibatches.PackedPPO`): PPO's update first (with the estimator the rollout used), then the estimator's own
-  supervised epochs over the stored rollout observations with its own optimizer; checkpoints carry that optimizer.
+- `EstimatorPPO` (a `PPO`, through `minibatches.PackedPPO`): PPO's update first (with the estimator the rollout
+  used), then the estimator's own supervised epochs over the stored rollout observations with its own optimizer;
+  checkpoints carry that optimizer.
 - `ProprioHistory` / `EstimatorObservations`: the `estimator` observation group (the history window, newest
   first), a vectorised ring buffer refilled per environment at reset.
 See docs/estimator.md for every choice and the runner's wiring (`estimator_train_cfg`, `wrap_env`).
