@@ -439,6 +439,36 @@ def _solver_study(as_json: bool, repeats: int = 5) -> int:
     return 0
 
 
+def machine_probe(repeats: int = 7) -> dict:
+    """This machine's speed right now, on one thread, by two fixed workloads (median of `repeats`): a (5000, 128)
+    x (128, 128) fp32 product (with whatever library the process's products use) and 500 `mj_step`s of one Go1
+    dropped onto the floor from its home pose. The shared VM's speed moves by 1.3-1.7x within minutes
+    (docs/benchmarks.md), so iteration times of different runs compare only beside these."""
+    import mujoco
+    import torch
+
+    from mhit_core.robot.scenes import SceneConfig, build_model
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    a, w = torch.randn(5000, 128), torch.randn(128, 128)
+    m = build_model(SceneConfig())
+    d = mujoco.MjData(m)
+    products, steps = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _k in range(20):
+            a @ w
+        products.append((time.perf_counter() - t0) / 20)
+        mujoco.mj_resetDataKeyframe(m, d, 0)
+        t0 = time.perf_counter()
+        for _k in range(500):
+            mujoco.mj_step(m, d)
+        steps.append((time.perf_counter() - t0) / 500)
+    torch.set_num_threads(threads)
+    return {"product_ms": float(np.median(products)) * 1e3, "mj_step_us": float(np.median(steps)) * 1e6}
+
+
 def _iteration(args: argparse.Namespace) -> int:
     """Paper-batch PPO iterations of a full-body method (after one warm-up iteration), against raw physics."""
     import tempfile
@@ -474,6 +504,7 @@ def _iteration(args: argparse.Namespace) -> int:
         tr._setup()
         tr.alg.train_mode()
         tr.iteration(0)  # warm-up (numba, first allocations)
+        probe_before = machine_probe()
         rows, cpu = [], []
         for i in range(1, args.iterations + 1):
             c0 = time.process_time()
@@ -493,6 +524,7 @@ def _iteration(args: argparse.Namespace) -> int:
             for _k in range(periods):
                 b.step(nstep=sim.substeps, stage=sim._stage_vel)
             raw.append((time.perf_counter() - t0, time.process_time() - c0))
+        probe_after = machine_probe()
     torch.set_num_threads(1)
     wall = [r["perf/collect_s"] + r["perf/learn_s"] for r in rows]
     floor_wall, floor_cpu = min(raw)
@@ -520,6 +552,9 @@ def _iteration(args: argparse.Namespace) -> int:
         "raw_physics_cpu_s": floor_cpu,
         "physics_share": floor_wall / (sum(wall) / len(wall)),
         "target_s": 3.0,
+        # the machine's speed beside the timed iterations (before, after): compare runs only with these
+        "probe_product_ms": [probe_before["product_ms"], probe_after["product_ms"]],
+        "probe_mj_step_us": [probe_before["mj_step_us"], probe_after["mj_step_us"]],
     }
     if args.json:
         print(json.dumps(out))
@@ -532,7 +567,9 @@ def _iteration(args: argparse.Namespace) -> int:
             f"collect {out['collect_s']:.2f} s (env {out['env_s']:.2f} s, of it physics {out['physics_s']:.2f} s) + "
             f"update {out['learn_s']:.2f} s (estimator {out['estimator_update_s']:.2f} s); raw "
             f"physics of the same steps {floor_wall:.2f} s (CPU {floor_cpu:.2f} s), physics share "
-            f"{out['physics_share']:.2f}; bar <= 3 s"
+            f"{out['physics_share']:.2f}; bar <= 3 s; machine probe (before/after, one thread): product "
+            f"{probe_before['product_ms']:.2f}/{probe_after['product_ms']:.2f} ms, mj_step "
+            f"{probe_before['mj_step_us']:.1f}/{probe_after['mj_step_us']:.1f} us"
         )
     return 0
 
