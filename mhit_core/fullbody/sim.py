@@ -82,9 +82,9 @@ class PhysicsOptions:
     # dense below 60 dofs (the Go1 has 18), yet sparse is x0.85 per mj_step on trot states (the Go1's legs are 4
     # independent 3-dof chains: each contact row touches 9 of the 18 dofs; `mhit bench fullbody --solver-study`)
     jacobian: Literal["auto", "dense", "sparse"] = "sparse"
-    # Newton's stopping rule (MuJoCo's defaults). On trot states it stops after 3.5 iterations on average and a
-    # looser tolerance saves under 3 % of a step; a cap of 3 iterations saves 20 % but moves the base 8 cm in
-    # 0.2 s against the converged solve (docs/physics.md "Solver options", `mhit bench fullbody --solver-study`)
+    # Newton's stopping rule (MuJoCo's defaults). On trot states it stops after ~4.6 iterations and a looser
+    # tolerance (1e-4) saves 3 % of a step; a cap of 3 iterations saves 33 % but leaves the contacts unsolved (no
+    # episode survives 2 s) (docs/physics.md "Solver options", `mhit bench fullbody --solver-study`)
     solver_tolerance: float = 1e-8
     solver_iterations: int = 100
 
