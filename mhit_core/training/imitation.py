@@ -337,9 +337,9 @@ def early_termination(
 
 # ---------------------------------------------------------------------------------------- full-body plumbing
 def apply_rsi(env: Any, ids: torch.Tensor, rsi: RSIState) -> dict[str, torch.Tensor]:
-    """Put full-body MotionEnv envs `ids` into the RSI state: the standard reset (trackers, commands), then the
-    base pose/velocity and joints of the reference, and the env's step counter at the sampled step so that its
-    contact plan and phase follow the reference. Returns the env's new observations."""
+    """Put full-body MotionEnv envs `ids` into the RSI state: the env's reset (trackers, commands) at the
+    reference's base pose, velocity and joints in one backend reset, and the env's step counter at the sampled
+    step so that its contact plan and phase follow the reference. Returns the env's new observations."""
     if ids.dtype == torch.bool:
         ids = ids.nonzero().squeeze(-1)
     if ids.numel() == 0:

@@ -24,14 +24,21 @@ from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
 
+def _fields(storage: RolloutStorage) -> tuple[list[str], list[torch.Tensor]]:
+    """The observation keys and every per-sample field a mini-batch carries, in `packed_mini_batches`' order:
+    the observation groups, actions, values, advantages, returns, log-probabilities, distribution parameters."""
+    keys = list(storage.observations.keys())
+    fields: list[torch.Tensor] = [storage.observations[k] for k in keys]
+    fields += [storage.actions, storage.values, storage.advantages, storage.returns, storage.actions_log_prob]
+    return keys, fields + list(storage.distribution_params or ())
+
+
 def packable(storage: RolloutStorage) -> bool:
     """Whether `packed_mini_batches` can serve this storage: a feed-forward RL rollout of float32 fields only
     (anything else, e.g. integer observations or another dtype, goes through rsl-rl-lib's own generator)."""
     if storage.training_type != "rl" or storage.distribution_params is None:
         return False
-    fields = [*storage.observations.values(), storage.actions, storage.values, storage.advantages]
-    fields += [storage.returns, storage.actions_log_prob, *storage.distribution_params]
-    return all(t.dtype == torch.float32 for t in fields)
+    return all(t.dtype == torch.float32 for t in _fields(storage)[1])
 
 
 def packed_mini_batches(
@@ -43,11 +50,7 @@ def packed_mini_batches(
     # drawn first and exactly as rsl-rl-lib does, so the global random stream is the same
     indices = torch.randperm(num_mini_batches * mini_batch_size, requires_grad=False, device=storage.device)
 
-    keys = list(storage.observations.keys())
-    params = storage.distribution_params or ()
-    fields: list[torch.Tensor] = [storage.observations[k] for k in keys]
-    fields += [storage.actions, storage.values, storage.advantages, storage.returns, storage.actions_log_prob]
-    fields += list(params)
+    keys, fields = _fields(storage)
     flat = [t.flatten(0, 1).reshape(batch_size, -1) for t in fields]
     shapes = [t.shape[2:] for t in fields]  # each field's per-row shape, restored on its column view
     widths = [f.shape[1] for f in flat]
