@@ -314,10 +314,7 @@ class MotionEnv:
                 lin_vel=torch.where(p1, state.lin_vel.to(init.lin_vel.dtype), init.lin_vel),
                 ang_vel=torch.where(p1, state.ang_vel.to(init.ang_vel.dtype), init.ang_vel),
             )
-        if joints is None:
-            self.backend.reset(ids, init)
-        else:
-            self.backend.reset(ids, init, joints=joints, joint_vel=joint_vel)
+        self.backend.reset(ids, init, joints=joints, joint_vel=joint_vel)
         self.episode_length_buf[ids] = start
         self.full_episode[ids] = start == 0
         self.commands[ids] = self.motion.sample_commands(n, self.device, self.generator).to(

@@ -52,7 +52,16 @@ class Backend(Protocol):
     device: torch.device
     control_dt: float
 
-    def reset(self, ids: torch.Tensor, init: BodyInit) -> None: ...
+    def reset(
+        self,
+        ids: torch.Tensor,
+        init: BodyInit,
+        joints: torch.Tensor | None = None,
+        joint_vel: torch.Tensor | None = None,
+    ) -> None:
+        """Start copies `ids` at the base state `init`; `joints`/`joint_vel` (n, 12) set the legs of a backend
+        that has them (IT's reference state initialisation) and are an error for one that does not."""
+        ...
 
     def step(self, cmd: LegCommand) -> None: ...
 

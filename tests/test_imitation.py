@@ -180,6 +180,21 @@ def test_rsi_puts_fullbody_envs_at_the_reference_state(reference):
     assert phase.shape == (4, 2) and want.step.shape == (3,)
 
 
+def test_backend_resets_take_joints_only_where_there_are_legs(reference):
+    """The full-body reset writes given joints and leaves omitted joint velocities at rest; the SRB refuses them."""
+    full = make_env("backflip", backend="fullbody", num_envs=2, threads=1, seed=0)
+    ref = reference.at_step(torch.tensor([7]))
+    init = full.motion.initial_state(1, full.device)
+    ids = torch.tensor([1])
+    full.backend.reset(ids, init, joints=ref.joints.to(torch.float32))
+    st = full.backend.state()
+    assert torch.allclose(st.proprio[1, :12], ref.joints[0].to(st.proprio.dtype), atol=1e-6)
+    assert torch.all(st.proprio[1, 12:24] == 0.0)
+    srb = make_env("backflip", backend="srb", num_envs=2, seed=0)
+    with pytest.raises(ValueError, match="no leg joints"):
+        srb.backend.reset(ids, init, joints=ref.joints)
+
+
 def test_early_termination(reference):
     cfg = DeepMimicConfig()
     all_steps = reference.at_step(torch.arange(reference.num_steps))

@@ -463,16 +463,19 @@ class FullBodySim:
             if self._dr_trunk:
                 self._apply_trunk(idx)
         legs = None
-        if joints is not None:
-            vel = torch.zeros_like(joints) if joint_vel is None else joint_vel
-            legs = (joints.detach().cpu().double().numpy(), vel.detach().cpu().double().numpy())
+        if joints is not None:  # without joint_vel the legs start at rest (the reset's zeroed velocities)
+            vel = None if joint_vel is None else joint_vel.detach().cpu().double().numpy()
+            legs = (joints.detach().cpu().double().numpy(), vel)
         self._reset_np(idx, fields, legs)
 
     def _reset_np(
-        self, idx: np.ndarray, init: dict[str, np.ndarray], legs: tuple[np.ndarray, np.ndarray] | None = None
+        self,
+        idx: np.ndarray,
+        init: dict[str, np.ndarray],
+        legs: tuple[np.ndarray, np.ndarray | None] | None = None,
     ) -> None:
         """Reset copies `idx` to `init` (arrays aligned with idx): base pose and velocity, the legs at home (or
-        at `legs`' joint angles and velocities)."""
+        at `legs`' joint angles and velocities; velocities None: at rest)."""
         # = batch.reset(idx, keyframe=home, stage=mjSTAGE_NONE): the keyframe's whole integration state (time,
         # qpos, qvel, warm start, ctrl, applied forces, userdata) is the row `_home_row` recorded from such a
         # reset; writing it here saves a round trip through the batch's sleeping threads (~0.1 ms a call)
@@ -491,7 +494,7 @@ class FullBodySim:
             )
         else:
             self._write_state_np(idx, pos, rot, init["lin_vel"], init["ang_vel"], joints)
-        if legs is not None:
+        if legs is not None and legs[1] is not None:
             self._qvel[idx, 6:] = legs[1]
         self._ctrl[idx] = 0.0
         self._tau[idx] = 0.0

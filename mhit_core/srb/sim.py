@@ -335,9 +335,20 @@ class SRBSim:
 
     # -- Backend protocol ---------------------------------------------------------------------------------
 
-    def reset(self, ids: torch.Tensor, init: BodyInit) -> None:
+    def reset(
+        self,
+        ids: torch.Tensor,
+        init: BodyInit,
+        joints: torch.Tensor | None = None,
+        joint_vel: torch.Tensor | None = None,
+    ) -> None:
         """Place the bodies `ids` at `init` (base-origin state) with the feet at their nominal stance points,
-        pushed out of any surface; feet that touch a surface start pinned."""
+        pushed out of any surface; feet that touch a surface start pinned. `joints` and `joint_vel` keep the
+        full-body backend's signature: a single rigid body has no joints to set, so giving them is an error."""
+        if joints is not None or joint_vel is not None:
+            raise ValueError(
+                "the SRB backend has no leg joints to reset (joints/joint_vel are full-body only)"
+            )
         if ids.dtype == torch.bool:
             ids = ids.nonzero().squeeze(-1)
         if ids.numel() == 0:
