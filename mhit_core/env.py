@@ -8,8 +8,9 @@ One `step(actions)`, in the order it runs:
   4. the motion's nominal swing point + residual -> the swing target; `LegCommand` -> `backend.step`;
   5. rewards from the state after the step (Table II; every term returned), the per-episode tracker;
   6. termination: trunk contact (everything), a fall for gaits (R_z . z < `gait_fall_cos`), a non-finite state
-     the backend had to reset, and two training devices when set: an unplanned flight longer than
-     `flight_grace_s`, leaving the success band from `settle_from_s` on; timeout at the motion's end (gaits:
+     the backend had to reset, and training devices when set: an unplanned flight longer than
+     `flight_grace_s`, leaving the success band from `settle_from_s` on, no wall contact by `wall_by_s`, the
+     trunk's axis turned from the motion's by more than acos(`axis_cos`); timeout at the motion's end (gaits:
      `episode_length_s`);
   7. success of the episodes that ended by timeout (the motion's criterion; a terminated episode failed);
   8. resets of the finished environments (motion initial state + `InitNoise`, new gait commands), observations.
@@ -84,6 +85,10 @@ class MotionEnvConfig:
     # longer meet a `require_wall_contact` criterion (the trainer sets the motion's `train_wall_by_s`; restarts
     # inside the motion are exempt); None: never
     wall_by_s: float | None = None
+    # an episode terminates when the trunk's rotation axis (the motion's axis alpha, fixed in the body as at the
+    # start) turns away from alpha by more than acos(axis_cos): alpha^T R alpha < axis_cos (the trainer sets the
+    # motion's `train_axis_cos`); None, or a motion without an axis: never
+    axis_cos: float | None = None
     # SRB: the fused step compiled whole (docs/srb.md "Speed"); other backends: the task's per-step math compiled
     compile: bool = False
     # switch to the compiled step after this many steps (None: never, unless `compile`): the fused step on the SRB,
@@ -106,6 +111,8 @@ class MotionEnvConfig:
             raise ValueError(f"flight_grace_s must be > 0 or None, got {self.flight_grace_s}")
         if self.wall_by_s is not None and not self.wall_by_s > 0:
             raise ValueError(f"wall_by_s must be > 0 or None, got {self.wall_by_s}")
+        if self.axis_cos is not None and not -1.0 <= self.axis_cos <= 1.0:
+            raise ValueError(f"axis_cos must be in [-1, 1] or None, got {self.axis_cos}")
         if self.settle_from_s is not None and not self.settle_from_s >= 0:
             raise ValueError(f"settle_from_s must be >= 0 or None, got {self.settle_from_s}")
         if self.episode_length_s is not None and not self.episode_length_s > 0:
@@ -156,6 +163,7 @@ class MotionEnv:
             go1.NOMINAL_FEET if nominal is None else nominal, dtype=f32, device=dev
         )
         self.axis = torch.tensor(motion.axis, dtype=f32, device=dev)
+        self.axis_term = self.cfg.axis_cos is not None and any(float(a) != 0.0 for a in motion.axis)
         self.scene = getattr(motion, "scene", None)
         self.generator = torch.Generator(device=dev)
         self.generator.manual_seed(int(self.cfg.seed))
@@ -556,6 +564,8 @@ class MotionEnv:
         if self.wall_by_step is not None:
             touched = self.tracker.wall_contact | track["wall_touch"]
             terminated = terminated | (self.full_episode & (step >= self.wall_by_step) & ~touched)
+        if self.axis_term:
+            terminated = terminated | ((inp.rot @ self.axis) @ self.axis < self.cfg.axis_cos)
         time_outs = ((step + 1) >= self.max_episode_length) & ~terminated
         return reward, terms, track, terminated, time_outs
 

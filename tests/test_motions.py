@@ -464,6 +464,42 @@ def test_wall_deadline_ends_full_episodes_that_never_touched_the_wall():
     assert make_env("backflip", num_envs=2, wall_by_s=1.0).wall_by_step is None  # no wall in the scene
 
 
+def test_axis_termination_ends_episodes_turned_off_the_motion_axis():
+    """`axis_cos` (the wall backflip's `train_axis_cos`, cos 45 deg): a trunk yawed 60 deg, its y axis 60 deg
+    from the backflip's axis, terminates at once; one pitched 90 deg nose-up about that axis (the wall pose) and
+    one yawed 30 deg run on; the trainer sets it for training episodes only, a motion without an axis never
+    terminates on it."""
+    import math
+
+    from mhit_core.env import make_env
+    from mhit_core.motions.base import rot_y, rot_z
+    from mhit_core.state import BodyInit
+    from mhit_core.training.build import build_env
+    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.methods import METHOD_SPECS
+
+    cos45 = math.cos(math.pi / 4)
+    assert get_motion("wall_backflip").train_axis_cos == pytest.approx(cos45)
+    rots = [rot_z(math.pi / 3), rot_y(-math.pi / 2), rot_z(math.pi / 6), rot_z(-math.pi / 3)]
+    env = make_env("wall_backflip", num_envs=4, axis_cos=cos45, seed=3)
+    init = env.motion.initial_state(4)
+    init.pos[:, 2] = 0.6  # in the air, clear of the ground whatever the pose
+    rot = torch.tensor(rots, dtype=init.rot.dtype)
+    env.backend.reset(torch.arange(4), BodyInit(init.pos, rot, init.lin_vel, init.ang_vel))
+    env._obs = env._observe()
+    _, _, _, info = env.step(torch.zeros(4, 12))
+    assert info["terminated"].tolist() == [True, False, False, True]
+    off = make_env("wall_backflip", num_envs=4, seed=3)
+    off.backend.reset(torch.arange(4), BodyInit(init.pos, rot, init.lin_vel, init.ang_vel))
+    off._obs = off._observe()
+    _, _, _, info = off.step(torch.zeros(4, 12))
+    assert not bool(info["terminated"].any())
+    cfg = TrainConfig(motion="wall_backflip", method="srb", num_envs=2).validate()
+    assert build_env(cfg, METHOD_SPECS["srb"], training=True).cfg.axis_cos == pytest.approx(cos45)
+    assert build_env(cfg, METHOD_SPECS["srb"]).cfg.axis_cos is None
+    assert not make_env("trot", num_envs=2, axis_cos=0.9).axis_term  # a gait has no axis
+
+
 @pytest.mark.parametrize("name", ["wall_turn", "wall_jump", "wall_backflip"])
 def test_wall_start_restarts_put_the_feet_on_the_wall(name):
     """The restarts into the wall phase (`WallMotion.wall_start`): started just before the wall keyframe, pitched

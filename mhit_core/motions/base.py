@@ -233,6 +233,12 @@ class Motion:
     # s by which a training episode must have put a foot on the wall (motions whose success requires wall contact)
     # or it terminates; None: never
     train_wall_by_s: float | None = None
+    # cosine of the largest angle the trunk's rotation axis may turn away from the motion's axis `axis` over a
+    # training episode (the axis fixed in the body as at the start: alpha^T R alpha >= this), else it terminates;
+    # None: never. A pitch or roll about the motion's own axis keeps it at 1; a yaw or a tumble about another axis
+    # lowers it. The wall backflip's Table III orientation reward (b = 0.1) pays a 90 deg heading error 67 %, and
+    # without this its SRB runs turned sideways and pitched about the trunk's own y (docs/motions.md)
+    train_axis_cos: float | None = None
     # PPO's entropy coefficient when the run's `ppo.entropy_coef` is null (training/config.py)
     train_entropy_coef: float = 0.01
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
@@ -339,6 +345,8 @@ class Motion:
             out["flight_grace_s"] = float(self.train_flight_grace_s)
         if self.train_wall_by_s is not None:
             out["wall_by_s"] = float(self.train_wall_by_s)
+        if self.train_axis_cos is not None:
+            out["axis_cos"] = float(self.train_axis_cos)
         return out
 
     def settled(self, final: BodyState) -> torch.Tensor:

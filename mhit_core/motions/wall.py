@@ -348,6 +348,9 @@ def wall_backflip(**overrides) -> WallMotion:
         rear_stance=BACKFLIP_REAR,
         axis=(0.0, -1.0, 0.0),
         rot_phases=(5,),  # r_rot in the flight off the wall (air 5) only
+        # the trunk's y axis within 45 deg of the world's over a training episode: a flip about world -y, not a
+        # pitch about its own y after turning sideways (`wall_backflip_srb_seed0` at 9464773; docs/motions.md)
+        train_axis_cos=math.cos(math.pi / 4),
         rewards=WallRewards(frame="body"),  # pitch about the trunk's own -y, not a roll of a yawed trunk
         # landing restarts still pitching backwards at 3-10 rad/s, as the flips' arrivals (docs/motions.md)
         mid_start=WallArrival(rate=(3.0, 10.0)),
