@@ -12,7 +12,6 @@ import contextlib
 import json
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -25,11 +24,20 @@ from tests.test_service_support import (
     ROOT,
     ApiProcess,
     WorkerProcess,
+    assert_cancel_checkpoints,
+    assert_trained_through,
+    checkpoint_uploaded,
     free_port,
-    last_iteration,
+    job_record,
     service_env,
+    stored_iterations,
+    submit_trot,
     trainer_available,
+    uploaded_metrics,
     wait_for,
+    wait_iteration,
+    wait_job,
+    wait_job_ended,
 )
 
 try:
@@ -217,50 +225,14 @@ def _ray_worker(api: ApiProcess, ray_head: RayNode, work: Path, **env: str) -> W
 
 
 def _job(c: httpx.Client, iterations: int, seed: int = 0, **overrides) -> dict:
-    body = {
-        "motion": "trot",
-        "method": "srb",
-        "seed": seed,
-        "iterations": iterations,
-        "num_envs": 4,
-        "overrides": {**TINY, **overrides},
-    }
-    r = c.post("/api/jobs", json=body)
-    assert r.status_code == 201, r.text
-    return r.json()
-
-
-def _get(c: httpx.Client, job_id: int) -> dict:
-    return c.get(f"/api/jobs/{job_id}").json()
-
-
-def _finished(c: httpx.Client, job_id: int, timeout: float, states=("succeeded", "failed", "cancelled")):
-    return wait_for(
-        lambda: _get(c, job_id)["state"] in states and _get(c, job_id),
-        timeout=timeout,
-        what=f"job {job_id} to end",
-    )
-
-
-def _record(data: Path, job_id: int) -> tuple[str | None, str | None]:
-    """(executor_ref, lease_token) of a job, from the API's database (no public reply has either)."""
-    con = sqlite3.connect(f"file:{data / 'mhit.db'}?mode=ro", uri=True, timeout=30)
-    try:
-        row = con.execute("SELECT executor_ref, lease_token FROM jobs WHERE id = ?", (job_id,)).fetchone()
-    finally:
-        con.close()
-    return (row[0], row[1]) if row else (None, None)
+    return submit_trot(c, iterations, {**TINY, **overrides}, seed)
 
 
 def _ray_job(client: JobSubmissionClient, data: Path, job_id: int):
-    ref = _record(data, job_id)[0]
+    ref = job_record(data, job_id)[0]
     if not ref or not ref.startswith("ray:"):
         return None
     return client.get_job_info(ref.removeprefix("ray:"))
-
-
-def _stored_iterations(c: httpx.Client, run_id: int) -> list[int]:
-    return c.get(f"/api/runs/{run_id}/metrics", params={"max_points": 100000}).json()["iterations"]
 
 
 def test_a_job_runs_as_a_ray_job_to_success(ray_head, tmp_path):
@@ -272,16 +244,10 @@ def test_a_job_runs_as_a_ray_job_to_success(ray_head, tmp_path):
         with api.client() as c:
             job = _job(c, iterations=4)
             run_id = job["run_id"]
-            done = _finished(c, job["id"], timeout=240)
+            done = wait_job_ended(c, job["id"], timeout=240)
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 1 and done["executor"] == "ray"
-            assert _stored_iterations(c, run_id) == [0, 1, 2, 3]  # every iteration once
-            stored = c.get(f"/api/runs/{run_id}/metrics", params={"max_points": 1000}).json()
-            assert "return" in stored["keys"] and len(stored["series"]["return"]) == 4
-            names = {a["name"] for a in c.get(f"/api/runs/{run_id}").json()["artifacts"]}
-            assert {"config.json", "metrics.jsonl", "status.json", "checkpoints/latest.pt"} <= names
-            ckpt = c.get(f"/api/runs/{run_id}/artifacts/checkpoints/latest.pt")
-            assert ckpt.status_code == 200 and len(ckpt.content) > 1000
+            names = assert_trained_through(c, run_id, 4)
             # the Ray job's log (the runner's) and the trainer's reached the run's log artifacts
             assert {"logs/attempt1.log", "logs/attempt1.runner.log"} <= names
             runner_log = c.get(f"/api/runs/{run_id}/artifacts/logs/attempt1.runner.log").text
@@ -310,9 +276,9 @@ def test_cancel_stops_the_ray_job_with_a_checkpoint_and_no_credential_shows(api,
     try:
         with api.client() as c:
             job = _job(c, iterations=500)
-            wait_for(lambda: last_iteration(_get(c, job["id"])) >= 0, timeout=240, what="first iteration")
+            wait_iteration(c, job["id"], 0, timeout=240, what="first iteration")
             # what Ray shows of the job (dashboard, `ray job list`): no lease token, no API token
-            ref, lease = _record(api.data, job["id"])
+            ref, lease = job_record(api.data, job["id"])
             assert ref and ref.startswith("ray:mhit-job") and lease
             info = client.get_job_info(ref.removeprefix("ray:"))
             shown = json.dumps(
@@ -320,15 +286,7 @@ def test_cancel_stops_the_ray_job_with_a_checkpoint_and_no_credential_shows(api,
             )
             assert lease not in shown and api.token not in shown
             assert JobStatus(info.status) == JobStatus.RUNNING
-            r = c.post(f"/api/jobs/{job['id']}/cancel")
-            assert r.status_code == 200 and r.json()["state"] == "cancelling"
-            done = _finished(c, job["id"], timeout=120)
-            assert done["state"] == "cancelled", done["message"]
-            assert "checkpoint" in done["message"]
-            run = c.get(f"/api/runs/{job['run_id']}").json()
-            assert "checkpoints/latest.pt" in {a["name"] for a in run["artifacts"]}
-            status = c.get(f"/api/runs/{job['run_id']}/artifacts/status.json").json()
-            assert status["state"] == "cancelled" and status["iteration"] < 500  # the trainer checkpointed
+            assert_cancel_checkpoints(c, job, timeout=120)
         final = wait_for(
             lambda: (
                 (i := client.get_job_info(ref.removeprefix("ray:")))
@@ -351,8 +309,8 @@ def test_worker_and_api_restart_take_the_running_ray_job_back(api, ray_head, tmp
     try:
         with api.client() as c:
             job = _job(c, iterations=8)
-            wait_for(lambda: last_iteration(_get(c, job["id"])) >= 0, timeout=240, what="first iteration")
-            ref = _record(api.data, job["id"])[0]
+            wait_iteration(c, job["id"], 0, timeout=240, what="first iteration")
+            ref = job_record(api.data, job["id"])[0]
         os.kill(w1.proc.pid, signal.SIGKILL)
         w1.proc.wait()
         api.stop(signal.SIGKILL)
@@ -360,15 +318,15 @@ def test_worker_and_api_restart_take_the_running_ray_job_back(api, ray_head, tmp
         w2.start()
         with api.client() as c:
             second = _job(c, iterations=2, seed=1)
-            done = _finished(c, job["id"], timeout=240)
+            done = wait_job_ended(c, job["id"], timeout=240)
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 1  # nothing was requeued
-            assert _record(api.data, job["id"])[0] == ref  # the same Ray job finished it
-            assert _stored_iterations(c, job["run_id"]) == list(range(8))
+            assert job_record(api.data, job["id"])[0] == ref  # the same Ray job finished it
+            assert stored_iterations(c, job["run_id"]) == list(range(8))
             log = (tmp_path / "w2.log").read_text()
             assert f"job {job['id']}: taking back {ref}" in log
             # one slot: the second job waited for the first, which w2 had taken back
-            other = _finished(c, second["id"], timeout=240)
+            other = wait_job_ended(c, second["id"], timeout=240)
             assert other["state"] == "succeeded", other["message"]
             assert other["started_at"] >= done["finished_at"]
     finally:
@@ -391,34 +349,23 @@ def test_a_lost_ray_node_requeues_and_the_job_resumes_on_another(api, ray_head, 
             job = _job(c, iterations=iterations, checkpoint_every=2)
             run_id = job["run_id"]
 
-            def checkpointed() -> bool:
-                arts = {a["name"] for a in c.get(f"/api/runs/{run_id}").json()["artifacts"]}
-                return "checkpoints/latest.pt" in arts and last_iteration(_get(c, job["id"])) >= 2
-
-            wait_for(checkpointed, timeout=240, what="a checkpoint upload")
-            first_ref = _record(api.data, job["id"])[0]
+            wait_for(lambda: checkpoint_uploaded(c, job), timeout=240, what="a checkpoint upload")
+            first_ref = job_record(api.data, job["id"])[0]
             killed_at = time.time()
             node_b.kill()
-            requeued = wait_for(
-                lambda: _get(c, job["id"])["attempt"] == 2 and _get(c, job["id"]),
-                timeout=60,
-                what="the reaper",
-            )
+            requeued = wait_job(c, job["id"], lambda j: j["attempt"] == 2, timeout=60, what="the reaper")
             assert "lease expired" in requeued["message"], requeued["message"]
             node_c = RayNode(
                 ray_head.temp_dir, ray_head.address, num_cpus="1", resources=json.dumps({NODE_RESOURCE: 1})
             )
             ray_head.extra.append(node_c)  # type: ignore[attr-defined]
             node_c.start()
-            done = _finished(c, job["id"], timeout=300)
+            done = wait_job_ended(c, job["id"], timeout=300)
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 2
-            assert _record(api.data, job["id"])[0] != first_ref  # another Ray job finished it
-            assert _stored_iterations(c, run_id) == list(range(iterations))  # no gap, no duplicate
-            lines = [
-                json.loads(ln)
-                for ln in c.get(f"/api/runs/{run_id}/artifacts/metrics.jsonl").text.splitlines()
-            ]
+            assert job_record(api.data, job["id"])[0] != first_ref  # another Ray job finished it
+            assert stored_iterations(c, run_id) == list(range(iterations))  # no gap, no duplicate
+            lines = uploaded_metrics(c, run_id)
             assert [r["iteration"] for r in lines] == list(range(iterations))
             # the first iterations came from attempt 1 (its uploaded checkpoint), the rest from attempt 2
             assert lines[0]["time"] < killed_at and lines[-1]["time"] > killed_at
@@ -464,7 +411,7 @@ def test_an_experiment_of_2_methods_x_2_seeds_runs_through_ray_with_its_dependen
                 assert job["started_at"] >= srb[seed]["finished_at"]  # claimed once its SRB run succeeded
             for job in jobs:
                 assert job["executor"] == "ray" and job["attempt"] == 1, job
-                assert _stored_iterations(c, job["run_id"]) == [0, 1]
+                assert stored_iterations(c, job["run_id"]) == [0, 1]
                 info = _ray_job(client, api.data, job["id"])
                 assert info is not None and JobStatus(info.status) == JobStatus.SUCCEEDED, info
                 assert f"--job {job['id']}" in info.entrypoint

@@ -11,14 +11,12 @@ Without Slurm's or munge's programs, or when they cannot start here (not root), 
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import random
 import re
 import shutil
 import signal
 import socket
-import sqlite3
 import subprocess
 import time
 from pathlib import Path
@@ -30,11 +28,22 @@ from tests.test_service_support import (
     ROOT,
     ApiProcess,
     WorkerProcess,
+    assert_cancel_checkpoints,
+    assert_trained_through,
+    checkpoint_uploaded,
     free_port,
+    get_job,
+    job_record,
     last_iteration,
     service_env,
+    stored_iterations,
+    submit_trot,
     trainer_available,
+    uploaded_metrics,
     wait_for,
+    wait_iteration,
+    wait_job,
+    wait_job_ended,
 )
 
 pytestmark = [
@@ -293,44 +302,12 @@ def _slurm_worker(api: ApiProcess, work: Path, **env: str) -> WorkerProcess:
 
 
 def _job(c: httpx.Client, iterations: int, seed: int = 0, **overrides) -> dict:
-    body = {
-        "motion": "trot",
-        "method": "srb",
-        "seed": seed,
-        "iterations": iterations,
-        "num_envs": 4,
-        "overrides": {**TINY, **overrides},
-    }
-    r = c.post("/api/jobs", json=body)
-    assert r.status_code == 201, r.text
-    return r.json()
-
-
-def _get(c: httpx.Client, job_id: int) -> dict:
-    return c.get(f"/api/jobs/{job_id}").json()
-
-
-def _finished(c: httpx.Client, job_id: int, timeout: float):
-    return wait_for(
-        lambda: _get(c, job_id)["state"] in ("succeeded", "failed", "cancelled") and _get(c, job_id),
-        timeout=timeout,
-        what=f"job {job_id} to end",
-    )
-
-
-def _record(data: Path, job_id: int) -> tuple[str | None, str | None]:
-    """(executor_ref, lease_token) of a job, from the API's database (no public reply has either)."""
-    con = sqlite3.connect(f"file:{data / 'mhit.db'}?mode=ro", uri=True, timeout=30)
-    try:
-        row = con.execute("SELECT executor_ref, lease_token FROM jobs WHERE id = ?", (job_id,)).fetchone()
-    finally:
-        con.close()
-    return (row[0], row[1]) if row else (None, None)
+    return submit_trot(c, iterations, {**TINY, **overrides}, seed)
 
 
 def _slurm_id(data: Path, job_id: int) -> str:
     ref = wait_for(
-        lambda: (r := _record(data, job_id)[0]) and r.startswith("slurm:") and r,
+        lambda: (r := job_record(data, job_id)[0]) and r.startswith("slurm:") and r,
         timeout=60,
         what=f"job {job_id}'s Slurm reference",
     )
@@ -363,15 +340,6 @@ def _seconds(text: str) -> int:
     return total + 86400 * int(days or 0)
 
 
-def _stored_iterations(c: httpx.Client, run_id: int) -> list[int]:
-    return c.get(f"/api/runs/{run_id}/metrics", params={"max_points": 100000}).json()["iterations"]
-
-
-def _metrics_file(c: httpx.Client, run_id: int) -> list[dict]:
-    text = c.get(f"/api/runs/{run_id}/artifacts/metrics.jsonl").text
-    return [json.loads(line) for line in text.splitlines()]
-
-
 def test_a_job_runs_as_a_slurm_job_to_success(cluster, tmp_path):
     """Through `mhit serve --executor slurm`: its own worker submits the job with sbatch."""
     slurm = cluster
@@ -381,16 +349,10 @@ def test_a_job_runs_as_a_slurm_job_to_success(cluster, tmp_path):
         with api.client() as c:
             job = _job(c, iterations=4)
             run_id = job["run_id"]
-            done = _finished(c, job["id"], timeout=420)
+            done = wait_job_ended(c, job["id"], timeout=420)
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 1 and done["executor"] == "slurm"
-            assert _stored_iterations(c, run_id) == [0, 1, 2, 3]  # every iteration once
-            stored = c.get(f"/api/runs/{run_id}/metrics", params={"max_points": 1000}).json()
-            assert "return" in stored["keys"] and len(stored["series"]["return"]) == 4
-            names = {a["name"] for a in c.get(f"/api/runs/{run_id}").json()["artifacts"]}
-            assert {"config.json", "metrics.jsonl", "status.json", "checkpoints/latest.pt"} <= names
-            ckpt = c.get(f"/api/runs/{run_id}/artifacts/checkpoints/latest.pt")
-            assert ckpt.status_code == 200 and len(ckpt.content) > 1000
+            names = assert_trained_through(c, run_id, 4)
             # the Slurm job's output (the runner's log) and the trainer's reached the run's log artifacts
             assert {"logs/attempt1.log", "logs/attempt1.runner.log", "logs/attempt1.job-output.log"} <= names
             output = c.get(f"/api/runs/{run_id}/artifacts/logs/attempt1.job-output.log").text
@@ -426,9 +388,9 @@ def test_cancel_stops_the_slurm_job_with_a_checkpoint_and_no_credential_shows(ap
     try:
         with api.client() as c:
             job = _job(c, iterations=5000)
-            wait_for(lambda: last_iteration(_get(c, job["id"])) >= 0, timeout=420, what="first iteration")
+            wait_iteration(c, job["id"], 0, timeout=420, what="first iteration")
             slurm_id = _slurm_id(api.data, job["id"])
-            lease = _record(api.data, job["id"])[1]
+            lease = job_record(api.data, job["id"])[1]
             assert lease
             # what Slurm shows of the job (scontrol, squeue, its batch script) and every command line here
             shown = "\n".join(
@@ -443,15 +405,7 @@ def test_cancel_stops_the_slurm_job_with_a_checkpoint_and_no_credential_shows(ap
             for line in shown.splitlines():
                 assert lease not in line, line
             assert TOKEN not in shown.replace(f"--token {TOKEN}", "")  # the test's own worker has it there
-            r = c.post(f"/api/jobs/{job['id']}/cancel")
-            assert r.status_code == 200 and r.json()["state"] == "cancelling"
-            done = _finished(c, job["id"], timeout=120)
-            assert done["state"] == "cancelled", done["message"]
-            assert "checkpoint" in done["message"]
-            run = c.get(f"/api/runs/{job['run_id']}").json()
-            assert "checkpoints/latest.pt" in {a["name"] for a in run["artifacts"]}
-            status = c.get(f"/api/runs/{job['run_id']}/artifacts/status.json").json()
-            assert status["state"] == "cancelled" and status["iteration"] < 5000  # the trainer checkpointed
+            assert_cancel_checkpoints(c, job, timeout=120)
         # scancel --signal=TERM reached runner and trainer, which ended the Slurm job themselves
         assert _slurm_ended(slurm, slurm_id) == "COMPLETED"
     finally:
@@ -472,11 +426,7 @@ def test_a_killed_slurm_job_requeues_and_the_job_resumes(api, cluster, tmp_path)
             job = _job(c, iterations=iterations, checkpoint_every=2)
             run_id = job["run_id"]
 
-            def checkpointed() -> bool:
-                arts = {a["name"] for a in c.get(f"/api/runs/{run_id}").json()["artifacts"]}
-                return "checkpoints/latest.pt" in arts and last_iteration(_get(c, job["id"])) >= 2
-
-            wait_for(checkpointed, timeout=420, what="a checkpoint upload")
+            wait_for(lambda: checkpoint_uploaded(c, job), timeout=420, what="a checkpoint upload")
             first = _slurm_id(api.data, job["id"])
             listed = slurm.run("scontrol", "listpids", first).stdout.splitlines()[1:]
             pids = [int(line.split()[0]) for line in listed if line.split() and line.split()[0].isdigit()]
@@ -485,21 +435,17 @@ def test_a_killed_slurm_job_requeues_and_the_job_resumes(api, cluster, tmp_path)
             for pid in pids:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
-            requeued = wait_for(
-                lambda: _get(c, job["id"])["attempt"] == 2 and _get(c, job["id"]),
-                timeout=60,
-                what="a requeue",
-            )
+            requeued = wait_job(c, job["id"], lambda j: j["attempt"] == 2, timeout=60, what="a requeue")
             assert requeued["attempt"] == 2
             log = (tmp_path / "w1.log").read_text()
             assert f"job {job['id']}: slurm:{first} ended without its runner reporting: failed" in log
-            done = _finished(c, job["id"], timeout=420)
+            done = wait_job_ended(c, job["id"], timeout=420)
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 2
             second = _slurm_id(api.data, job["id"])
             assert second != first  # another Slurm job finished it
-            assert _stored_iterations(c, run_id) == list(range(iterations))  # no gap, no duplicate
-            lines = _metrics_file(c, run_id)
+            assert stored_iterations(c, run_id) == list(range(iterations))  # no gap, no duplicate
+            lines = uploaded_metrics(c, run_id)
             assert [r["iteration"] for r in lines] == list(range(iterations))
             # the first iterations came from attempt 1 (its uploaded checkpoint), the rest from attempt 2
             assert lines[0]["time"] < killed_at and lines[-1]["time"] > killed_at
@@ -529,7 +475,7 @@ def test_the_time_limit_warning_checkpoints_requeues_and_resumes(api, cluster, t
         with api.client() as c:
             job = _job(c, iterations=5000, checkpoint_every=2)
             run_id = job["run_id"]
-            wait_for(lambda: last_iteration(_get(c, job["id"])) >= 2, timeout=420, what="iteration 2")
+            wait_iteration(c, job["id"], 2, timeout=420, what="iteration 2")
             first = _slurm_id(api.data, job["id"])
             shown = slurm.job(first)
             assert _field(shown, "TimeLimit") == "00:10:00"
@@ -538,20 +484,18 @@ def test_the_time_limit_warning_checkpoints_requeues_and_resumes(api, cluster, t
             limit = (_seconds(_field(shown, "RunTime") or "0") + 60) // 60 + 1
             out = slurm.run("scontrol", "update", f"JobId={first}", f"TimeLimit={limit}")
             assert out.returncode == 0, out.stderr
-            wait_for(lambda: _get(c, job["id"])["attempt"] == 2, timeout=180, what="a requeue")
+            wait_job(c, job["id"], lambda j: j["attempt"] == 2, timeout=180, what="a requeue")
             requeued_at = time.time()
-            held = last_iteration(_get(c, job["id"]))
-            wait_for(
-                lambda: last_iteration(_get(c, job["id"])) >= held + 2, timeout=420, what="attempt 2 to train"
-            )
+            held = last_iteration(get_job(c, job["id"]))
+            wait_iteration(c, job["id"], held + 2, timeout=420, what="attempt 2 to train")
             second = _slurm_id(api.data, job["id"])
             assert second != first
             assert c.post(f"/api/jobs/{job['id']}/cancel").status_code == 200
-            done = _finished(c, job["id"], timeout=120)
+            done = wait_job_ended(c, job["id"], timeout=120)
             assert done["state"] == "cancelled" and done["attempt"] == 2, done
             n = c.get(f"/api/runs/{run_id}/artifacts/status.json").json()["iteration"]
-            assert _stored_iterations(c, run_id) == list(range(n))  # no gap, no duplicate
-            lines = _metrics_file(c, run_id)
+            assert stored_iterations(c, run_id) == list(range(n))  # no gap, no duplicate
+            lines = uploaded_metrics(c, run_id)
             assert [r["iteration"] for r in lines] == list(range(n))
             # resumed, not restarted: iteration 0 is attempt 1's, the last ones attempt 2's
             assert lines[0]["time"] < cut_at and lines[-1]["time"] > requeued_at
@@ -576,8 +520,8 @@ def test_worker_and_api_restart_take_the_running_slurm_job_back(api, cluster, tm
     try:
         with api.client() as c:
             job = _job(c, iterations=5000)
-            wait_for(lambda: last_iteration(_get(c, job["id"])) >= 0, timeout=420, what="first iteration")
-            ref = _record(api.data, job["id"])[0]
+            wait_iteration(c, job["id"], 0, timeout=420, what="first iteration")
+            ref = job_record(api.data, job["id"])[0]
             assert ref and ref.startswith("slurm:")
         os.kill(w1.proc.pid, signal.SIGKILL)
         w1.proc.wait()
@@ -591,16 +535,16 @@ def test_worker_and_api_restart_take_the_running_slurm_job_back(api, cluster, tm
                 timeout=120,
                 what="the new worker to take the Slurm job back",
             )
-            held = last_iteration(_get(c, job["id"]))
-            wait_for(lambda: last_iteration(_get(c, job["id"])) > held, timeout=420, what="training on")
-            assert _get(c, second["id"])["state"] == "queued"  # the one slot is the taken-back job's
+            held = last_iteration(get_job(c, job["id"]))
+            wait_iteration(c, job["id"], held + 1, timeout=420, what="training on")
+            assert get_job(c, second["id"])["state"] == "queued"  # the one slot is the taken-back job's
             assert c.post(f"/api/jobs/{job['id']}/cancel").status_code == 200
-            done = _finished(c, job["id"], timeout=420)
+            done = wait_job_ended(c, job["id"], timeout=420)
             assert done["state"] == "cancelled" and done["attempt"] == 1, done  # nothing was requeued
-            assert _record(api.data, job["id"])[0] == ref  # the same Slurm job to the end
+            assert job_record(api.data, job["id"])[0] == ref  # the same Slurm job to the end
             n = c.get(f"/api/runs/{job['run_id']}/artifacts/status.json").json()["iteration"]
-            assert _stored_iterations(c, job["run_id"]) == list(range(n))
-            other = _finished(c, second["id"], timeout=420)
+            assert stored_iterations(c, job["run_id"]) == list(range(n))
+            other = wait_job_ended(c, second["id"], timeout=420)
             assert other["state"] == "succeeded", other["message"]
             assert other["started_at"] >= done["finished_at"]
         assert _slurm_ended(slurm, ref.removeprefix("slurm:")) == "COMPLETED"

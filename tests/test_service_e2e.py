@@ -18,10 +18,16 @@ import pytest
 from tests.test_service_support import (
     ApiProcess,
     WorkerProcess,
-    last_iteration,
+    assert_cancel_checkpoints,
+    checkpoint_uploaded,
+    stored_iterations,
+    submit_trot,
     trainer_available,
     trainer_pid,
     wait_for,
+    wait_iteration,
+    wait_job,
+    wait_job_ended,
 )
 
 pytestmark = [
@@ -34,25 +40,7 @@ TINY = {"checkpoint_every": 1, "eval_episodes": 1}
 
 
 def _job(c: httpx.Client, iterations: int, **overrides) -> dict:
-    body = {
-        "motion": "trot",
-        "method": "srb",
-        "seed": 0,
-        "iterations": iterations,
-        "num_envs": 4,
-        "overrides": {**TINY, **overrides},
-    }
-    r = c.post("/api/jobs", json=body)
-    assert r.status_code == 201, r.text
-    return r.json()
-
-
-def _get(c: httpx.Client, job_id: int) -> dict:
-    return c.get(f"/api/jobs/{job_id}").json()
-
-
-def _stored_iterations(c: httpx.Client, run_id: int) -> list[int]:
-    return c.get(f"/api/runs/{run_id}/metrics", params={"max_points": 100000}).json()["iterations"]
+    return submit_trot(c, iterations, {**TINY, **overrides})
 
 
 class EventLog(threading.Thread):
@@ -118,11 +106,7 @@ def test_submit_runs_to_success_with_every_iteration_stored_once(api_with_token,
         assert httpx.post(f"{api.url}/api/jobs", json={"motion": "trot", "method": "srb"}).status_code == 401
         with api.client() as c:
             job = _job(c, iterations=4)
-            done = wait_for(
-                lambda: _get(c, job["id"])["state"] in ("succeeded", "failed") and _get(c, job["id"]),
-                timeout=120,
-                what="job to finish",
-            )
+            done = wait_job_ended(c, job["id"], 120, states=("succeeded", "failed"), what="job to finish")
             assert done["state"] == "succeeded", done["message"]
             assert done["progress"] == 1.0 and done["attempt"] == 1 and done["finished_at"]
             run_id = job["run_id"]
@@ -194,23 +178,8 @@ def test_cancel_a_running_job_checkpoints_and_ends_cancelled(api, tmp_path):
     try:
         with api.client() as c:
             job = _job(c, iterations=500)
-            wait_for(lambda: last_iteration(_get(c, job["id"])) >= 0, timeout=90, what="first iteration")
-            r = c.post(f"/api/jobs/{job['id']}/cancel")
-            assert r.status_code == 200 and r.json()["state"] == "cancelling"
-            done = wait_for(
-                lambda: (
-                    _get(c, job["id"])["state"] in ("cancelled", "failed", "succeeded") and _get(c, job["id"])
-                ),
-                timeout=60,
-                what="cancelled",
-            )
-            assert done["state"] == "cancelled", done["message"]
-            assert "checkpoint" in done["message"]
-            run = c.get(f"/api/runs/{job['run_id']}").json()
-            assert "checkpoints/latest.pt" in {a["name"] for a in run["artifacts"]}
-            status = c.get(f"/api/runs/{job['run_id']}/artifacts/status.json").json()
-            assert status["state"] == "cancelled"  # the trainer itself saw SIGTERM and stopped cleanly
-            assert status["iteration"] < 500
+            wait_iteration(c, job["id"], 0, timeout=90, what="first iteration")
+            assert_cancel_checkpoints(c, job, timeout=60, what="cancelled")
     finally:
         worker.stop()
 
@@ -232,31 +201,19 @@ def test_sigkill_worker_requeues_and_resumes_from_checkpoint(api, tmp_path):
             job = _job(c, iterations=iterations, checkpoint_every=2)
             run_id = job["run_id"]
 
-            def checkpointed() -> bool:
-                arts = {a["name"] for a in c.get(f"/api/runs/{run_id}").json()["artifacts"]}
-                return "checkpoints/latest.pt" in arts and last_iteration(_get(c, job["id"])) >= 2
-
-            wait_for(checkpointed, timeout=120, what="a checkpoint upload")
+            wait_for(lambda: checkpoint_uploaded(c, job), timeout=120, what="a checkpoint upload")
             trainer = wait_for(lambda: trainer_pid(api.data, job["id"]), timeout=30, what="the trainer")
             killed_at = time.time()
             os.kill(w1.proc.pid, signal.SIGKILL)
             w1.proc.wait()
             wait_for(lambda: not _pid_alive(trainer), timeout=10, what="the orphan trainer to die")
-            requeued = wait_for(
-                lambda: _get(c, job["id"])["state"] == "queued" and _get(c, job["id"]),
-                timeout=30,
-                what="the reaper",
-            )
+            requeued = wait_job(c, job["id"], lambda j: j["state"] == "queued", timeout=30, what="the reaper")
             assert requeued["attempt"] == 2 and "lease expired" in requeued["message"]
             w2.start()
-            done = wait_for(
-                lambda: _get(c, job["id"])["state"] in ("succeeded", "failed") and _get(c, job["id"]),
-                timeout=120,
-                what="the resumed job",
-            )
+            done = wait_job_ended(c, job["id"], 120, states=("succeeded", "failed"), what="the resumed job")
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 2
-            assert _stored_iterations(c, run_id) == list(range(iterations))  # no gap, no duplicate
+            assert stored_iterations(c, run_id) == list(range(iterations))  # no gap, no duplicate
             lines = [
                 json.loads(ln) for ln in (tmp_path / "w2" / f"run-{run_id:06d}" / "metrics.jsonl").open()
             ]
@@ -277,20 +234,18 @@ def test_api_restart_mid_job_and_the_job_still_completes(api, tmp_path):
     try:
         with api.client() as c:
             job = _job(c, iterations=iterations)
-            wait_for(lambda: last_iteration(_get(c, job["id"])) >= 0, timeout=90, what="first iteration")
+            wait_iteration(c, job["id"], 0, timeout=90, what="first iteration")
         api.stop(signal.SIGKILL)
         time.sleep(2.0)  # the worker keeps training and retries its reports
         api.start()
         with api.client() as c:
-            done = wait_for(
-                lambda: _get(c, job["id"])["state"] in ("succeeded", "failed") and _get(c, job["id"]),
-                timeout=120,
-                what="the job after the restart",
+            done = wait_job_ended(
+                c, job["id"], 120, states=("succeeded", "failed"), what="the job after the restart"
             )
             assert done["state"] == "succeeded", done["message"]
             assert done["attempt"] == 1  # the worker reconnected: nothing was requeued
             assert done["executor"] == "local-runner"
-            assert _stored_iterations(c, job["run_id"]) == list(range(iterations))
+            assert stored_iterations(c, job["run_id"]) == list(range(iterations))
         assert list((tmp_path / "w1" / "logs").glob("job-*.runner.log"))  # the runner ran in its own process
     finally:
         worker.stop()

@@ -6,6 +6,7 @@ No tests here; the other tests/test_service_*.py modules import these helpers.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -176,17 +177,22 @@ class WorkerProcess:
                 self.proc.wait()
 
 
-def trainer_pid(data: Path, job_id: int) -> int | None:
-    """The pid of a running job's trainer, from the API's database: the job's `executor_ref` (`pid:N@host`),
-    which the worker reports and no public reply shows (server/public.py)."""
+def job_record(data: Path, job_id: int) -> tuple[str | None, str | None]:
+    """(executor_ref, lease_token) of a job, from the API's database under `data`: the worker reports the
+    reference, the claim hands out the token, and no public reply shows either (server/public.py)."""
     import sqlite3
 
     con = sqlite3.connect(f"file:{data / 'mhit.db'}?mode=ro", uri=True, timeout=30)
     try:
-        row = con.execute("SELECT executor_ref FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        row = con.execute("SELECT executor_ref, lease_token FROM jobs WHERE id = ?", (job_id,)).fetchone()
     finally:
         con.close()
-    ref = row[0] if row else None
+    return (row[0], row[1]) if row else (None, None)
+
+
+def trainer_pid(data: Path, job_id: int) -> int | None:
+    """The pid of a running job's trainer: its executor reference (`pid:N@host`) under the local executor."""
+    ref = job_record(data, job_id)[0]
     return int(ref.split(":")[1].split("@")[0]) if ref and ref.startswith("pid:") else None
 
 
@@ -204,6 +210,97 @@ def wait_for(predicate, timeout: float, interval: float = 0.2, what: str = "cond
             return last
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what} (last: {last!r})")
+
+
+# What the end-to-end tests (a real API, real workers, real trainers) ask of the API about one job.
+
+ENDED = ("succeeded", "failed", "cancelled")
+
+
+def submit_trot(c: httpx.Client, iterations: int, overrides: dict, seed: int = 0) -> dict:
+    """Submit an SRB trot job of 4 envs, `overrides` its run config's (the tests' tiny settings)."""
+    body = {
+        "motion": "trot",
+        "method": "srb",
+        "seed": seed,
+        "iterations": iterations,
+        "num_envs": 4,
+        "overrides": overrides,
+    }
+    r = c.post("/api/jobs", json=body)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def get_job(c: httpx.Client, job_id: int) -> dict:
+    return c.get(f"/api/jobs/{job_id}").json()
+
+
+def wait_job(c: httpx.Client, job_id: int, until, timeout: float, what: str) -> dict:
+    """The job as the API shows it once `until(job)` holds; AssertionError after `timeout` s."""
+    return wait_for(lambda: until(job := get_job(c, job_id)) and job, timeout=timeout, what=what)
+
+
+def wait_job_ended(
+    c: httpx.Client, job_id: int, timeout: float, states: tuple[str, ...] = ENDED, what: str | None = None
+) -> dict:
+    """The job once its state is one of `states` (by default any state a job ends in)."""
+    return wait_job(c, job_id, lambda j: j["state"] in states, timeout, what or f"job {job_id} to end")
+
+
+def wait_iteration(c: httpx.Client, job_id: int, at_least: int, timeout: float, what: str) -> dict:
+    """The job once the API has stored its iteration `at_least` (0: its first)."""
+    return wait_job(c, job_id, lambda j: last_iteration(j) >= at_least, timeout, what)
+
+
+def stored_iterations(c: httpx.Client, run_id: int) -> list[int]:
+    """Every iteration the API stored metrics of, in order (a gap or a duplicate shows here)."""
+    return c.get(f"/api/runs/{run_id}/metrics", params={"max_points": 100000}).json()["iterations"]
+
+
+def uploaded_metrics(c: httpx.Client, run_id: int) -> list[dict]:
+    """The trainer's metrics.jsonl as the worker uploaded it, one dict a line."""
+    text = c.get(f"/api/runs/{run_id}/artifacts/metrics.jsonl").text
+    return [json.loads(line) for line in text.splitlines()]
+
+
+def artifact_names(c: httpx.Client, run_id: int) -> set[str]:
+    return {a["name"] for a in c.get(f"/api/runs/{run_id}").json()["artifacts"]}
+
+
+def assert_trained_through(c: httpx.Client, run_id: int, iterations: int) -> set[str]:
+    """A run the service trained to its end: every iteration stored once with its return, the trainer's
+    files and a checkpoint the API serves. Returns the names of the run's artifacts."""
+    assert stored_iterations(c, run_id) == list(range(iterations))  # every iteration once
+    stored = c.get(f"/api/runs/{run_id}/metrics", params={"max_points": 1000}).json()
+    assert "return" in stored["keys"] and len(stored["series"]["return"]) == iterations
+    names = artifact_names(c, run_id)
+    assert {"config.json", "metrics.jsonl", "status.json", "checkpoints/latest.pt"} <= names
+    ckpt = c.get(f"/api/runs/{run_id}/artifacts/checkpoints/latest.pt")
+    assert ckpt.status_code == 200 and len(ckpt.content) > 1000
+    return names
+
+
+def assert_cancel_checkpoints(c: httpx.Client, job: dict, timeout: float, what: str | None = None) -> dict:
+    """Cancel a running job: it ends cancelled with a checkpoint, which the trainer wrote itself when the
+    SIGTERM reached it, before its last iteration. Returns the job as it ended."""
+    r = c.post(f"/api/jobs/{job['id']}/cancel")
+    assert r.status_code == 200 and r.json()["state"] == "cancelling"
+    done = wait_job_ended(c, job["id"], timeout, what=what)
+    assert done["state"] == "cancelled", done["message"]
+    assert "checkpoint" in done["message"]
+    assert "checkpoints/latest.pt" in artifact_names(c, job["run_id"])
+    status = c.get(f"/api/runs/{job['run_id']}/artifacts/status.json").json()
+    assert status["state"] == "cancelled" and status["iteration"] < job["iterations"]
+    return done
+
+
+def checkpoint_uploaded(c: httpx.Client, job: dict, at_least: int = 2) -> bool:
+    """Whether the API holds a checkpoint of the job's run and has stored its iteration `at_least`: what a
+    test waits for before it kills something, so that the next attempt has a checkpoint to resume from."""
+    return "checkpoints/latest.pt" in artifact_names(c, job["run_id"]) and (
+        last_iteration(get_job(c, job["id"])) >= at_least
+    )
 
 
 # Debian's chromium, as every browser test launches it (Playwright's own browsers are not installed); the
