@@ -10,8 +10,8 @@ One `step(actions)`, in the order it runs:
   6. termination: trunk contact (everything), a fall for gaits (R_z . z < `gait_fall_cos`), a non-finite state
      the backend had to reset, and training devices when set: an unplanned flight longer than
      `flight_grace_s`, leaving the success band from `settle_from_s` on, no wall contact by `wall_by_s`, the
-     trunk's axis turned from the motion's by more than acos(`axis_cos`); timeout at the motion's end (gaits:
-     `episode_length_s`);
+     trunk's axis turned from the motion's by more than acos(`axis_cos`), a rotation past `max_rotation`;
+     timeout at the motion's end (gaits: `episode_length_s`);
   7. success of the episodes that ended by timeout (the motion's criterion; a terminated episode failed);
   8. resets of the finished environments (motion initial state + `InitNoise`, new gait commands), observations.
 
@@ -89,6 +89,10 @@ class MotionEnvConfig:
     # start) turns away from alpha by more than acos(axis_cos): alpha^T R alpha < axis_cos (the trainer sets the
     # motion's `train_axis_cos`); None, or a motion without an axis: never
     axis_cos: float | None = None
+    # an episode terminates once its rotation about the motion's axis (the tracker's sum of alpha^T w dt) exceeds
+    # this many rad (the trainer sets the motion's `train_max_rotation`); None: never. Past it the landing cannot be
+    # upright on time: over-rotating costs the rest of the episode's reward, which Table III's r_rot does not
+    max_rotation: float | None = None
     # SRB: the fused step compiled whole (docs/srb.md "Speed"); other backends: the task's per-step math compiled
     compile: bool = False
     # switch to the compiled step after this many steps (None: never, unless `compile`): the fused step on the SRB,
@@ -111,6 +115,8 @@ class MotionEnvConfig:
             raise ValueError(f"flight_grace_s must be > 0 or None, got {self.flight_grace_s}")
         if self.wall_by_s is not None and not self.wall_by_s > 0:
             raise ValueError(f"wall_by_s must be > 0 or None, got {self.wall_by_s}")
+        if self.max_rotation is not None and not self.max_rotation > 0:
+            raise ValueError(f"max_rotation must be > 0 or None, got {self.max_rotation}")
         if self.axis_cos is not None and not -1.0 <= self.axis_cos <= 1.0:
             raise ValueError(f"axis_cos must be in [-1, 1] or None, got {self.axis_cos}")
         if self.settle_from_s is not None and not self.settle_from_s >= 0:
@@ -566,6 +572,8 @@ class MotionEnv:
             terminated = terminated | (self.full_episode & (step >= self.wall_by_step) & ~touched)
         if self.axis_term:
             terminated = terminated | ((inp.rot @ self.axis) @ self.axis < self.cfg.axis_cos)
+        if self.cfg.max_rotation is not None:
+            terminated = terminated | (self.tracker.rotation + track["rotation"] > self.cfg.max_rotation)
         time_outs = ((step + 1) >= self.max_episode_length) & ~terminated
         return reward, terms, track, terminated, time_outs
 

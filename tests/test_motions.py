@@ -500,6 +500,48 @@ def test_axis_termination_ends_episodes_turned_off_the_motion_axis():
     assert not make_env("trot", num_envs=2, axis_cos=0.9).axis_term  # a gait has no axis
 
 
+def test_rotation_cap_ends_episodes_past_the_motions_turn():
+    """`max_rotation` (the wall backflip's and the yaw spin's `train_max_rotation`): an episode spinning about the
+    motion's axis terminates at the first step whose running turn passes the cap, one spinning the other way or
+    slower runs on; evaluation has no cap, and the yaw spin's success takes its half turn only."""
+    import math
+
+    from mhit_core.env import make_env
+    from mhit_core.motions.base import MotionTracker
+    from mhit_core.state import BodyInit
+    from mhit_core.training.build import build_env
+    from mhit_core.training.config import TrainConfig
+    from mhit_core.training.methods import METHOD_SPECS
+
+    assert get_motion("wall_backflip").train_max_rotation == pytest.approx(2 * math.pi + 0.5)
+    ys = get_motion("yawspin")
+    assert ys.train_max_rotation == pytest.approx(math.pi + 0.5) == ys.success_cfg.max_rotation
+    env = make_env("yawspin", num_envs=3, max_rotation=1.0, flight_grace_s=None, settle_from_s=None, seed=4)
+    init = env.motion.initial_state(3)
+    init.pos[:, 2] = 2.0  # high in the air: no contact for the steps below
+    spin = torch.tensor([[0.0, 0.0, 10.0], [0.0, 0.0, -10.0], [0.0, 0.0, 2.0]])
+    env.backend.reset(torch.arange(3), BodyInit(init.pos, init.rot, init.lin_vel, spin))
+    env._obs = env._observe()
+    ended = [None, None, None]
+    for k in range(8):
+        _, _, done, info = env.step(torch.zeros(3, 12))
+        for i in range(3):
+            if ended[i] is None and bool(done[i]):
+                ended[i] = (k, bool(info["terminated"][i]))
+    # 10 rad/s x 0.02 s = 0.2 rad a step: past 1 rad at the fifth or sixth step (gravity-free spin on the SRB)
+    assert ended[0] is not None and ended[0][1] and 4 <= ended[0][0] <= 6
+    assert ended[1] is None and ended[2] is None
+    cfg = TrainConfig(motion="wall_backflip", method="srb", num_envs=2).validate()
+    assert build_env(cfg, METHOD_SPECS["srb"], training=True).cfg.max_rotation == pytest.approx(
+        2 * math.pi + 0.5
+    )
+    assert build_env(cfg, METHOD_SPECS["srb"]).cfg.max_rotation is None
+    tr = MotionTracker(3, "cpu")
+    tr.rotation[:] = torch.tensor([math.pi, math.pi + 0.6, math.pi - 0.6])  # a half turn, too far, too short
+    standing = make_env("yawspin", num_envs=3, seed=4).backend.state()  # upright at the home height
+    assert ys.success(standing, tr).tolist() == [True, False, False]
+
+
 @pytest.mark.parametrize("name", ["wall_turn", "wall_jump", "wall_backflip"])
 def test_wall_start_restarts_put_the_feet_on_the_wall(name):
     """The restarts into the wall phase (`WallMotion.wall_start`): started just before the wall keyframe, pitched
@@ -585,12 +627,16 @@ def test_quality_numbers_of_a_hand_made_exaggerated_jump():
 
 
 def test_the_evaluation_reports_the_yaw_spins_jump_beside_its_criterion():
-    """mhit eval's success report carries the quality numbers: the zoo's SRB yaw spin meets its criterion with a
-    jump over a metre high and an air phase far longer than its plan's (issue 24)."""
+    """mhit eval's success report carries the quality numbers: the SRB yaw spin trained before the half-turn bound
+    (two turns from a jump over a metre high, an air phase far longer than its plan's) fails the bounded criterion,
+    and the report shows why: the turn past pi + 0.5, the apex and the flight (issue 24)."""
+    import math
+
     from mhit_core.evaluation.evaluate import evaluate_checkpoint
 
-    r = evaluate_checkpoint("zoo/yawspin/policy.pt", episodes=4, seed=0, threads=1)
-    assert r["success_rate"] == 1.0
+    r = evaluate_checkpoint("docs/records/yawspin_srb_unbounded/policy.pt", episodes=4, seed=0, threads=1)
+    assert r["success_rate"] == 0.0
+    assert r["total_rotation"] > math.pi + 0.5
     assert r["apex_height"] > 1.0 and r["flight_time_s"] > 0.8
     assert r["wall_impulse_share"] is None  # a flat scene
     w = evaluate_checkpoint("zoo/wall_jump/policy.pt", episodes=4, seed=0, threads=1)

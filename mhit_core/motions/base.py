@@ -185,6 +185,9 @@ class SuccessConfig:
     """Thresholds of a motion's success criterion (docs/motions.md writes each one out)."""
 
     min_rotation: float | None = None  # rad about the motion axis (sum of alpha^T w dt)
+    max_rotation: float | None = (
+        None  # rad, the most the turn may be (the yaw spin: its half turn, not 2 turns)
+    )
     upright_cos: float | None = 0.9  # final R_z . z greater than this
     final_height: float | None = None  # m, target height of the base at the end
     height_tol: float = 0.1  # m
@@ -239,6 +242,11 @@ class Motion:
     # lowers it. The wall backflip's Table III orientation reward (b = 0.1) pays a 90 deg heading error 67 %, and
     # without this its SRB runs turned sideways and pitched about the trunk's own y (docs/motions.md)
     train_axis_cos: float | None = None
+    # rad about the motion's axis past which a training episode terminates (`MotionEnvConfig.max_rotation`); None:
+    # never. Table II/III's r_rot pays the rate with no regard to the turn so far: the wall backflip's SRB runs
+    # spun at 9.5 rad/s off the wall, turned 7.9 rad and crashed past upright, and the yaw spin turned 2-3.6 turns
+    # for its half turn (docs/motions.md)
+    train_max_rotation: float | None = None
     # PPO's entropy coefficient when the run's `ppo.entropy_coef` is null (training/config.py)
     train_entropy_coef: float = 0.01
     # N per unit stance action (x, y, z), used when the env's `action.grf_scale` is None (actions.py)
@@ -347,6 +355,8 @@ class Motion:
             out["wall_by_s"] = float(self.train_wall_by_s)
         if self.train_axis_cos is not None:
             out["axis_cos"] = float(self.train_axis_cos)
+        if self.train_max_rotation is not None:
+            out["max_rotation"] = float(self.train_max_rotation)
         return out
 
     def settled(self, final: BodyState) -> torch.Tensor:
@@ -371,6 +381,8 @@ class Motion:
         ok = ~tracker.trunk_contact & self.settled(final)
         if c.min_rotation is not None:
             ok = ok & (tracker.rotation >= c.min_rotation)
+        if c.max_rotation is not None:
+            ok = ok & (tracker.rotation <= c.max_rotation)
         if c.require_wall_contact:
             ok = ok & tracker.wall_contact
         if c.max_velocity_error is not None:

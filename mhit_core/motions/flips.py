@@ -206,12 +206,24 @@ def sideflip(**overrides) -> Flip:
 
 
 def yawspin(**overrides) -> Flip:
+    half_turn = SuccessConfig(
+        min_rotation=math.pi - 0.5,
+        max_rotation=math.pi + 0.5,
+        upright_cos=0.9,
+        final_height=0.3,
+        height_tol=0.1,
+    )
     kw = dict(
         air=((0.5, 0.9),) * 4,
         axis=(0.0, 0.0, 1.0),
         # A half turn: Table II caps the rewarded rate at u = 6 rad/s over a 0.4 s air phase (2.4 rad), so the
-        # paper's yaw spin is a half turn, not a full one (docs/motions.md).
-        success_cfg=_flip_success(math.pi - 0.5),
+        # paper's yaw spin is a half turn, not a full one, within pi +- 0.5 (docs/motions.md).
+        success_cfg=half_turn,
+        # Without an upper bound the SRB spun 2-3.6 turns from jumps 0.8-2 m high: training episodes end past the
+        # half turn's band and after 0.15 s of flight beyond the plan's 0.4 s (an apex at most ~0.37 m above the
+        # start instead of the flips' 0.4 s grace, ~0.8 m)
+        train_max_rotation=math.pi + 0.5,
+        train_flight_grace_s=0.15,
     )
     kw.update(overrides)
     return Flip(name="yawspin", **kw)

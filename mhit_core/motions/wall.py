@@ -351,6 +351,9 @@ def wall_backflip(**overrides) -> WallMotion:
         # the trunk's y axis within 45 deg of the world's over a training episode: a flip about world -y, not a
         # pitch about its own y after turning sideways (`wall_backflip_srb_seed0` at 9464773; docs/motions.md)
         train_axis_cos=math.cos(math.pi / 4),
+        # one turn and a half-width of the criterion's 0.5 rad past it: a landing beyond cannot be upright on time
+        # (`wall_backflip_srb_axis_seed0` spun at 9.5 rad/s off the wall, turned 7.9 rad and crashed)
+        train_max_rotation=2 * math.pi + 0.5,
         rewards=WallRewards(frame="body"),  # pitch about the trunk's own -y, not a roll of a yawed trunk
         # landing restarts still pitching backwards at 3-10 rad/s, as the flips' arrivals (docs/motions.md)
         mid_start=WallArrival(rate=(3.0, 10.0)),

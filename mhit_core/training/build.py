@@ -50,7 +50,13 @@ def sim2real_seeds(env_overrides: dict[str, Any], seed: int) -> dict[str, Any]:
 
 
 # the env settings that end training episodes early (Motion.training_env); evaluation and the viewer drop them
-TRAINING_TERMINATIONS: tuple[str, ...] = ("settle_from_s", "flight_grace_s", "wall_by_s", "axis_cos")
+TRAINING_TERMINATIONS: tuple[str, ...] = (
+    "settle_from_s",
+    "flight_grace_s",
+    "wall_by_s",
+    "axis_cos",
+    "max_rotation",
+)
 
 
 def build_env(
