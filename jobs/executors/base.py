@@ -87,6 +87,12 @@ class JobLabel:
     threads: int
     grace_s: float
 
+    @property
+    def name(self) -> str:
+        """The attempt's name on an engine (Slurm's job name, the start of Ray's submission id): what a person
+        reading the engine's job list sees, and what a restarted worker tells jobs and attempts apart by."""
+        return f"mhit-job{self.job_id}-a{self.attempt}"
+
 
 class Executor(ABC):
     name: str = "abstract"
@@ -123,6 +129,22 @@ class Executor(ABC):
         `Execution.ref` (`POST /api/worker/executions`) and watches them again.
         """
         return []
+
+    def runner_label(self, job: JobLabel | None) -> JobLabel:
+        """`launch`'s label, which an executor that runs job runners on an engine cannot do without: the
+        engine's job is named, sized and given its stop grace from it."""
+        if job is None:
+            raise ValueError(
+                f"the {self.name.capitalize()} executor runs job runners only: launch needs the job's label"
+            )
+        return job
+
+
+def job_env(env: Mapping[str, str], secrets: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The whole environment of a job's process where this process's environment is passed on to it (a local
+    process; a Slurm job, to which sbatch hands its own): this process's variables, `env` over them and the
+    secrets over both, in the environment only its owner can read, never on a command line."""
+    return {**os.environ, **env, **(secrets or {})}
 
 
 def read_secrets(env: Mapping[str, str] | None = None) -> dict[str, str]:

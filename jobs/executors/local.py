@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from jobs.executors.base import Execution, Executor, JobLabel
+from jobs.executors.base import Execution, Executor, JobLabel, job_env
 
 _PR_SET_PDEATHSIG = 1
 
@@ -120,7 +120,7 @@ class LocalExecutor(Executor):
         job: JobLabel | None = None,
     ) -> LocalExecution:
         # The process's own environment is readable only by its user (/proc/PID/environ), unlike its argv.
-        full_env = {**os.environ, **env, **(secrets or {})}
+        full_env = job_env(env, secrets)
         log_path.parent.mkdir(parents=True, exist_ok=True)
         log = open(log_path, "ab")  # noqa: SIM115 - closed by LocalExecution.poll
         proc = subprocess.Popen(

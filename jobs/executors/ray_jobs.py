@@ -188,9 +188,8 @@ class RayExecutor(Executor):
         secrets: Mapping[str, str] | None = None,
         job: JobLabel | None = None,
     ) -> RayExecution:
-        if job is None:
-            raise ValueError("the Ray executor runs job runners only: launch needs the job's label")
-        submission_id = f"mhit-job{job.job_id}-a{job.attempt}-{_random.token_hex(4)}"
+        job = self.runner_label(job)
+        submission_id = f"{job.name}-{_random.token_hex(4)}"
         ref = f"ray:{submission_id}"
         env_vars = {
             **env,

@@ -49,7 +49,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from jobs.executors.base import EXECUTOR_REF_ENV, JOB_OUTPUT_ENV, Execution, Executor, JobLabel
+from jobs.executors.base import EXECUTOR_REF_ENV, JOB_OUTPUT_ENV, Execution, Executor, JobLabel, job_env
 
 log = logging.getLogger("mhit.executor.slurm")
 
@@ -98,7 +98,7 @@ OWN_OPTIONS = (
     "--array",
     "-a",
 )
-NAME_RE = re.compile(r"^mhit-job(\d+)-a(\d+)$")
+NAME_RE = re.compile(r"^mhit-job(\d+)-a(\d+)$")  # a job name, `JobLabel.name`: job id and attempt
 
 
 def slurm_available() -> str | None:
@@ -301,10 +301,12 @@ class SlurmExecutor(Executor):
     def __init__(self, settings: SlurmSettings) -> None:
         self.settings = settings
 
-    def env(self, extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    def env(
+        self, extra: Mapping[str, str] | None = None, secrets: Mapping[str, str] | None = None
+    ) -> dict[str, str]:
         """The environment of Slurm's commands (SLURM_CONF and the like), and through sbatch the job's: this
         environment's `bin` first on the PATH, so a node that shares this folder runs this `mhit`."""
-        env = {**os.environ, **(extra or {})}
+        env = job_env(extra or {}, secrets)
         bin_dir = str(Path(sys.executable).parent)
         env["PATH"] = bin_dir + (os.pathsep + env["PATH"] if env.get("PATH") else "")
         return env
@@ -319,13 +321,12 @@ class SlurmExecutor(Executor):
         secrets: Mapping[str, str] | None = None,
         job: JobLabel | None = None,
     ) -> SlurmExecution:
-        if job is None:
-            raise ValueError("the Slurm executor runs job runners only: launch needs the job's label")
+        job = self.runner_label(job)
         s = self.settings
         cmd = [
             "sbatch",
             "--parsable",
-            f"--job-name=mhit-job{job.job_id}-a{job.attempt}",
+            f"--job-name={job.name}",
             f"--comment={s.api_url}",
             "--nodes=1",
             "--ntasks=1",
@@ -349,7 +350,7 @@ class SlurmExecutor(Executor):
             timeout=COMMAND_TIMEOUT_S,
             cwd=cwd if cwd.is_dir() else None,
             # the job's environment: the secrets ride here, never on sbatch's command line or in the script
-            env=self.env({**env, **(secrets or {})}),
+            env=self.env(env, secrets),
         )
         if out.returncode != 0:
             raise RuntimeError(f"sbatch failed ({out.returncode}): {out.stderr.strip()[:500]}")
