@@ -18,30 +18,17 @@ from jobs.cli import main
 from mhit_core.fullbody import sim2real as s2r
 from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
 from mhit_core.fullbody.userdata import EST_SIZE, SLOT
-from mhit_core.state import LegCommand
 from mhit_core.training.config import TrainConfig
+from tests.test_fullbody_support import mild_commands
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _commands(n: int, steps: int, seed: int = 0) -> list[LegCommand]:
-    """Mild random commands: random stance masks, forces around m g / 4, swing targets near the home feet."""
-    g = torch.Generator().manual_seed(seed)
-    feet = FullBodySim(FullBodyConfig(num_envs=n, threads=1)).state().feet
-    out = []
-    for _ in range(steps):
-        stance = torch.rand(n, 4, generator=g) < 0.7
-        grf = torch.tensor([0.0, 0.0, 31.0]) + (torch.rand(n, 4, 3, generator=g) - 0.5) * 20.0
-        target = feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.1
-        out.append(LegCommand(stance, grf, target))
-    return out
-
-
 def _run(sim2real: s2r.Sim2RealConfig, conversion: str, planned: bool = True, steps: int = 25) -> FullBodySim:
     sim = FullBodySim(FullBodyConfig(num_envs=3, threads=1, conversion=conversion, sim2real=sim2real))
     sim.planned_latency = planned
-    for i, cmd in enumerate(_commands(3, steps)):
+    for i, cmd in enumerate(mild_commands(3, steps)):
         sim.step(cmd)
         if i == 12:  # a reset mid-way (the estimate starts again)
             sim.reset(torch.tensor([1]), _init(sim, [1]))
@@ -173,7 +160,7 @@ def test_the_estimate_restarts_at_the_reset_pose():
     sim = FullBodySim(
         FullBodyConfig(num_envs=2, threads=1, sim2real=s2r.Sim2RealConfig(base_state="odometry"))
     )
-    for cmd in _commands(2, 10):
+    for cmd in mild_commands(2, 10):
         sim.step(cmd)
     sim.reset(torch.tensor([0]), _init(sim, [0]))
     pos, vel = sim.base_estimate()

@@ -14,22 +14,9 @@ from mhit_core.fullbody import sim2real as s2r
 from mhit_core.fullbody.sim import FullBodyConfig, FullBodySim
 from mhit_core.robot import go1
 from mhit_core.state import LegCommand
+from tests.test_fullbody_support import mild_commands
 
 torch.set_num_threads(1)
-
-
-def _commands(n: int, steps: int, seed: int = 0) -> list[LegCommand]:
-    """Mild random commands: random stance masks, forces around m g / 4, swing targets near the home feet."""
-    g = torch.Generator().manual_seed(seed)
-    sim = FullBodySim(FullBodyConfig(num_envs=n, threads=1))
-    feet = sim.state().feet
-    out = []
-    for _ in range(steps):
-        stance = torch.rand(n, 4, generator=g) < 0.7
-        grf = torch.tensor([0.0, 0.0, 31.0]) + (torch.rand(n, 4, 3, generator=g) - 0.5) * 20.0
-        target = feet + (torch.rand(n, 4, 3, generator=g) - 0.5) * 0.1
-        out.append(LegCommand(stance, grf, target))
-    return out
 
 
 def _sim(n: int = 3, **s2r_kw) -> FullBodySim:
@@ -46,7 +33,7 @@ def test_everything_off_is_bit_identical_to_the_default_backend():
     )
     a, b = FullBodySim(FullBodyConfig(num_envs=3, threads=1)), _sim(3, **off)
     np.testing.assert_array_equal(a.batch.expand("dof_armature"), b.batch.expand("dof_armature"))
-    for cmd in _commands(3, 40):
+    for cmd in mild_commands(3, 40):
         a.step(cmd)
         b.step(cmd)
     np.testing.assert_array_equal(a._qpos, b._qpos)
@@ -58,7 +45,7 @@ def test_everything_off_is_bit_identical_to_the_default_backend():
 
 def test_each_switch_changes_the_physics():
     """The converse of the bit-for-bit test: a switch that is on is really on."""
-    cmds = _commands(2, 15)
+    cmds = mild_commands(2, 15)
     ref = _sim(2)
     for cmd in cmds:
         ref.step(cmd)
@@ -76,7 +63,7 @@ def test_each_switch_changes_the_physics():
 
 def test_command_latency_delays_the_executed_command_by_exactly_k_steps():
     k, n = 2, 3
-    cmds = _commands(n, 30, seed=1)
+    cmds = mild_commands(n, 30, seed=1)
     late, ref = _sim(n, latency=s2r.LatencyConfig(command_steps=k)), _sim(n)
     for t, cmd in enumerate(cmds):
         late.step(cmd)
@@ -104,7 +91,7 @@ def test_sensor_latency_delays_the_observed_state_by_exactly_k_steps(latency):
     k, n = 3, 2
     sim = _sim(n, latency=latency)
     truth = [sim.state()]
-    for cmd in _commands(n, 12, seed=2):
+    for cmd in mild_commands(n, 12, seed=2):
         sim.step(cmd)
         truth.append(sim.state())
         seen = sim.sensed_state()
@@ -237,7 +224,7 @@ def test_sensor_noise_is_bounded_seeded_and_leaves_the_truth_alone():
     noise = s2r.SensorNoiseConfig(enabled=True, seed=4)
     a, b = _sim(4, noise=noise), _sim(4, noise=noise)
     ref = _sim(4)
-    for cmd in _commands(4, 5, seed=3):
+    for cmd in mild_commands(4, 5, seed=3):
         a.step(cmd)
         b.step(cmd)
         ref.step(cmd)
@@ -414,7 +401,7 @@ def test_a_sensor_latency_of_k_substeps_observes_the_state_k_substeps_before_the
     ref = FullBodySim(FullBodyConfig(**cfg))
     assert sim._sensor_sub == k
     log = _SubstepLog(sim)
-    for t, cmd in enumerate(_commands(2, 6, seed=5)):
+    for t, cmd in enumerate(mild_commands(2, 6, seed=5)):
         sim.step(cmd)
         ref.step(cmd)
         seen, now = sim.sensed_state(), len(log.qpos) - 1
@@ -481,7 +468,7 @@ def test_the_latency_plan_inside_one_call_is_the_call_per_segment_period_bit_for
     itself mid-period, before and after the switch and the sample (redone in the split form, `_replay_split`),
     the two leave the same states, torques, contacts, latch state, guard flags and true and sensed states."""
     n, periods = 5, 10
-    cmds = _commands(n, periods, seed=9)
+    cmds = mild_commands(n, periods, seed=9)
     runs = []
     for planned in (False, True):
         cfg = FullBodyConfig(
@@ -591,7 +578,7 @@ def test_every_randomisation_draws_in_its_range_anew_each_episode_and_repeats_fo
         for _ in range(2):
             sim.reset(torch.arange(n), _home_init(n))  # a new episode for every environment
             out.append(_draws(sim))
-        for cmd in _commands(n, 3, seed=1):
+        for cmd in mild_commands(n, 3, seed=1):
             sim.step(cmd)
             noise.append((sim.sensed_state().proprio - sim.state().proprio)[:, :12].numpy())
         return out, noise
@@ -694,7 +681,7 @@ def test_the_ramp_scales_every_option_but_the_rotor_and_scale_one_is_the_profile
     the latencies are round(0.5 s / dt) substeps at two lambdas, the no-load speeds doubled, every randomisation
     the same random numbers pulled halfway to its nominal value (so within the half-width ranges), the sensor
     noise halved; at 0 no latency, no envelope (infinite no-load speed), every draw nominal, no noise."""
-    n, cmds = 4, _commands(4, 6, seed=2)
+    n, cmds = 4, mild_commands(4, 6, seed=2)
 
     def profile_sim(scale: float | None, lam: float = 1.0) -> FullBodySim:
         sim = FullBodySim(FullBodyConfig(num_envs=n, threads=1, lam=lam, sim2real={"profile": "go1"}))
@@ -786,7 +773,7 @@ def test_the_proprio_torque_under_sensor_latency_is_the_last_command_or_the_dela
         for r in ("command", "sensor")
     }  # fmt: skip
     differs = 0
-    for cmd in _commands(2, 6, seed=3):
+    for cmd in mild_commands(2, 6, seed=3):
         for sim in sims.values():
             sim.step(cmd)
         cur, late = sims["command"].sensed_state(), sims["sensor"].sensed_state()
