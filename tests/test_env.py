@@ -199,11 +199,12 @@ def test_fused_step_matches_the_generic_step(name):
 @pytest.mark.parametrize("name", ["backflip", "yawspin", "wall_turn"])
 def test_fused_step_matches_the_generic_step_with_the_training_settings(name):
     """The same lockstep with a flip's training devices on: half of the resets restart before the landing
-    (`mid_starts`) and episodes end when not settled from 0.8 s (`settle_from_s`), over a 3 s hold."""
+    (`mid_starts`) and episodes end when not settled from 0.8 s (`settle_from_s`), over a 3 s hold, when the trunk's
+    axis leaves its cone (`axis_cos`) or the turn passes a cap (`max_rotation`, small here so that it acts)."""
     m = get_motion(name)
     kw = dict(
         seed=7, mid_starts=0.5, settle_from_s=0.8, flight_grace_s=0.1,
-        episode_length_s=3.0, wall_by_s=0.6,
+        episode_length_s=3.0, wall_by_s=0.6, axis_cos=0.9, max_rotation=0.3,
     )  # fmt: skip
     ref = make_env(name, num_envs=16, **kw)
     fused = MotionEnv(m, SRBSim(16, SRBConfig(scene=m.scene)), MotionEnvConfig(**kw), fused=True)
