@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -24,74 +25,81 @@ if TYPE_CHECKING:
     from jobs.executors.slurm import SlurmSettings
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--api", default=os.environ.get("MHIT_API", "http://127.0.0.1:8000"), help="API base URL"
-    )
-    parser.add_argument("--token", default=os.environ.get("MHIT_TOKEN"), help="bearer token ($MHIT_TOKEN)")
-    parser.add_argument("--slots", type=int, help="jobs at once (default: cores // threads)")
-    parser.add_argument(
-        "--threads", type=int, help="torch threads per job (default: $MHIT_TORCH_THREADS or 2)"
-    )
-    parser.add_argument(
-        "--work", default=os.environ.get("MHIT_WORK", "mhit-work"), help="folder for run dirs"
-    )
-    parser.add_argument(
+@dataclass(frozen=True)
+class _Option:
+    """One `mhit worker` flag. `env`: its default is `$MHIT_<FLAG>` where that is set (read when the parser
+    is built), else `default`."""
+
+    flag: str
+    help: str | None = None
+    default: str | None = None
+    type: type | None = None
+    env: bool = True
+
+    @property
+    def variable(self) -> str:
+        return "MHIT_" + self.flag.removeprefix("--").upper().replace("-", "_")
+
+
+_OPTIONS = (
+    _Option("--api", "API base URL", default="http://127.0.0.1:8000"),
+    _Option("--token", "bearer token ($MHIT_TOKEN)"),
+    _Option("--slots", "jobs at once (default: cores // threads)", type=int, env=False),
+    _Option("--threads", "torch threads per job (default: $MHIT_TORCH_THREADS or 2)", type=int, env=False),
+    _Option("--work", "folder for run dirs", default="mhit-work"),
+    _Option(
         "--executor",
-        default=os.environ.get("MHIT_EXECUTOR", "local"),
-        help="local (trainer under this worker), local-runner (a runner process per job), ray (a Ray job "
+        "local (trainer under this worker), local-runner (a runner process per job), ray (a Ray job "
         "per job) or slurm (an sbatch job per job) ($MHIT_EXECUTOR)",
-    )
-    parser.add_argument(
-        "--ray-address",
-        default=os.environ.get("MHIT_RAY_ADDRESS"),
-        help="the Ray cluster's dashboard, http://HEAD:8265 ($MHIT_RAY_ADDRESS)",
-    )
-    parser.add_argument(
-        "--ray-api",
-        default=os.environ.get("MHIT_RAY_API"),
-        help="the API's URL as the Ray nodes reach it (default --api) ($MHIT_RAY_API)",
-    )
-    parser.add_argument(
+        default="local",
+    ),
+    _Option("--ray-address", "the Ray cluster's dashboard, http://HEAD:8265 ($MHIT_RAY_ADDRESS)"),
+    _Option("--ray-api", "the API's URL as the Ray nodes reach it (default --api) ($MHIT_RAY_API)"),
+    _Option(
         "--ray-resources",
-        default=os.environ.get("MHIT_RAY_RESOURCES"),
-        help="custom Ray resources each job needs, JSON, e.g. '{\"trainer\": 1}' ($MHIT_RAY_RESOURCES)",
-    )
-    parser.add_argument(
+        "custom Ray resources each job needs, JSON, e.g. '{\"trainer\": 1}' ($MHIT_RAY_RESOURCES)",
+    ),
+    _Option(
         "--slurm-partition",
-        default=os.environ.get("MHIT_SLURM_PARTITION"),
-        help="with --executor slurm: sbatch --partition (default: the cluster's) ($MHIT_SLURM_PARTITION)",
-    )
-    parser.add_argument(
+        "with --executor slurm: sbatch --partition (default: the cluster's) ($MHIT_SLURM_PARTITION)",
+    ),
+    _Option(
         "--slurm-time",
-        default=os.environ.get("MHIT_SLURM_TIME"),
-        help="with --executor slurm: each Slurm job's time limit in minutes (default: the partition's); near "
+        "with --executor slurm: each Slurm job's time limit in minutes (default: the partition's); near "
         "it the trainer checkpoints and the job is requeued to resume ($MHIT_SLURM_TIME)",
-    )
-    parser.add_argument(
+    ),
+    _Option(
         "--slurm-warn-s",
-        default=os.environ.get("MHIT_SLURM_WARN_S"),
-        help="with --executor slurm: seconds before the time limit for Slurm's warning signal (default 180) "
+        "with --executor slurm: seconds before the time limit for Slurm's warning signal (default 180) "
         "($MHIT_SLURM_WARN_S)",
-    )
-    parser.add_argument(
+    ),
+    _Option(
         "--slurm-options",
-        default=os.environ.get("MHIT_SLURM_OPTIONS"),
-        help="with --executor slurm: more sbatch options, e.g. '--account lab --mem 8G' ($MHIT_SLURM_OPTIONS)",
-    )
-    parser.add_argument(
+        "with --executor slurm: more sbatch options, e.g. '--account lab --mem 8G' ($MHIT_SLURM_OPTIONS)",
+    ),
+    _Option(
         "--slurm-api",
-        default=os.environ.get("MHIT_SLURM_API"),
-        help="with --executor slurm: the API's URL as the Slurm nodes reach it (default --api) ($MHIT_SLURM_API)",
-    )
-    parser.add_argument(
+        "with --executor slurm: the API's URL as the Slurm nodes reach it (default --api) ($MHIT_SLURM_API)",
+    ),
+    _Option(
         "--worker-id",
-        help="name shown on the jobs it runs, publicly: no pid or path (default: host + a random suffix)",
-    )
-    parser.add_argument(
-        "--job", type=int, help="run only this already claimed job (its lease token in $MHIT_LEASE_TOKEN)"
-    )
-    parser.add_argument("--log-level", default=os.environ.get("MHIT_LOG_LEVEL", "INFO"))
+        "name shown on the jobs it runs, publicly: no pid or path (default: host + a random suffix)",
+        env=False,
+    ),
+    _Option(
+        "--job",
+        "run only this already claimed job (its lease token in $MHIT_LEASE_TOKEN)",
+        type=int,
+        env=False,
+    ),
+    _Option("--log-level", default="INFO"),
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    for opt in _OPTIONS:
+        default = os.environ.get(opt.variable, opt.default) if opt.env else opt.default
+        parser.add_argument(opt.flag, type=opt.type, default=default, help=opt.help)
 
 
 def run(args: argparse.Namespace) -> int:
