@@ -19,6 +19,7 @@ from typing import Any
 import httpx
 
 from jobs.cli import UsageError
+from jobs.replies import error_detail
 
 TERMINAL = ("succeeded", "failed", "cancelled")
 POLL_S = 2.0
@@ -67,20 +68,8 @@ def experiment_body(args: argparse.Namespace, plan: dict[str, Any]) -> dict[str,
 
 
 def _refusal(r: httpx.Response) -> str:
-    """A 4xx answer as one line: FastAPI's validation detail names the field (`loc` without "body")."""
-    try:
-        detail = r.json().get("detail")
-    except ValueError:
-        detail = None
-    if isinstance(detail, list) and detail and isinstance(detail[0], dict):
-        first = detail[0]
-        loc = [str(p) for p in first.get("loc", []) if p != "body"]
-        msg = str(first.get("msg", "invalid")).strip().splitlines()[0]
-        more = f" (and {len(detail) - 1} more)" if len(detail) > 1 else ""
-        return f"{'.'.join(loc) or 'body'}: {msg}{more}"
-    if isinstance(detail, str) and detail.strip():
-        return detail.strip().splitlines()[0]
-    return f"HTTP {r.status_code}"
+    """A refusal as one line: FastAPI's validation detail names the field."""
+    return error_detail(r) or f"HTTP {r.status_code}"
 
 
 def _request(client: httpx.Client, method: str, path: str, **kwargs: Any) -> httpx.Response:

@@ -36,6 +36,7 @@ import httpx
 
 from jobs.executors import Execution, Executor, JobLabel, LocalExecutor
 from jobs.executors.base import JOB_OUTPUT_ENV
+from jobs.replies import error_detail
 
 log = logging.getLogger("mhit.worker")
 
@@ -151,11 +152,8 @@ class ApiClient:
 
 
 def _detail(resp: httpx.Response) -> str:
-    try:
-        detail = resp.json().get("detail")
-    except (ValueError, AttributeError):
-        detail = None
-    return str(detail) if detail else resp.text[:300] or f"HTTP {resp.status_code}"
+    """A 507's reason: the API's own, else the start of whatever answered (a proxy's page)."""
+    return error_detail(resp) or resp.text[:300] or f"HTTP {resp.status_code}"
 
 
 class Heartbeats(threading.Thread):
