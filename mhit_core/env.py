@@ -21,20 +21,20 @@ Works with both backends: `make_env(..., backend="srb" | "fullbody")`.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from mhit_core.actions import ACTION_DIM, DEFAULT_GRF_SCALE, ActionConfig, ActionConverter
+from mhit_core.compiling import maybe_compile
 from mhit_core.motions import Motion, MotionTracker, get_motion
 from mhit_core.motions.base import StepContext, orientation_error
 from mhit_core.observations import CRITIC_DIM, POLICY_DIM, POLICY_SLICES, critic_obs, policy_obs
 from mhit_core.rewards import RewardInputs, heading_velocity, total_reward
 from mhit_core.robot import go1
-from mhit_core.srb.dynamics import c_exp, c_mm, mtv_rel, so3_exp
+from mhit_core.srb.dynamics import mtv_rel, so3_exp
 from mhit_core.state import (
     Backend,
     BodyInit,
@@ -46,6 +46,9 @@ from mhit_core.state import (
     restored_tensor,
     saved_tensor,
 )
+
+if TYPE_CHECKING:
+    from mhit_core.srb_step import FusedSRBStep
 
 
 @dataclass
@@ -186,9 +189,10 @@ class MotionEnv:
         self.auto_reset = True
         self._obs: dict[str, torch.Tensor] | None = None
         self._feet_b: tuple[BodyState, torch.Tensor] | None = None
-        # The fused step (SRB backend with `compile`): the whole step, resets and observations included, as two
-        # compiled graphs; the generic path (any backend) compiles only the task's pieces.
-        self.fused = False
+        # The fused step (SRB backend with `compile`; mhit_core/srb_step.py): the whole step, resets and
+        # observations included, as two compiled graphs; the generic path (any backend) compiles only the task's
+        # pieces.
+        self.fused_step: FusedSRBStep | None = None
         self.steps_taken = 0  # calls of step() since construction (`compile_after`)
         use_fused = (bool(self.cfg.compile) if fused is None else bool(fused)) and _is_srb(backend)
         self.full_episode = torch.ones(n, dtype=torch.bool, device=dev)  # False: a mid-motion restart
@@ -209,18 +213,29 @@ class MotionEnv:
         self.compiled = False  # the generic path's pieces compiled (`compile`, `compile_after`)
         if self.cfg.compile and not use_fused:
             self._compile_pieces()
-        self._rows_cache: tuple | None = None
         if use_fused:
-            self._setup_fused(compile=bool(self.cfg.compile))
+            self._start_fused(compile=bool(self.cfg.compile))
         self.reset()
+
+    @property
+    def fused(self) -> bool:
+        """Whether the step runs as the fused SRB step (`fused_step`)."""
+        return self.fused_step is not None
+
+    def _start_fused(self, compile: bool) -> None:
+        """Switch to the fused SRB step (at construction, or mid-run with `compile_after`: the two paths compute
+        the same step, so a run continues seamlessly)."""
+        from mhit_core.srb_step import FusedSRBStep
+
+        self.fused_step = FusedSRBStep(self, compile)
 
     def _compile_pieces(self) -> None:
         """The generic step's pure pieces through torch.compile (eager again, with a warning, if compiling fails).
         On the full body they are most of the task's ~300 small tensor ops per step: compiled, the env's time
         outside the physics drops by ~20 % at the paper's batch (docs/benchmarks.md, the full-body task step)."""
-        self._command_fn = _maybe_compile(self._command, True)
-        self._evaluate_fn = _maybe_compile(self._evaluate, True)
-        self._observe_fn = _maybe_compile(self._observe_groups, True)
+        self._command_fn = maybe_compile(self._command, True)
+        self._evaluate_fn = maybe_compile(self._evaluate, True)
+        self._observe_fn = maybe_compile(self._observe_groups, True)
         self.compiled = True
 
     # -- plan lookup --------------------------------------------------------------------------------------
@@ -229,41 +244,10 @@ class MotionEnv:
         self, name: str, idx: torch.Tensor, rows: dict[str, torch.Tensor] | None = None
     ) -> torch.Tensor:
         """Rows `idx` of the plan table `name` (index_select: 3-6x cheaper than advanced indexing on a CPU), or the
-        fused step's rows already looked up for this step (`rows`, from `_plan_rows`)."""
+        fused step's rows already looked up for this step (`rows`, from `srb_step.FusedSRBStep.plan_rows`)."""
         if rows is not None:
             return rows[name]
         return getattr(self.tables, name).index_select(0, idx)
-
-    def _plan_rows(self, step: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The fused step's plan lookups for `step`, done eagerly: one index_select of the packed, transposed
-        plan table (`_plan_t`, keyframe targets resolved per row) and one of the phase table. Inside a compiled
-        graph a lookup is a gather with bounds checks repeated in every loop that reads it (a keyframe target is
-        a gather of a gather). Cached for the step tensor it was made for (the next step starts from it)."""
-        key = (
-            None if step.is_inference() else (id(step), step._version)
-        )  # (inference tensors have no version)
-        if key is not None and self._rows_cache is not None and self._rows_cache[0] == key:
-            return self._rows_cache[1]
-        row = self._row(step)
-        p = self.tables.period_steps
-        prow = row if self.periodic else step.clamp(max=p)  # `_phase_at`
-        rows = {
-            "row": row,
-            "v": self._plan_t.index_select(1, row),
-            "phase": self.tables.phase.index_select(0, prow),
-        }
-        self._rows_cache = (key, rows, step)  # (keeps `step` alive: its id stays its own)
-        return rows
-
-    def _unpack_rows(self, rows: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """`_plan_rows` as the named tables `_take` reads (component-first views, inside the compiled graph)."""
-        v = rows["v"]
-        n = v.shape[1]
-        return {
-            "row": rows["row"], "phase": rows["phase"], "stance": v[0:4].T > 0.5, "swing_s": v[4:8].T,
-            "keyframe": v[8].long(), "kf_pos": v[9:12].T, "kf_rot": v[12:21].reshape(3, 3, n).permute(2, 0, 1),
-            "kf_mask": v[21:24].T > 0.5, "air": v[24] > 0.5, "landing": v[25] > 0.5,
-        }  # fmt: skip
 
     def _row(self, step: torch.Tensor) -> torch.Tensor:
         p = self.tables.period_steps
@@ -383,8 +367,8 @@ class MotionEnv:
     # -- observations -------------------------------------------------------------------------------------
 
     def _observe(self, state: BodyState | None = None) -> dict[str, torch.Tensor]:
-        if self.fused and state is None:
-            return self._fused_finish(self.episode_length_buf, *self._no_reset)
+        if self.fused_step is not None and state is None:
+            return self.fused_step.observe()
         s = state if state is not None else self.backend.state()
         self.phase, pol, crit = self._observe_fn(s, self.episode_length_buf, self.commands)
         obs = {"policy": pol, "critic": crit}
@@ -431,11 +415,11 @@ class MotionEnv:
         after = self.cfg.compile_after
         if not self.fused and after is not None and self.steps_taken > after and not self.compiled:
             if _is_srb(self.backend):
-                self._setup_fused(compile=True)
+                self._start_fused(compile=True)
             else:
                 self._compile_pieces()
-        if self.fused:
-            return self._step_fused(actions)
+        if self.fused_step is not None:
+            return self.fused_step.step(actions)
         actions = torch.nan_to_num(actions.to(self.device, torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
         step = self.episode_length_buf
         s0 = self.backend.state()
@@ -610,305 +594,6 @@ class MotionEnv:
         if "wall_touch" in track:
             tr.wall_contact |= track["wall_touch"]
 
-    # -- the fused SRB step (`compile`) -------------------------------------------------------------------
-    #
-    # The same step in two pure functions of tensors that torch.compile turns into a few fused C++ loops:
-    # `_fused_pre` (steps 1-7: command, SRB control period with its non-finite guard, rewards, tracker,
-    # termination, success, episode metrics) and `_fused_post` (step 8: every environment goes through the reset
-    # arithmetic and `torch.where` keeps the result where it ended, then the observations). Between them the
-    # only eager work is drawing the reset noise for the environments that ended, with the same generator calls
-    # in the same order as the generic path, so both paths consume one random stream (tests/test_env.py compares
-    # them). The state stays in the backend's tensors (`SRBSim._p` ...), so every other tool works unchanged.
-
-    def _setup_fused(self, compile: bool) -> None:
-        """Switch this environment to the fused step (at construction, or mid-run with `compile_after`: the two
-        paths compute the same step, so a run continues seamlessly). The per-environment buffers move to
-        component-first storage and every state tensor becomes a plain tensor (it may be an inference tensor
-        after eager steps under torch.inference_mode), so the compiled graphs see one kind of input."""
-        n, dev = self.num_envs, self.device
-        tb = self.tables
-        kf = tb.keyframe
-        self._plan_t = torch.cat(
-            [
-                tb.stance.float(),
-                tb.swing_s,
-                kf.float().unsqueeze(-1),
-                tb.kf_pos.index_select(0, kf),
-                tb.kf_rot.index_select(0, kf).reshape(-1, 9),
-                tb.kf_mask.index_select(0, kf).float(),
-                tb.air.float().unsqueeze(-1),
-                tb.landing.float().unsqueeze(-1),
-            ],
-            dim=-1,
-        ).T.contiguous()  # (26, P): one column per plan row
-        with torch.inference_mode(False):
-            # component-first storage behind the environment-first shapes (see `_cf`)
-            self.commands, self.prev_stance = _cf(self.commands), _cf(self.prev_stance)
-            self.liftoff_world, self.liftoff_base = _cf(self.liftoff_world), _cf(self.liftoff_base)
-            self.episode_length_buf = self.episode_length_buf.clone()
-            b, tr = self.backend, self.tracker
-            for name in ("_p", "_v", "_rot", "_mom", "_feet", "_hold", "_pinned", "_contact", "_grf", "_ext"):
-                setattr(b, name, getattr(b, name).clone())
-            b.trunk_contact, b.nonfinite, b._state = b.trunk_contact.clone(), b.nonfinite.clone(), None
-            tr.rotation, tr.steps, tr.ori_steps = tr.rotation.clone(), tr.steps.clone(), tr.ori_steps.clone()
-            tr.flight = tr.flight.clone()
-            tr.trunk_contact, tr.wall_contact = tr.trunk_contact.clone(), tr.wall_contact.clone()
-            tr.sums = {k: v.clone() for k, v in tr.sums.items()}
-            init = self.motion.initial_state(n, dev)
-            self._init_all = BodyInit(*(_cf(t) for t in (init.pos, init.rot, init.lin_vel, init.ang_vel)))
-            # no environment restarts (distinct tensors: an input passed twice would specialise the graph)
-            self._no_reset = (
-                torch.zeros(n, dtype=torch.bool, device=dev),
-                torch.zeros(12, n, device=dev).T,
-                torch.zeros(3, n, device=dev).T,
-                self._mid_dense(None),
-            )
-            if compile:
-                # Fill the motion's lazily built constants eagerly (wall.py `_kf_cache`): written during the first
-                # traced call they would make the graph recompile on the second. `_command` is pure otherwise.
-                self._command(
-                    torch.zeros(n, ACTION_DIM, device=dev), self.episode_length_buf, self.backend.state(),
-                    self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands,
-                )  # fmt: skip
-                b._state = None
-        self._rows_cache = None
-        self._pre_fn = _maybe_compile(self._fused_pre, compile, fullgraph=True)
-        self._post_fn = _maybe_compile(self._fused_post, compile, fullgraph=True)
-        self.fused = True
-
-    def _srb_comps(self) -> tuple[torch.Tensor, ...]:
-        b = self.backend
-        return (b._p, b._v, b._rot, b._mom, b._feet, b._hold, b._pinned, b._contact, b._grf, b.trunk_contact)
-
-    def _srb_state(self, comps: tuple[torch.Tensor, ...], nonfinite: torch.Tensor) -> BodyState:
-        p, v, rot, mom, feet, _, _, contact, grf, trunk = comps
-        pos, rot, lin_vel, ang_vel, feet, contact, grf = self.backend._state_views(
-            p, v, rot, mom, feet, contact, grf
-        )
-        return BodyState(
-            pos=pos, rot=rot, lin_vel=lin_vel, ang_vel=ang_vel, feet=feet, contact=contact, grf=grf,
-            trunk_contact=trunk, nonfinite=nonfinite,
-        )  # fmt: skip
-
-    def _step_fused(
-        self, actions: torch.Tensor
-    ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor, dict]:
-        b = self.backend
-        a = actions.to(self.device)
-        # Always the same autograd mode and plain (non-inference) tensors in and out: one graph whether the caller
-        # steps under torch.inference_mode (the trainer's rollout) or not (tests, tools), and state tensors that
-        # stay writable everywhere.
-        with torch.inference_mode(False), torch.no_grad():
-            out = self._pre_fn(
-                a.clone() if a.is_inference() else a, self._srb_comps(), b._ext, self.episode_length_buf,
-                self.prev_stance, self.liftoff_world, self.liftoff_base, self.commands,
-                self._plan_rows(self.episode_length_buf),
-            )  # fmt: skip
-            comps, nonfinite, n_bad, self.prev_stance, self.liftoff_world, self.liftoff_base, step = out[:7]
-            reward, terms, terminated, time_outs, done, success, metrics = out[7:]
-            self._set_srb(comps, nonfinite)
-            n_bad = int(n_bad)
-            self.nonfinite_total += n_bad
-            b.nonfinite_total += n_bad
-            if self.mid_starts > 0:
-                success = success & self.full_episode
-            info = self._info(terms, time_outs, terminated, success, done, nonfinite, n_bad)
-            ids = done.nonzero().squeeze(-1)
-            n = int(ids.numel())
-            if n > 0:
-                info["episode_metrics"] = metrics
-                n_all, dev = self.num_envs, self.device
-                raw = torch.zeros(12, n_all, device=dev).index_copy_(1, ids, self._draw_init_noise(n).T).T
-                mid = self._mid_dense(ids)  # drawn after the noise and before the commands, as `_reset_ids`
-                cmd = self.motion.sample_commands(n, dev, self.generator).to(self.commands.dtype)
-                cmd = torch.zeros(3, n_all, device=dev).index_copy_(1, ids, cmd.T).T
-                if mid is not None:
-                    step = torch.where(mid[0], mid[6], step)
-                    self.full_episode = torch.where(done, ~mid[0], self.full_episode)
-                obs = self._fused_finish(step, done, raw, cmd, mid)
-            else:
-                obs = self._fused_finish(step, *self._no_reset)
-        return obs, reward, done, info
-
-    def _mid_dense(self, ids: torch.Tensor | None) -> tuple[torch.Tensor, ...] | None:
-        """The mid-motion restarts of the resetting environments `ids` (None: none reset) as dense (N, ...)
-        tensors for `_fused_post`: (pick, pos, rot, lin_vel, ang_vel, stance of the step before, start step).
-        None when the run has no mid-starts (the graph then has no such inputs)."""
-        if self.mid_starts <= 0.0:
-            return None
-        n_all, dev = self.num_envs, self.device
-        pick = torch.zeros(n_all, dtype=torch.bool, device=dev)
-        start = torch.zeros(n_all, dtype=torch.long, device=dev)
-        pos, lin, ang = (torch.zeros(3, n_all, device=dev).T for _ in range(3))
-        rot = torch.eye(3, device=dev).expand(n_all, 3, 3).contiguous()
-        before = torch.ones(4, n_all, dtype=torch.bool, device=dev).T
-        if ids is not None:
-            drawn = self._draw_mid_starts(int(ids.numel()))
-            if drawn is not None:
-                p, (steps, st) = drawn
-                pick = pick.index_copy(0, ids, p)
-                start = start.index_copy(0, ids, torch.where(p, steps, 0))
-                pos = pos.index_copy(0, ids, st.pos.to(pos.dtype))
-                rot = rot.index_copy(0, ids, st.rot.to(rot.dtype))
-                lin = lin.index_copy(0, ids, st.lin_vel.to(lin.dtype))
-                ang = ang.index_copy(0, ids, st.ang_vel.to(ang.dtype))
-                prev = self._take("stance", self._row((steps - 1).clamp(min=0)))
-                before = before.index_copy(0, ids, torch.where(p[:, None], prev, True))
-        return pick, _cf(pos), _cf(rot), _cf(lin), _cf(ang), _cf(before), start
-
-    def _init_components(self, raw: torch.Tensor) -> BodyInit:
-        """`_init_from_noise(initial state of all N, raw)` in component form (Rodrigues and the rotation product
-        written out per entry; the same values up to float rounding), as environment-first views."""
-        z, init = self.cfg.init_noise, self._init_all
-        rw = raw.T  # (12, N), contiguous
-
-        def u(k: int, scale: float) -> list[torch.Tensor]:
-            return [(2.0 * rw[3 * k + i] - 1.0) * scale for i in range(3)]
-
-        r0 = [list(row.unbind(0)) for row in init.rot.permute(1, 2, 0).unbind(0)]
-        rot = c_mm(c_exp(u(0, z.rot)), r0)
-        stack = torch.stack
-
-        def plus(x: torch.Tensor, k: int, scale: float) -> torch.Tensor:
-            return stack([a + b for a, b in zip(x.T.unbind(0), u(k, scale), strict=True)]).T
-
-        return BodyInit(
-            pos=plus(init.pos, 1, z.pos),
-            rot=stack([stack(row) for row in rot]).permute(2, 0, 1),
-            lin_vel=plus(init.lin_vel, 2, z.lin_vel),
-            ang_vel=plus(init.ang_vel, 3, z.ang_vel),
-        )
-
-    def _fused_finish(
-        self,
-        step: torch.Tensor,
-        done: torch.Tensor,
-        raw: torch.Tensor,
-        cmd: torch.Tensor,
-        mid: tuple[torch.Tensor, ...] | None = None,
-    ) -> dict[str, torch.Tensor]:
-        """Step 8 (`_fused_post`) and the bookkeeping around it; `step`: the step counters after the reset."""
-        with torch.inference_mode(False), torch.no_grad():
-            out = self._post_fn(
-                done, raw, cmd, self._srb_comps(), step, self.commands, self.prev_stance, self.liftoff_world,
-                self.liftoff_base, self._plan_rows(step), mid,
-            )  # fmt: skip
-        comps, self.episode_length_buf, self.commands, self.prev_stance = out[:4]
-        self.liftoff_world, self.liftoff_base, self.phase, pol, crit = out[4:]
-        self._set_srb(comps, self.backend.nonfinite)
-        self._obs = {"policy": pol, "critic": crit}
-        return self._obs
-
-    def _set_srb(self, comps: tuple[torch.Tensor, ...], nonfinite: torch.Tensor) -> None:
-        b = self.backend
-        b._p, b._v, b._rot, b._mom, b._feet, b._hold, b._pinned, b._contact, b._grf, b.trunk_contact = comps
-        b.nonfinite = nonfinite
-        b._state = None
-
-    def _fused_pre(
-        self,
-        actions: torch.Tensor,
-        comps: tuple[torch.Tensor, ...],
-        ext: torch.Tensor,
-        step: torch.Tensor,
-        prev_stance: torch.Tensor,
-        liftoff_world: torch.Tensor,
-        liftoff_base: torch.Tensor,
-        commands: torch.Tensor,
-        rows: dict[str, torch.Tensor],
-    ) -> tuple:
-        """Steps 1-7 of `step` as one function of tensors (the tracker's sums are replaced, not updated in place).
-        Returns the step counters after the step's resets (0 where an episode ended)."""
-        rows = self._unpack_rows(rows)
-        actions = torch.nan_to_num(actions.to(torch.float32), nan=0.0, posinf=0.0, neginf=0.0)
-        s0 = self._srb_state(comps, self.backend.nonfinite)
-        stance, grf, residual, target, liftoff_world, liftoff_base = self._command(
-            actions, step, s0, prev_stance, liftoff_world, liftoff_base, commands, None, rows
-        )
-        comps, bad = self.backend.step_tensors(
-            comps, LegCommand(stance=stance, grf=grf, foot_target=target), ext
-        )
-        s1 = self._srb_state(comps, bad)
-        reward, terms, track, terminated, time_outs = self._evaluate(s1, grf, residual, step, commands, rows)
-        self._track_replace(track, s1)
-        done = terminated | time_outs
-        success = self.motion.success(s1, self.tracker) & time_outs
-        metrics = self.tracker.metrics()
-        return (
-            comps, bad, bad.sum(), _cf(stance), _cf(liftoff_world), _cf(liftoff_base),
-            torch.where(done, 0, step + 1), reward, terms, terminated, time_outs, done, success, metrics,
-        )  # fmt: skip
-
-    def _fused_post(
-        self,
-        done: torch.Tensor,
-        raw: torch.Tensor,
-        cmd: torch.Tensor,
-        comps: tuple[torch.Tensor, ...],
-        step: torch.Tensor,
-        commands: torch.Tensor,
-        prev_stance: torch.Tensor,
-        liftoff_world: torch.Tensor,
-        liftoff_base: torch.Tensor,
-        rows: dict[str, torch.Tensor],
-        mid: tuple[torch.Tensor, ...] | None = None,
-    ) -> tuple:
-        """Step 8 as one function of tensors: the environments where `done` restart (`raw`: their noise draws,
-        `cmd`: their new commands, both dense over N; `step` already their start step there; `mid`: the
-        mid-motion restarts, `_mid_dense`), then the observations of every environment (`rows`: the plan rows
-        of `step`)."""
-        rows = self._unpack_rows(rows)
-        init = self._init_components(raw)
-        d1, d2 = done.unsqueeze(-1), done[:, None, None]
-        if mid is None:
-            prev_stance = prev_stance | d1
-        else:
-            pick, pos, rot, lin, ang, before, _ = mid
-            p1, p3 = pick.unsqueeze(-1), pick[:, None, None]
-            init = BodyInit(
-                pos=torch.where(p1, pos, init.pos), rot=torch.where(p3, rot, init.rot),
-                lin_vel=torch.where(p1, lin, init.lin_vel), ang_vel=torch.where(p1, ang, init.ang_vel),
-            )  # fmt: skip
-            prev_stance = torch.where(d1, before, prev_stance)
-        comps = self.backend.reset_where(done, self.backend.reset_values_c(init), comps)
-        commands = torch.where(d1, cmd, commands)
-        s = self._srb_state(comps, self.backend.nonfinite)
-        feet = s.feet.to(liftoff_world.dtype)
-        liftoff_world = torch.where(d2, feet, liftoff_world)
-        liftoff_base = torch.where(d2, mtv_rel(s.rot, s.feet, s.pos).float(), liftoff_base)
-        tr = self.tracker
-        tr.rotation = torch.where(done, 0.0, tr.rotation)
-        tr.sums = {k: torch.where(done, 0.0, v) for k, v in tr.sums.items()}
-        tr.steps = torch.where(done, 0.0, tr.steps)
-        tr.ori_steps = torch.where(done, 0.0, tr.ori_steps)
-        tr.flight = torch.where(done, 0.0, tr.flight)
-        tr.trunk_contact = tr.trunk_contact & ~done
-        tr.wall_contact = tr.wall_contact & ~done
-        phase, pol, crit = self._observe_groups(s, step, commands, rows)
-        return (
-            comps,
-            step,
-            _cf(commands),
-            _cf(prev_stance),
-            _cf(liftoff_world),
-            _cf(liftoff_base),
-            phase,
-            pol,
-            crit,
-        )
-
-    def _track_replace(self, track: dict[str, torch.Tensor], s: BodyState) -> None:
-        """`_apply_track` with new tensors instead of in-place updates (inside a compiled graph)."""
-        tr = self.tracker
-        tr.rotation = tr.rotation + track["rotation"]
-        tr.ori_steps = tr.ori_steps + track["ori_steps"]
-        tr.sums = {k: (v + track[k] if k in track else v) for k, v in tr.sums.items()}
-        tr.steps = tr.steps + 1.0
-        tr.flight = track.get("flight", tr.flight)
-        tr.trunk_contact = tr.trunk_contact | s.trunk_contact.to(torch.bool)
-        if "wall_touch" in track:
-            tr.wall_contact = tr.wall_contact | track["wall_touch"]
-
     def _wall_touch(self, s: BodyState) -> torch.Tensor:
         return self.wall_feet(s).any(-1)
 
@@ -957,7 +642,8 @@ class MotionEnv:
         self.steps_taken = int(entry(state, "steps_taken", "env"))
         self.nonfinite_total = int(entry(state, "nonfinite_total", "env"))
         self._feet_b = None  # (the next step computes the feet in the base frame from the restored state)
-        self._rows_cache = None
+        if self.fused_step is not None:
+            self.fused_step.forget_rows()
 
     # -- helpers for tools --------------------------------------------------------------------------------
 
@@ -984,43 +670,10 @@ class MotionEnv:
         return out
 
 
-def _cf(x: torch.Tensor) -> torch.Tensor:
-    """The same tensor stored component-first: the environment index innermost in memory (an (N, 4, 3) view of
-    a contiguous (3, 4, N) tensor). The compiled step then vectorises its loops over environments, 16 at a time,
-    instead of over the 3 or 4 components of a row (masked vectors, ~10x slower); eager code sees the same
-    values and shapes."""
-    dims = tuple(range(x.dim() - 1, -1, -1))
-    return x.permute(dims).contiguous().permute(dims)
-
-
 def _is_srb(backend: Any) -> bool:
     from mhit_core.srb.sim import SRBSim
 
     return isinstance(backend, SRBSim)
-
-
-def _maybe_compile(fn, enabled: bool, fullgraph: bool = False):
-    """`torch.compile(fn)` when enabled; if compiling fails (no C++ toolchain, an unsupported construct, a graph
-    break under `fullgraph`) the eager function is used, with a warning, so a run never fails for want of a
-    compiler."""
-    if not enabled:
-        return fn
-    compiled = torch.compile(fn, dynamic=False, fullgraph=fullgraph)
-    state = {"fn": compiled}
-
-    def call(*args, **kwargs):
-        try:
-            return state["fn"](*args, **kwargs)
-        except Exception as exc:  # noqa: BLE001 - any compiler failure falls back to eager
-            if state["fn"] is fn:
-                raise
-            warnings.warn(
-                f"torch.compile failed ({type(exc).__name__}: {exc}); running eagerly", stacklevel=2
-            )
-            state["fn"] = fn
-            return fn(*args, **kwargs)
-
-    return call
 
 
 def _motion_dict(motion: Motion) -> dict[str, Any]:

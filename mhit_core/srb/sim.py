@@ -24,7 +24,7 @@ Everything is batched: N environments x 4 feet in tensors, no Python loop over e
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -191,12 +191,32 @@ def _positive(x: torch.Tensor, ge: bool = False) -> torch.Tensor:
 # --- the backend -------------------------------------------------------------------------------------------
 
 
+class SRBComponents(NamedTuple):
+    """The batched SRB state a control period reads and writes, stored component-first (the environment index
+    last, innermost in memory: the loops vectorise over environments). `SRBSim.components()` gives the live
+    tensors, `SRBSim.set_components` installs new ones; `SRBSim.step_tensors` and `SRBSim.reset_where` map one to
+    the next as pure functions, which is how the fused step of `MotionEnv` (mhit_core/srb_step.py) steps the
+    SRB without touching its private attributes."""
+
+    p: torch.Tensor  # (3, N) CoM position, world
+    v: torch.Tensor  # (3, N) CoM velocity, world
+    rot: torch.Tensor  # (3, 3, N) rotation, base frame -> world
+    mom: torch.Tensor  # (3, N) angular momentum about the CoM, world
+    feet: torch.Tensor  # (3, 4, N) foot centres, world
+    hold: torch.Tensor  # (3, 4, N) base-frame pose of the stance feet not yet pinned
+    pinned: torch.Tensor  # (4, N) bool, stance feet fixed where they touched down
+    contact: torch.Tensor  # (4, N) bool
+    grf: torch.Tensor  # (3, 4, N) applied GRF, world
+    trunk_contact: torch.Tensor  # (N,) bool
+
+
 class SRBSim:
     """N single rigid bodies with four virtual feet each; implements `mhit_core.state.Backend`.
 
     Internally the state is stored component-first ("structure of arrays": `_p` (3, N), `_rot` (3, 3, N),
-    `_feet` (3, 4, N), ...) and the control period runs on contiguous per-component tensors (see the note in
-    srb/dynamics.py); `state()` returns the architecture's environment-first tensors.
+    `_feet` (3, 4, N), ...; the public type of those tensors is `SRBComponents`) and the control period runs on
+    contiguous per-component tensors (see the note in srb/dynamics.py); `state()` returns the architecture's
+    environment-first tensors.
     """
 
     def __init__(
@@ -333,6 +353,52 @@ class SRBSim:
         if torque is not None:
             self._ext[3:] = torque.to(self.dtype).T
 
+    # -- the component state (`SRBComponents`; the fused step of `MotionEnv`) ------------------------------
+
+    def components(self) -> SRBComponents:
+        """The live component tensors of the state (not copies)."""
+        return SRBComponents(
+            self._p, self._v, self._rot, self._mom, self._feet, self._hold, self._pinned, self._contact, self._grf,
+            self.trunk_contact,
+        )  # fmt: skip
+
+    def set_components(self, comps: SRBComponents, nonfinite: torch.Tensor) -> None:
+        """Install `comps` (the tensors themselves) as the state, with the non-finite mask of the step that made
+        them (`step_tensors`' second output; or the current `nonfinite` after a reset)."""
+        (
+            self._p, self._v, self._rot, self._mom, self._feet, self._hold, self._pinned, self._contact, self._grf,
+            self.trunk_contact,
+        ) = comps  # fmt: skip
+        self.nonfinite = nonfinite
+        self._state = None
+
+    @property
+    def external_wrench(self) -> torch.Tensor:
+        """(6, N) the world-frame force and torque on each CoM (`set_external_wrench`), component-first: the
+        `ext` input of `step_tensors`."""
+        return self._ext
+
+    def clone_state(self) -> None:
+        """Replace every state tensor by a copy of itself. After eager steps under `torch.inference_mode` they
+        may be inference tensors; a compiled step is traced for plain ones and must see one kind of input."""
+        for name in self.STATE_TENSORS:
+            setattr(self, name, getattr(self, name).clone())
+        self._state = None
+
+    def clear_state_cache(self) -> None:
+        """Drop the cached `state()`: the next call computes it from the component tensors."""
+        self._state = None
+
+    def state_view(self, comps: SRBComponents, nonfinite: torch.Tensor) -> BodyState:
+        """The BodyState of `comps` as environment-first *views* of the component-first tensors (`_state_views`:
+        the same values as `state()`), for code that computes on them inside a compiled graph."""
+        p, v, rot, mom, feet, _, _, contact, grf, trunk = comps
+        pos, rot, lin_vel, ang_vel, feet, contact, grf = self._state_views(p, v, rot, mom, feet, contact, grf)
+        return BodyState(
+            pos=pos, rot=rot, lin_vel=lin_vel, ang_vel=ang_vel, feet=feet, contact=contact, grf=grf,
+            trunk_contact=trunk, nonfinite=nonfinite,
+        )  # fmt: skip
+
     # -- Backend protocol ---------------------------------------------------------------------------------
 
     def reset(
@@ -413,10 +479,9 @@ class SRBSim:
         )  # fmt: skip
 
     def reset_where(
-        self, mask: torch.Tensor, values: tuple[torch.Tensor, ...], comps: tuple[torch.Tensor, ...]
-    ):
-        """`reset` as a pure function of the component state `comps` = (p, v, rot, mom, feet, hold, pinned,
-        contact, grf, trunk_contact): the bodies where `mask` (N,) is set take the reset `values` (p, v, rot,
+        self, mask: torch.Tensor, values: tuple[torch.Tensor, ...], comps: SRBComponents
+    ) -> SRBComponents:
+        """`reset` as a pure function of the component state `comps`: the bodies where `mask` (N,) is set take the reset `values` (p, v, rot,
         mom, feet, touching) of `_reset_values` / `reset_values_c` over all N (the others ignored). No indexing
         and no data-dependent branch, so it compiles into the fused step."""
         p_t, v_t, rot_t, mom_t, feet_t, hold_t, pinned_t, contact_t, grf_t, trunk = comps
@@ -428,17 +493,16 @@ class SRBSim:
             where(m, feet, feet_t), where(m, self.nominal_feet_b.T.unsqueeze(-1), hold_t),
             where(m, touching, pinned_t), where(m, touching, contact_t), where(m, 0.0, grf_t), trunk & ~m,
         )  # fmt: skip
-        return tuple(
-            t.contiguous() for t in out
-        )  # one layout in and out of the compiled step (no recompiles)
+        # one layout in and out of the compiled step (no recompiles)
+        return SRBComponents(*[t.contiguous() for t in out])
 
     def step_tensors(
-        self, comps: tuple[torch.Tensor, ...], cmd: LegCommand, ext: torch.Tensor
-    ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
-        """`step` as a pure function: (p, v, rot, mom, feet, hold, pinned) and a command -> the component state
-        after one control period (p, v, rot, mom, feet, hold, pinned, contact, grf, trunk_contact) and the
-        non-finite mask, the non-finite bodies already back at the standing pose (`_guard_nonfinite` without
-        its global check and indexing; the fused step of `MotionEnv` compiles it)."""
+        self, comps: SRBComponents, cmd: LegCommand, ext: torch.Tensor
+    ) -> tuple[SRBComponents, torch.Tensor]:
+        """`step` as a pure function: the component state (its first seven: p ... pinned), a command and the
+        external wrench (`external_wrench`) -> the component state after one control period and the non-finite
+        mask, the non-finite bodies already back at the standing pose (`_guard_nonfinite` without its global
+        check and indexing; the fused step of `MotionEnv` compiles it)."""
         out = self._control_period(
             *comps[:7], cmd.stance.to(torch.bool).T, cmd.grf.to(self.dtype).permute(2, 1, 0),
             cmd.foot_target.to(self.dtype).permute(2, 1, 0), ext,
@@ -528,8 +592,8 @@ class SRBSim:
 
     def _state_views(self, p_t, v_t, rot_t, mom_t, feet_t, contact_t, grf_t) -> tuple[torch.Tensor, ...]:
         """`_state_tensors` with the same values as environment-first *views* of component-first tensors (the
-        environment index innermost in memory): what the fused step of `MotionEnv` computes on, so that the
-        compiler vectorises over environments rather than over 3 or 4 components."""
+        environment index innermost in memory; `state_view`): what the fused step of `MotionEnv` computes on, so
+        that the compiler vectorises over environments rather than over 3 or 4 components."""
         r = [[rot_t[i, j] for j in range(3)] for i in range(3)]
         p = list(p_t.unbind(0))
         off = [
@@ -787,6 +851,7 @@ def make_srb_backend(
 
 
 __all__ = [
+    "SRBComponents",
     "SRBConfig",
     "SRBSim",
     "inside_any",
