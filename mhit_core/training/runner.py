@@ -8,7 +8,8 @@ followed by what a service needs between iterations:
 
 1. lambda (and through it the physics timestep) for the *next* iteration is applied to every environment,
    keeping PPO's state, normalisers and optimizer (MHIT, Sec. IV-A);
-2. one `metrics.jsonl` line with exactly this iteration's statistics, and `status.json`;
+2. one `metrics.jsonl` line with exactly this iteration's statistics, and `status.json` (both written by the
+   run's `training.recorder.Recorder`, which also draws the progress bar);
 3. a checkpoint every `checkpoint_every` iterations, at the end, and on SIGTERM/SIGINT (then status
    `cancelled` and exit code 143/130);
 4. at the end, the evaluation of the deterministic policy into `eval.json` (and, when enabled, the
@@ -62,6 +63,7 @@ from mhit_core.training.checkpoints import (
 from mhit_core.training.config import TrainConfig
 from mhit_core.training.matmul import use_onednn
 from mhit_core.training.methods import get_method
+from mhit_core.training.recorder import Recorder
 from mhit_core.training.schedule import LambdaSchedule, dt_for_lambda
 from mhit_core.training.starting_points import start_mismatch
 from mhit_core.training.vecenv import MotionVecEnv
@@ -152,6 +154,15 @@ class Trainer:
         }
         if self.reference is not None:
             cfg.resolved["imitation_reference"] = {"file": "reference.npz", **self.reference.summary()}
+        self.recorder = Recorder(
+            self.run_dir,
+            cfg,
+            alg=self.alg,
+            samples=self.num_steps * self.venv.num_envs,
+            return_bound=self.return_bound,
+            estimator=self.use_estimator,
+            progress=self.progress,
+        )
 
     def _wrap_env(self, env: Any) -> tuple[Any, MotionVecEnv]:
         """The training env around the method's MotionEnv `env`, innermost first: IT's DeepMimic wrapper (RSI,
@@ -441,7 +452,15 @@ class Trainer:
         torch.set_num_threads(self.update_threads)
         losses = alg.update()
         t2 = time.perf_counter()
-        m = self._metrics(losses, t1 - t0, t2 - t1)
+        m = self.recorder.metrics(
+            venv.pop_stats(),
+            losses,
+            t1 - t0,
+            t2 - t1,
+            lam=self.lam,
+            sim2real_scale=self.sim2real_scale,
+            dt=self.dt,
+        )
         physics1 = self._physics_s()
         if physics1 is not None and physics0 is not None:
             m["perf/physics_s"] = physics1 - physics0
@@ -451,49 +470,6 @@ class Trainer:
         """The backend's cumulative physics wall time (full body), None for a backend that does not keep one."""
         value = getattr(getattr(self.env, "backend", None), "physics_s", None)
         return float(value) if value is not None else None
-
-    def _metrics(self, losses: dict[str, float], collect_s: float, learn_s: float) -> dict[str, float]:
-        st = self.venv.pop_stats()
-        m: dict[str, float] = {}
-        if st.returns:
-            m["return"] = sum(st.returns) / len(st.returns)
-            m["episode_length"] = sum(st.lengths) / len(st.lengths)
-            if self.return_bound:
-                m["return_normalized"] = m["return"] / self.return_bound
-        if st.train_returns:  # IT: the return of the reward PPO optimises (the imitation reward)
-            m["train_return"] = sum(st.train_returns) / len(st.train_returns)
-        m["reward_mean"] = st.reward_sum / max(st.steps, 1)
-        if st.successes:
-            m["success_rate"] = sum(st.successes) / len(st.successes)
-        m["episodes"] = float(len(st.returns))
-        for key, total in sorted(st.episode_sums.items()):
-            m[f"episode/{key}"] = total / max(st.episode_counts.get(key, 0), 1)
-        for name, total in sorted(st.term_sums.items()):
-            m[f"reward/{name}"] = total / max(st.steps, 1)
-        m["nonfinite_resets"] = float(st.nonfinite)
-        if self.lam is not None:
-            m["lam"] = float(self.lam)
-        if self.sim2real_scale is not None:
-            m["sim2real/scale"] = float(self.sim2real_scale)
-        if self.dt is not None:
-            m["dt"] = float(self.dt)
-        for k, v in losses.items():
-            if v is not None:
-                m[f"loss/{k}"] = float(v)
-        extra = getattr(self.alg, "extra_metrics", None)
-        if callable(extra):  # the concurrent estimator: estimator/loss, vel_rmse, contact_accuracy, ...
-            m.update({k: float(v) for k, v in extra().items()})
-        if self.use_estimator:
-            m["estimator/privileged"] = float(self.alg.get_policy().estimator_cfg.privileged)
-        m["policy/learning_rate"] = float(self.alg.learning_rate)
-        with contextlib.suppress(Exception):
-            m["policy/action_std"] = float(self.alg.get_policy().output_std.detach().mean())
-        samples = self.num_steps * self.venv.num_envs
-        m["perf/samples_per_s"] = samples / max(collect_s + learn_s, 1e-9)
-        m["perf/collect_s"] = collect_s
-        m["perf/env_s"] = st.env_s
-        m["perf/learn_s"] = learn_s
-        return {k: v for k, v in m.items() if math.isfinite(v)}
 
     # ------------------------------------------------------------------ the run
     def run(self) -> int:
@@ -518,24 +494,21 @@ class Trainer:
                 it = self.start_iteration
                 self._stamp_provenance()
                 cfg.save(rd.config)
-                rd.write_status("running", it, cfg.iterations, "resumed" if self.resume else "starting")
+                self.recorder.status("running", it, "resumed" if self.resume else "starting")
                 self._started = True
                 code = self._loop()
                 if code:
                     return code
                 it = cfg.iterations
                 if self.evaluate_at_end:
-                    rd.write_status("running", it, cfg.iterations, "evaluating")
+                    self.recorder.status("running", it, "evaluating")
                     rd.write_eval(self.final_evaluation(it))
-                rd.write_status("succeeded", it, cfg.iterations, "done")
+                self.recorder.status("succeeded", it, "done")
                 return 0
             except BaseException as exc:
                 if isinstance(exc, TrainingError | InputError) and not self._started:
                     raise  # the run could not start (bad --resume/--from, a refused checkpoint): record unchanged
-                status = rd.read_status() or {}
-                done = int(status.get("iteration", it))
-                msg = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
-                rd.write_status("failed", done, cfg.iterations, msg)
+                self.recorder.failed(exc, it)
                 if not isinstance(exc, TrainingError | InputError | KeyboardInterrupt):
                     traceback.print_exc(file=sys.stderr)
                 raise
@@ -609,58 +582,25 @@ class Trainer:
         return {k: v for k, v in out.items() if math.isfinite(v)}
 
     def _loop(self) -> int:
-        rd, cfg = self.run_dir, self.cfg
-        bar = None
-        if self.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(
-                total=cfg.iterations,
-                initial=self.start_iteration,
-                file=sys.stderr,
-                unit="it",
-                dynamic_ncols=True,
-                mininterval=0.5,
-                desc=f"{cfg.method} {cfg.motion}",
-            )
-        self.alg.train_mode()
-        last_saved = self.start_iteration
-        last_eval: float | None = None  # the progress bar's latest evaluation success
-        try:
-            with rd.metrics.open("a") as fh:
-                for it in range(self.start_iteration, cfg.iterations):
-                    metrics = self.iteration(it)
-                    self.adapt(metrics)
-                    if cfg.eval_every and (it + 1) % cfg.eval_every == 0:
-                        metrics.update(self.periodic_evaluation(it + 1))
-                    rd.append_metrics(it, metrics, fh)
-                    done = it + 1
-                    if done % cfg.checkpoint_every == 0 or done == cfg.iterations or self._signal is not None:
-                        self._save(done)
-                        last_saved = done
-                    if self._signal is not None:
-                        rd.write_status(
-                            "cancelled", done, cfg.iterations, f"stopped by signal {self._signal}"
-                        )
-                        return EXIT_CANCELLED.get(self._signal, 143)
-                    rd.write_status("running", done, cfg.iterations, "")
-                    if bar is not None:
-                        post = {}
-                        if "return" in metrics:
-                            post["return"] = f"{metrics['return']:.2f}"
-                        if "success_rate" in metrics:
-                            post["success"] = f"{metrics['success_rate']:.2f}"
-                        if "eval/success_rate" in metrics:
-                            last_eval = metrics["eval/success_rate"]
-                        if last_eval is not None:
-                            post["eval"] = f"{last_eval:.2f}"
-                        if "lam" in metrics:
-                            post["lam"] = f"{metrics['lam']:.4f}"
-                        bar.set_postfix(post, refresh=False)
-                        bar.update(1)
+        cfg, rec = self.cfg, self.recorder
+        with rec.iterations(self.start_iteration):
+            self.alg.train_mode()
+            last_saved = self.start_iteration
+            for it in range(self.start_iteration, cfg.iterations):
+                metrics = self.iteration(it)
+                self.adapt(metrics)
+                if cfg.eval_every and (it + 1) % cfg.eval_every == 0:
+                    metrics.update(self.periodic_evaluation(it + 1))
+                rec.append(it, metrics)
+                done = it + 1
+                if done % cfg.checkpoint_every == 0 or done == cfg.iterations or self._signal is not None:
+                    self._save(done)
+                    last_saved = done
+                if self._signal is not None:
+                    rec.status("cancelled", done, f"stopped by signal {self._signal}")
+                    return EXIT_CANCELLED.get(self._signal, 143)
+                rec.status("running", done, "")
+                rec.advance(metrics)
             if self.start_iteration >= cfg.iterations and last_saved < cfg.iterations:
                 self._save(cfg.iterations)
-        finally:
-            if bar is not None:
-                bar.close()
         return 0
