@@ -12,13 +12,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("mhit_core", "jobs", "server", "sim2sim", "bench")
 
-# Circles still to break (issue 26): each must go, never grow; a new circle fails the test, and so does one of
-# these once it is gone (then delete it here).
-KNOWN_CIRCLES = {
-    frozenset({"mhit_core.training.config", "mhit_core.training.legacy"}),
-    # the panel and the video writer name the app only in type hints (TYPE_CHECKING)
-    frozenset({"mhit_core.viewer.app", "mhit_core.viewer.panel", "mhit_core.viewer.video"}),
-}  # fmt: skip
+# Circles still to break: none (issue 26 broke the last). A new circle fails the test; one listed here fails it
+# too once it is gone (then delete it here).
+KNOWN_CIRCLES: set[frozenset[str]] = set()
 
 
 def _modules() -> dict[str, Path]:

@@ -15,10 +15,20 @@ A new rule belongs here, with the date of the change it undoes for old runs.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol, TypeVar
 
-if TYPE_CHECKING:
-    from mhit_core.training.config import TrainConfig
+
+class RecordedConfig(Protocol):
+    """The fields of a `training.config.TrainConfig` these rules read and set. `TrainConfig.from_dict` applies
+    them, so this module names the fields instead of importing the config (no import circle)."""
+
+    resolved: dict[str, Any]
+    env: dict[str, Any]
+    onednn_matmul: bool
+    imitation: Any  # DeepMimicConfig: `feasibility.enabled`
+
+
+Config = TypeVar("Config", bound=RecordedConfig)  # the rules hand back the config they were given
 
 # go1.xml's solver options until 2026-12-14 12:50 UTC: what `physics: {..: null}` in a run's config.json meant
 LEGACY_MJCF_PHYSICS: dict[str, Any] = {"cone": "elliptic", "impratio": 100.0, "joint_frictionloss": 0.2}
@@ -27,13 +37,13 @@ LEGACY_MJCF_PHYSICS: dict[str, Any] = {"cone": "elliptic", "impratio": 100.0, "j
 PINNED_BACKEND_SECTIONS: tuple[str, ...] = ("timestep", "physics", "control", "homotopy")
 
 
-def recorded_backend(cfg: TrainConfig) -> dict[str, Any]:
+def recorded_backend(cfg: RecordedConfig) -> dict[str, Any]:
     """`resolved.env.backend` of a loaded config ({} for a config that never ran)."""
     backend = ((cfg.resolved.get("env") or {}).get("backend") or {}) if cfg.resolved else {}
     return backend if isinstance(backend, dict) else {}
 
 
-def upgrade_loaded(cfg: TrainConfig) -> TrainConfig:
+def upgrade_loaded(cfg: Config) -> Config:
     """Options newer than the recorded run, set to what the run did without them:
     - the SRB's motor-torque bound (2026-12-14 16:40 UTC): a resolved SRB backend (it has `workspace_radius`)
       without `torque_limited` ran unbounded, so `env.torque_limited` is set false;
@@ -81,7 +91,7 @@ def upgrade_loaded(cfg: TrainConfig) -> TrainConfig:
     return cfg
 
 
-def pin_recorded_backend(cfg: TrainConfig) -> TrainConfig:
+def pin_recorded_backend(cfg: Config) -> Config:
     """A resumed full-body run keeps the physics it was recorded with (`PINNED_BACKEND_SECTIONS`); a recorded
     `physics` value None meant "the MJCF's own" while `PhysicsOptions` held no values (`LEGACY_MJCF_PHYSICS`)."""
     recorded = recorded_backend(cfg)

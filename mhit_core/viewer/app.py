@@ -15,52 +15,26 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import viser
 
 from mhit_core import homotopy
 from mhit_core.robot import scenes
+from mhit_core.viewer.host import Lane, ViewerConfig
 from mhit_core.viewer.panel import Panel
-from mhit_core.viewer.playback import Playback, Snapshot, Track
-from mhit_core.viewer.scene import LaneDrawing, SceneStyle, WorldDrawing
+from mhit_core.viewer.playback import Playback, Snapshot
+from mhit_core.viewer.scene import WorldDrawing
 from mhit_core.viewer.types import LaneSpec, SweepFn
 
-
-@dataclass
-class ViewerConfig:
-    """The viewer's options (JSON-serialisable; documented in docs/viewer.md)."""
-
-    speed: float = 1.0  # simulated seconds per wall-clock second
-    max_draw_hz: float = 60.0  # draws are skipped beyond this rate at high speed (steps never are)
-    layout: str = "side by side"  # or "overlay" (SRB drawn as a ghost over the full body)
-    autoplay: bool = True
-    loop: bool = True  # restart from the start state when an episode ends
-    sweep_lams: tuple[float, ...] = (0.01, 0.05, 0.1, 0.2, 0.4, 0.6, 0.8, 1.0)
-    record_dir: Path | None = None  # where "save rollout" writes; None = ./recordings
-    runs_root: Path | None = None  # a folder of run directories offered in the "Runs" dropdown
-    style: SceneStyle = field(default_factory=SceneStyle)
-
-
-class Lane:
-    """A lane: its spec, its drawing and its recorded track."""
-
-    def __init__(
-        self, server: viser.ViserServer, index: int, spec: LaneSpec, model: mujoco.MjModel, style
-    ) -> None:
-        self.spec = spec
-        self.source = spec.source
-        self.track = Track(spec.title, spec.source.kind)
-        self.drawing = LaneDrawing(
-            server, index, spec.title, spec.source.kind, model, homotopy.nominal_composite(), style
-        )
+# callers import the viewer from here, its options and lane types included (they live in `host` and `types`)
+__all__ = ["Lane", "LaneSpec", "SweepFn", "ViewerApp", "ViewerConfig", "start_viewer"]
 
 
 class ViewerApp:
-    """One viser server showing a set of lanes; see the module docstring."""
+    """One viser server showing a set of lanes; see the module docstring. Its panel and video writer see it as a
+    `viewer.host.ViewerHost`."""
 
     def __init__(
         self,

@@ -1,7 +1,7 @@
 """The viewer's GUI panel: playback, the λ slider and sweep plot, disturbances, comparison and recording.
 
-The panel holds no simulation state: every control calls a `ViewerApp` method, and `sync()` / `show_*()`
-write the app's state back into the widgets. Writes from the app set `_syncing`, because viser runs a
+The panel holds no simulation state: every control calls a method of the app (`viewer.host.ViewerHost`, which
+`viewer.app.ViewerApp` provides), and `sync()` / `show_*()` write the app's state back into the widgets. Writes from the app set `_syncing`, because viser runs a
 handle's update callbacks on programmatic assignment too, and a scrub slider following playback must not
 be mistaken for the user scrubbing.
 """
@@ -19,11 +19,11 @@ import viser.uplot
 from mhit_core.viewer.playback import Snapshot
 
 if TYPE_CHECKING:  # pragma: no cover
-    from mhit_core.viewer.app import ViewerApp
+    from mhit_core.viewer.host import ViewerHost
 
 
 class Panel:
-    def __init__(self, app: ViewerApp) -> None:
+    def __init__(self, app: ViewerHost) -> None:
         self.app = app
         gui = app.server.gui
         self._syncing = False

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
-    from mhit_core.viewer.app import ViewerApp
+    from mhit_core.viewer.host import ViewerHost
 
 
 class VideoUnavailable(RuntimeError):
@@ -46,7 +46,7 @@ def render_frames(
     return frames
 
 
-def save_video(app: ViewerApp, path: Path | None = None, every: int = 2) -> Path:
+def save_video(app: ViewerHost, path: Path | None = None, every: int = 2) -> Path:
     """Render the first full-body lane's recording to a GIF next to the rollout files."""
     from PIL import Image
 
