@@ -73,8 +73,14 @@ class MidStart:
             raise ValueError(f"mid_start.mode must be 'window' or 'arrival', got {self.mode!r}")
 
 
-def _flip_success(min_rotation: float) -> SuccessConfig:
-    return SuccessConfig(min_rotation=min_rotation, upright_cos=0.9, final_height=0.3, height_tol=0.1)
+def _flip_success(min_rotation: float, max_rotation: float | None = None) -> SuccessConfig:
+    return SuccessConfig(
+        min_rotation=min_rotation,
+        max_rotation=max_rotation,
+        upright_cos=0.9,
+        final_height=0.3,
+        height_tol=0.1,
+    )
 
 
 @dataclass
@@ -206,19 +212,12 @@ def sideflip(**overrides) -> Flip:
 
 
 def yawspin(**overrides) -> Flip:
-    half_turn = SuccessConfig(
-        min_rotation=math.pi - 0.5,
-        max_rotation=math.pi + 0.5,
-        upright_cos=0.9,
-        final_height=0.3,
-        height_tol=0.1,
-    )
     kw = dict(
         air=((0.5, 0.9),) * 4,
         axis=(0.0, 0.0, 1.0),
         # A half turn: Table II caps the rewarded rate at u = 6 rad/s over a 0.4 s air phase (2.4 rad), so the
         # paper's yaw spin is a half turn, not a full one, within pi +- 0.5 (docs/motions.md).
-        success_cfg=half_turn,
+        success_cfg=_flip_success(math.pi - 0.5, math.pi + 0.5),
         # Without an upper bound the SRB spun 2-3.6 turns from jumps 0.8-2 m high: training episodes end past the
         # half turn's band and after 0.15 s of flight beyond the plan's 0.4 s (an apex at most ~0.37 m above the
         # start instead of the flips' 0.4 s grace, ~0.8 m)
